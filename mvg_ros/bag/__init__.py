@@ -1,0 +1,1 @@
+"""rosbags layer: bag I/O, dataset converters, the replay / graph runner, recording."""

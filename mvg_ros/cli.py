@@ -1,0 +1,62 @@
+"""`mvg-ros` command line: one subcommand per tool, each in its own module.
+
+Each module named in COMMANDS provides ``add_arguments(parser)`` and ``run(args) -> int``.
+Modules are imported only when their command runs, so ``mvg-ros --help`` is fast and one
+broken tool does not take the others down. Errors of type MvgError print as one line, exit 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from mvg_ros.errors import MvgError
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    'run': ('mvg_ros.bag.runner_cli', 'replay a bag through nodes in one process (sim time), record outputs'),
+    'up': ('mvg_ros.ros.up', 'start nodes live in one process on a multi-threaded executor'),
+    'info': ('mvg_ros.bag.info', 'print topics, types, counts, rates and time span of a bag'),
+    'synth': ('mvg_ros.bag.synth_bag', 'render a synthetic stereo sequence with ground truth into a bag'),
+    'convert': ('mvg_ros.bag.convert_cli', 'convert a KITTI / EuRoC / Middlebury folder into a bag'),
+    'eval': ('mvg_ros.bag.eval_cli', 'trajectory and disparity metrics of a result bag against ground truth'),
+    'export': ('mvg_ros.bag.export_cli', 'export a trajectory from a bag as TUM or KITTI text'),
+    'inspect': ('mvg_ros.report.inspect', 'headless HTML report (PNGs, PLY, optional Rerun) of a bag'),
+    'eval-stereo': ('mvg_ros.core.stereo_eval_cli', 'disparity accuracy on Middlebury pairs for a preset'),
+    'bench': ('mvg_ros.bench.cli', 'benchmarks: convert | synth | stereo (print ratios)'),
+}
+
+
+def _usage() -> str:
+    lines = ['usage: mvg-ros COMMAND [options]   (mvg-ros COMMAND --help for its options)', '', 'commands:']
+    lines += [f'  {name:<12} {help_text}' for name, (_, help_text) in COMMANDS.items()]
+    return '\n'.join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Dispatch to the subcommand named by argv[0]; return its exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ('-h', '--help'):
+        print(_usage())
+        return 0 if argv else 2
+    name = argv.pop(0)
+    if name not in COMMANDS:
+        print(f'mvg-ros: unknown command {name!r}; accepted: {", ".join(COMMANDS)}', file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    parser = argparse.ArgumentParser(prog=f'mvg-ros {name}', description=COMMANDS[name][1])
+    module.add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return int(module.run(args) or 0)
+    except MvgError as exc:
+        print(f'mvg-ros {name}: error: {exc}', file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f'mvg-ros {name}: interrupted', file=sys.stderr)
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())

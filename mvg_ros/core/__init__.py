@@ -1,0 +1,1 @@
+"""Pure algorithms: numpy, OpenCV and GTSAM only. Never imports rclpy or rosbags."""

@@ -1,0 +1,1 @@
+"""Headless inspection: plots, HTML reports, PLY export, Rerun recordings."""

@@ -1,0 +1,1 @@
+"""rclpy layer: message <-> array conversion, time sync, parameters, QoS, the nodes."""

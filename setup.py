@@ -1,0 +1,34 @@
+"""ament_python / pip set-up of mvg_ros: console scripts for every node and the CLI."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = 'mvg_ros'
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*']),
+    package_data={PACKAGE: ['py.typed']},
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
+        ('share/' + PACKAGE, ['package.xml']),
+        ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='mvg_ros developers',
+    maintainer_email='mvg_ros@example.com',
+    description='Stereo and visual-odometry nodes for ROS 2 Jazzy.',
+    license='Apache-2.0',
+    python_requires='>=3.10',
+    entry_points={
+        'console_scripts': [
+            'mvg-ros = mvg_ros.cli:main',
+            'disparity_node = mvg_ros.ros.disparity_node:main',
+            'point_cloud_node = mvg_ros.ros.point_cloud_node:main',
+            'stereo_node = mvg_ros.ros.stereo_node:main',
+        ],
+    },
+)

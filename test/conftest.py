@@ -1,0 +1,13 @@
+"""Test-suite guard rails: DDS stays on loopback, each run in its own DDS domain.
+
+These variables are set before anything imports rclpy (conftest loads first), so every
+in-process participant of the suite discovers only this machine, and two suites running at
+once on one machine (or a live robot on domain 0) never see each other.
+"""
+
+import os
+import random
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(1, 101)))
+os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
