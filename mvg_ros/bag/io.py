@@ -1,0 +1,339 @@
+"""Bag reading and writing with rosbags (no ROS install needed beyond the rclpy wheels).
+
+Paths:
+
+- **Writing** always produces a *rosbag2 directory* (what ``ros2 bag record -o PATH`` makes):
+  ``PATH/metadata.yaml`` plus one storage file ``PATH/<name>.mcap`` (default) or
+  ``PATH/<name>.db3`` (``storage='sqlite3'``). Both ``rosbags`` and ``ros2 bag`` read it. A name
+  such as ``out.mcap`` is still a directory; give ``out`` for the usual layout.
+- **Reading** accepts a rosbag2 directory (mcap or sqlite3 storage), a bare ``.mcap`` / ``.db3``
+  storage file, or a ROS 1 ``.bag`` file; ROS 1 messages are converted to CDR (ROS 2 wire format,
+  ``std_msgs/Header.seq`` dropped) so :func:`deserialize` works the same for every source.
+
+Messages are rclpy objects on the API (serialised with ``rclpy.serialization``); inside a bag they
+are CDR bytes. Every failure is a :class:`mvg_ros.errors.BagError` naming the file and the problem.
+"""
+
+from __future__ import annotations
+
+import importlib
+import shutil
+import sqlite3
+import struct
+import tempfile
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from types import TracebackType
+from typing import Any, NamedTuple
+
+from rclpy.serialization import deserialize_message, serialize_message
+from rosbags.convert.converter import STATIC_MSGTYPE_RENAMES, generate_message_converter
+from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.interfaces import Connection
+from rosbags.rosbag1 import ReaderError as Reader1Error
+from rosbags.rosbag2 import Reader as Reader2
+from rosbags.rosbag2 import ReaderError as Reader2Error
+from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+from rosbags.serde import SerdeError
+from rosbags.typesys import Stores, TypesysError, get_types_from_msg, get_typestore
+
+from mvg_ros.errors import BagError
+
+__all__ = [
+    'TYPESTORE',
+    'BagWriter',
+    'BagMessage',
+    'read_messages',
+    'deserialize',
+    'message_class',
+    'msgtype_of',
+    'bag_topics',
+]
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+# What rosbags and the storage back-ends raise on unreadable input.
+_READ_ERRORS = (
+    Reader1Error,
+    Reader2Error,
+    AnyReaderError,
+    SerdeError,
+    TypesysError,
+    sqlite3.DatabaseError,
+    struct.error,
+    EOFError,
+    ValueError,
+    KeyError,
+    IndexError,
+    OSError,
+)
+_STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
+
+
+class BagMessage(NamedTuple):
+    """One message of a bag: ``stamp_ns`` is the log (receive) time; ``data`` is CDR."""
+
+    topic: str
+    msgtype: str
+    stamp_ns: int
+    data: bytes
+
+
+def msgtype_of(msg_or_class: Any) -> str:
+    """``'pkg/msg/Name'`` of an rclpy message instance or class."""
+    cls = msg_or_class if isinstance(msg_or_class, type) else type(msg_or_class)
+    package, kind = cls.__module__.split('.')[:2]
+    return f'{package}/{kind}/{cls.__name__}'
+
+
+def message_class(msgtype: str) -> Any:
+    """The rclpy message class for ``'pkg/msg/Name'``; BagError if it cannot be imported."""
+    parts = msgtype.split('/')
+    if len(parts) != 3 or not all(parts):
+        raise BagError(f'message type {msgtype!r} is not of the form pkg/msg/Name')
+    package, kind, name = parts
+    try:
+        return getattr(importlib.import_module(f'{package}.{kind}'), name)
+    except (ImportError, AttributeError) as exc:
+        raise BagError(f'unknown message type {msgtype!r}: no rclpy class {package}.{kind}.{name}') from exc
+
+
+def deserialize(data: bytes, msgtype: str) -> Any:
+    """CDR bytes -> rclpy message of type ``msgtype``; BagError if the bytes do not decode."""
+    cls = message_class(msgtype)
+    try:
+        return deserialize_message(bytes(data), cls)
+    except RuntimeError as exc:
+        raise BagError(f'cannot deserialise {len(data)} bytes as {msgtype}: {exc}') from exc
+
+
+class BagWriter:
+    """Write a rosbag2 directory (MCAP by default); use as a context manager.
+
+    ``keep_partial=True`` (recording): on any exception, KeyboardInterrupt or SystemExit in the
+    with-block the bag is closed properly (metadata and index written) and keeps every message
+    written so far. ``keep_partial=False`` (generated outputs): the bag is written to a temporary
+    sibling directory and moved to ``path`` only on a clean close; on error nothing is left.
+    ``overwrite=True`` replaces an existing rosbag2 directory at ``path`` (one holding
+    ``metadata.yaml``); otherwise an existing path is an error.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        storage: str = 'mcap',
+        keep_partial: bool = True,
+        overwrite: bool = False,
+    ) -> None:
+        if storage not in _STORAGES:
+            raise BagError(f'{path}: storage {storage!r} not supported; accepted: {", ".join(_STORAGES)}')
+        self.path = Path(path)
+        self.storage = storage
+        self.keep_partial = keep_partial
+        self.overwrite = overwrite
+        self.counts: dict[str, int] = {}
+        self._writer: Writer | None = None
+        self._tmpdir: Path | None = None
+        self._connections: dict[str, Connection] = {}
+
+    def __enter__(self) -> BagWriter:
+        self.open()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc_type is None or self.keep_partial:
+            self.close()
+        else:
+            self.abort()
+
+    def open(self) -> None:
+        """Create the output (called by ``__enter__``)."""
+        if self.path.exists():
+            if not self.overwrite:
+                raise BagError(f'{self.path}: exists already; not overwriting')
+            if not (self.path.is_dir() and (self.path / 'metadata.yaml').exists()):
+                raise BagError(f'{self.path}: exists and is not a rosbag2 directory; not overwriting')
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        target = self.path
+        if not self.keep_partial or self.path.exists():
+            self._tmpdir = Path(tempfile.mkdtemp(prefix=f'.{self.path.name}.partial-', dir=self.path.parent))
+            target = self._tmpdir / self.path.name
+        self._writer = Writer(target, version=Writer.VERSION_LATEST, storage_plugin=_STORAGES[self.storage])
+        try:
+            self._writer.open()
+        except (WriterError, OSError) as exc:
+            self._writer = None
+            self._remove_tmp()
+            raise BagError(f'{self.path}: cannot create bag: {exc}') from exc
+
+    def _connection(self, topic: str, msgtype: str) -> Connection:
+        conn = self._connections.get(topic)
+        if conn is not None:
+            if conn.msgtype != msgtype:
+                raise BagError(f'{self.path}: topic {topic} already holds {conn.msgtype}, not {msgtype}')
+            return conn
+        if self._writer is None:
+            raise BagError(f'{self.path}: bag is not open for writing')
+        if msgtype not in TYPESTORE.fielddefs:
+            raise BagError(f'{self.path}: unknown message type {msgtype!r} for topic {topic}')
+        conn = self._writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+        self._connections[topic] = conn
+        self.counts[topic] = 0
+        return conn
+
+    def write(self, topic: str, msg: Any, stamp_ns: int) -> None:
+        """Serialise an rclpy message and write it at log time ``stamp_ns``."""
+        self.write_raw(topic, msgtype_of(msg), serialize_message(msg), stamp_ns)
+
+    def write_raw(self, topic: str, msgtype: str, data: bytes | memoryview, stamp_ns: int) -> None:
+        """Write CDR bytes of type ``msgtype`` (``'sensor_msgs/msg/Image'``) at ``stamp_ns``."""
+        conn = self._connection(topic, msgtype)
+        assert self._writer is not None
+        self._writer.write(conn, int(stamp_ns), data)
+        self.counts[topic] += 1
+
+    def close(self) -> None:
+        """Finish the bag (metadata + index) and move it into place if it was staged."""
+        writer, self._writer = self._writer, None
+        if writer is None:
+            return
+        try:
+            writer.close()
+        except (WriterError, OSError) as exc:
+            self._remove_tmp()
+            raise BagError(f'{self.path}: cannot finish bag: {exc}') from exc
+        if self._tmpdir is not None:
+            if self.path.exists():
+                shutil.rmtree(self.path)
+            (self._tmpdir / self.path.name).rename(self.path)
+            self._remove_tmp()
+
+    def abort(self) -> None:
+        """Drop the output after an error (only meaningful with keep_partial=False)."""
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            writer.abort()
+        self._remove_tmp()
+
+    def _remove_tmp(self) -> None:
+        if self._tmpdir is not None:
+            shutil.rmtree(self._tmpdir, ignore_errors=True)
+            self._tmpdir = None
+
+
+def _check_exists(path: Path) -> None:
+    if not path.exists():
+        raise BagError(f'{path}: no such bag (file or rosbag2 directory)')
+    if path.is_dir() and not (path / 'metadata.yaml').exists():
+        raise BagError(f'{path}: not a bag (directory without metadata.yaml)')
+
+
+def _bad(path: Path, exc: BaseException) -> BagError:
+    detail = ' '.join(str(exc).split())  # one line, even for multi-line YAML errors
+    return BagError(f'{path}: truncated or corrupted bag ({type(exc).__name__}: {detail})')
+
+
+def _check_topics(path: Path, present: Iterable[str], topics: Iterable[str] | None) -> None:
+    if topics is None:
+        return
+    have = set(present)
+    if missing := [t for t in topics if t not in have]:
+        raise BagError(f'{path}: topic(s) {", ".join(missing)} absent; bag has {", ".join(sorted(have))}')
+
+
+def _read_ros2(path: Path, topics: list[str] | None) -> Iterator[BagMessage]:
+    try:
+        with Reader2(path) as reader:
+            _check_topics(path, (c.topic for c in reader.connections), topics)
+            conns = [c for c in reader.connections if topics is None or c.topic in topics]
+            if not conns:
+                return
+            for conn, stamp_ns, data in reader.messages(connections=conns):
+                yield BagMessage(conn.topic, conn.msgtype, stamp_ns, bytes(data))
+    except BagError:
+        raise
+    except _READ_ERRORS as exc:
+        raise _bad(path, exc) from exc
+
+
+def _ros2_typestore_for(reader: AnyReader) -> Any:
+    """JAZZY types plus any type of the ROS 1 bag that JAZZY lacks (copied from the bag)."""
+    store = get_typestore(Stores.ROS2_JAZZY)
+    for conn in reader.connections:
+        msgtype = STATIC_MSGTYPE_RENAMES.get(conn.msgtype, conn.msgtype)
+        if msgtype not in store.fielddefs:
+            msgdef = reader.typestore.generate_msgdef(conn.msgtype, ros_version=2)[0]
+            typs = get_types_from_msg(msgdef, msgtype)
+            typs.pop('std_msgs/msg/Header', None)
+            store.register(typs)
+    return store
+
+
+def _read_ros1(path: Path, topics: list[str] | None) -> Iterator[BagMessage]:
+    try:
+        with AnyReader([path]) as reader:
+            _check_topics(path, (c.topic for c in reader.connections), topics)
+            dst = _ros2_typestore_for(reader)
+            cache: dict[str, object] = {}
+            converters: dict[str, Any] = {}
+            conns = [c for c in reader.connections if topics is None or c.topic in topics]
+            if not conns:
+                return
+            for conn, stamp_ns, raw in reader.messages(connections=conns):
+                msgtype = STATIC_MSGTYPE_RENAMES.get(conn.msgtype, conn.msgtype)
+                if conn.msgtype not in converters:
+                    converters[conn.msgtype] = generate_message_converter(
+                        reader.typestore, dst, conn.msgtype, msgtype, cache, src_is2=False, dst_is2=True
+                    )
+                yield BagMessage(conn.topic, msgtype, stamp_ns, bytes(converters[conn.msgtype](raw)))
+    except BagError:
+        raise
+    except _READ_ERRORS as exc:
+        raise _bad(path, exc) from exc
+
+
+def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
+    """Yield the bag's messages (CDR) in log-time order, optionally only the named topics.
+
+    BagError if the bag is missing, not a bag, truncated or corrupted, or a named topic is absent.
+    """
+    path = Path(path)
+    _check_exists(path)
+    wanted = None if topics is None else list(topics)
+    if path.is_file() and path.suffix == '.bag':
+        return _read_ros1(path, wanted)
+    if path.is_file() and path.suffix not in ('.mcap', '.db3'):
+        raise BagError(f'{path}: not a bag (expected a rosbag2 directory, .mcap, .db3 or ROS 1 .bag)')
+    return _read_ros2(path, wanted)
+
+
+def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
+    """Topic -> (msgtype, message count) from the bag's metadata / index."""
+    path = Path(path)
+    _check_exists(path)
+    try:
+        if path.is_file() and path.suffix == '.bag':
+            with AnyReader([path]) as ros1:
+                return _count(ros1.connections)
+        if path.is_file() and path.suffix not in ('.mcap', '.db3'):
+            raise BagError(f'{path}: not a bag (expected a rosbag2 directory, .mcap, .db3 or ROS 1 .bag)')
+        with Reader2(path) as ros2:
+            return _count(ros2.connections)
+    except BagError:
+        raise
+    except _READ_ERRORS as exc:
+        raise _bad(path, exc) from exc
+
+
+def _count(connections: Iterable[Connection]) -> dict[str, tuple[str, int]]:
+    out: dict[str, tuple[str, int]] = {}
+    for conn in connections:
+        msgtype = STATIC_MSGTYPE_RENAMES.get(conn.msgtype, conn.msgtype)
+        prev = out.get(conn.topic, (msgtype, 0))[1]
+        out[conn.topic] = (msgtype, prev + conn.msgcount)
+    return out
