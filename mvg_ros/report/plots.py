@@ -1,0 +1,280 @@
+"""Report figures from arrays (no rclpy, no bags): matplotlib Agg, one PNG per call.
+
+Every function takes plain numpy arrays (times in seconds from the bag start, positions in
+metres, disparity in pixels, depth in metres), writes one PNG and returns its (width, height)
+in pixels as read back from the file.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import Colormap
+from matplotlib.figure import Figure
+
+from mvg_ros.errors import MvgError
+
+__all__ = [
+    'StripRow',
+    'png_size',
+    'plot_image_strip',
+    'plot_trajectories',
+    'plot_errors',
+    'plot_cloud_views',
+    'plot_diagnostics',
+]
+
+DPI = 100
+MAX_CLOUD_POINTS = 60000
+_PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
+
+
+def png_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of a PNG from its IHDR chunk; MvgError if the file is not a PNG."""
+    with open(path, 'rb') as f:
+        head = f.read(24)
+    if len(head) < 24 or head[:8] != _PNG_MAGIC or head[12:16] != b'IHDR':
+        raise MvgError(f'{path}: not a PNG file')
+    width, height = struct.unpack('>II', head[16:24])
+    return int(width), int(height)
+
+
+def _save(fig: Figure, path: str | Path) -> tuple[int, int]:
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=DPI, format='png')
+    return png_size(path)
+
+
+@dataclass
+class StripRow:
+    """One row of the frame strip: a topic's frames at the chosen stamps.
+
+    kind: 'gray' (camera image, uint8), 'disparity' (px) or 'depth' (m); None marks a frame the
+    topic does not have. NaN pixels are invalid and drawn in the 'invalid' colour.
+    """
+
+    label: str
+    kind: str
+    frames: list[np.ndarray | None] = field(default_factory=list)
+
+
+def _robust_range(values: list[np.ndarray]) -> tuple[float, float]:
+    finite = [v[np.isfinite(v)] for v in values if v is not None]
+    allv = np.concatenate(finite) if finite else np.zeros(0)
+    if allv.size == 0:
+        return 0.0, 1.0
+    lo, hi = np.percentile(allv, [1.0, 99.0])
+    if hi <= lo:
+        hi = lo + 1.0
+    return float(lo), float(hi)
+
+
+def plot_image_strip(rows: Sequence[StripRow], col_titles: Sequence[str], path: str | Path,
+                     shared_range: Mapping[str, tuple[float, float]] | None = None) -> tuple[int, int]:
+    """Grid of frames: one row per topic, one column per chosen stamp, a colour bar per row.
+
+    Disparity rows share one colour range (so estimate and ground truth compare by colour)
+    unless shared_range gives ranges per kind; depth rows share another.
+    """
+    if not rows or not col_titles:
+        raise MvgError('frame strip: no rows or no frames to draw')
+    ncols = len(col_titles)
+    ranges = dict(shared_range or {})
+    for kind in ('disparity', 'depth'):
+        if kind not in ranges:
+            frames = [f for r in rows if r.kind == kind for f in r.frames if f is not None]
+            ranges[kind] = _robust_range(frames)
+    aspect = 0.75
+    for r in rows:
+        sample = next((f for f in r.frames if f is not None), None)
+        if sample is not None:
+            aspect = sample.shape[0] / sample.shape[1]
+            break
+    cell_w = 3.2
+    fig = Figure(figsize=(cell_w * ncols + 1.4, (cell_w * aspect + 0.5) * len(rows) + 0.6))
+    grid = fig.add_gridspec(len(rows), ncols + 1, width_ratios=[1.0] * ncols + [0.05],
+                            left=0.02, right=0.93, top=0.93, bottom=0.03, wspace=0.05, hspace=0.3)
+    units = {'disparity': 'disparity [px]', 'depth': 'depth [m]', 'gray': 'intensity'}
+    cmaps = {'disparity': 'turbo', 'depth': 'viridis_r', 'gray': 'gray'}
+    for i, row in enumerate(rows):
+        lo, hi = ranges.get(row.kind, (0.0, 255.0))
+        im = None
+        for j in range(ncols):
+            ax = fig.add_subplot(grid[i, j])
+            ax.set_xticks([])
+            ax.set_yticks([])
+            frame = row.frames[j] if j < len(row.frames) else None
+            if j == 0:
+                ax.set_ylabel(row.label, fontsize=8)
+            if i == 0:
+                ax.set_title(col_titles[j], fontsize=9)
+            if frame is None:
+                ax.text(0.5, 0.5, 'no frame', ha='center', va='center', transform=ax.transAxes)
+                continue
+            img = np.ma.masked_invalid(frame.astype(np.float32))
+            cmap = _cmap(cmaps.get(row.kind, 'gray'))
+            if row.kind == 'gray':
+                im = ax.imshow(img, cmap=cmap, vmin=0, vmax=255 if frame.dtype == np.uint8 else None)
+            else:
+                im = ax.imshow(img, cmap=cmap, vmin=lo, vmax=hi, interpolation='nearest')
+                valid = float(np.isfinite(frame).mean() * 100.0)
+                ax.text(0.01, 0.01, f'valid {valid:.0f}%', fontsize=7, color='white', transform=ax.transAxes,
+                        bbox={'facecolor': 'black', 'alpha': 0.5, 'pad': 1, 'linewidth': 0})
+        if im is not None:
+            cax = fig.add_subplot(grid[i, ncols])
+            bar = fig.colorbar(im, cax=cax)
+            bar.set_label(units.get(row.kind, ''), fontsize=8)
+            bar.ax.tick_params(labelsize=7)
+    fig.suptitle('Frames at chosen stamps (invalid pixels in grey)', fontsize=10)
+    return _save(fig, path)
+
+
+def _cmap(name: str) -> Colormap:
+    cmap = colormaps[name].copy()
+    cmap.set_bad('0.6')
+    return cmap
+
+
+def plot_trajectories(trajectories: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
+                      frame: str = 'odom') -> tuple[int, int]:
+    """Top view (x-y, equal axes) and height z over time; trajectories = label -> (t_s (N,), xyz_m (N,3))."""
+    if not trajectories:
+        raise MvgError('trajectory plot: no trajectories')
+    fig = Figure(figsize=(12.0, 5.0))
+    ax_top, ax_z = fig.subplots(1, 2, gridspec_kw={'width_ratios': [1.1, 1.0]})
+    for label, (t_s, xyz) in trajectories.items():
+        style = '--' if 'ground' in label or 'gt' in label.lower().split('/') else '-'
+        line, = ax_top.plot(xyz[:, 0], xyz[:, 1], style, label=label, linewidth=1.5)
+        ax_top.plot(xyz[:1, 0], xyz[:1, 1], 'o', color=line.get_color(), markersize=5)
+        ax_z.plot(t_s, xyz[:, 2], style, color=line.get_color(), label=label, linewidth=1.5)
+    ax_top.set_aspect('equal', adjustable='datalim')
+    ax_top.set_xlabel(f'x [m] ({frame})')
+    ax_top.set_ylabel(f'y [m] ({frame})')
+    ax_top.set_title('Trajectory from above (dot = start)')
+    ax_top.grid(True, alpha=0.3)
+    ax_top.legend(fontsize=8, loc='best')
+    ax_z.set_xlabel('time since bag start [s]')
+    ax_z.set_ylabel(f'height z [m] ({frame})')
+    ax_z.set_title('Height over time')
+    ax_z.grid(True, alpha=0.3)
+    ax_z.legend(fontsize=8, loc='best')
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_errors(errors: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
+                title: str = 'Position error after SE(3) alignment') -> tuple[int, int]:
+    """Position error over time; errors = label -> (t_s (N,), error_m (N,))."""
+    if not errors:
+        raise MvgError('error plot: no error series')
+    fig = Figure(figsize=(10.0, 4.0))
+    ax = fig.add_subplot(1, 1, 1)
+    for label, (t_s, err_m) in errors.items():
+        rmse = float(np.sqrt(np.mean(np.square(err_m)))) if err_m.size else float('nan')
+        ax.plot(t_s, err_m, '-', linewidth=1.5, label=f'{label} (RMSE {rmse:.3f} m)')
+    ax.set_xlabel('time since bag start [s]')
+    ax.set_ylabel('position error [m]')
+    ax.set_ylim(bottom=0.0)
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc='best')
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _scatter(ax: Axes, a: np.ndarray, b: np.ndarray, colours: np.ndarray | None, depth: np.ndarray,
+             fig: Figure, depth_label: str) -> None:
+    if colours is not None:
+        ax.scatter(a, b, c=colours / 255.0, s=1.0, marker='.', linewidths=0)
+    else:
+        sc = ax.scatter(a, b, c=depth, cmap='viridis_r', s=1.0, marker='.', linewidths=0)
+        fig.colorbar(sc, ax=ax, label=depth_label)
+
+
+def plot_cloud_views(xyz: np.ndarray, rgb: np.ndarray | None, path: str | Path, title: str,
+                     optical: bool = True, frame: str = '') -> tuple[int, int]:
+    """A point cloud (metres) from above and from the camera, points coloured by rgb or by range.
+
+    optical=True: camera optical frame (x right, y down, z forward): above = (x, z), camera = (x, -y).
+    optical=False: REP-103 body frame (x forward, y left, z up): above = (-y, x), camera = (-y, z).
+    """
+    pts = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
+    keep = np.isfinite(pts).all(axis=1)
+    colours = None if rgb is None else np.asarray(rgb, dtype=np.uint8).reshape(-1, 3)[keep]
+    pts = pts[keep]
+    if pts.shape[0] == 0:
+        raise MvgError(f'cloud view {title!r}: no finite points')
+    if pts.shape[0] > MAX_CLOUD_POINTS:
+        pick = np.linspace(0, pts.shape[0] - 1, MAX_CLOUD_POINTS).astype(np.int64)
+        pts = pts[pick]
+        colours = None if colours is None else colours[pick]
+    if optical:
+        right, up, fwd = pts[:, 0], -pts[:, 1], pts[:, 2]
+    else:
+        right, up, fwd = -pts[:, 1], pts[:, 2], pts[:, 0]
+    fig = Figure(figsize=(12.0, 5.0))
+    ax_top, ax_cam = fig.subplots(1, 2)
+    fr = f' ({frame})' if frame else ''
+    _scatter(ax_top, right, fwd, colours, fwd, fig, 'forward distance [m]')
+    ax_top.set_aspect('equal', adjustable='datalim')
+    ax_top.set_xlabel(('x' if optical else '-y') + f' right [m]{fr}')
+    ax_top.set_ylabel(('z' if optical else 'x') + f' forward [m]{fr}')
+    ax_top.set_title('From above')
+    ax_top.plot([0.0], [0.0], 'r^', markersize=8, label='camera')
+    ax_top.legend(fontsize=8, loc='upper right')
+    ax_top.grid(True, alpha=0.3)
+    _scatter(ax_cam, right, up, colours, fwd, fig, 'forward distance [m]')
+    ax_cam.set_aspect('equal', adjustable='datalim')
+    ax_cam.set_xlabel(('x' if optical else '-y') + f' right [m]{fr}')
+    ax_cam.set_ylabel(('-y' if optical else 'z') + f' up [m]{fr}')
+    ax_cam.set_title('From the camera (looking forward)')
+    ax_cam.grid(True, alpha=0.3)
+    fig.suptitle(f'{title}: {pts.shape[0]} points shown', fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_diagnostics(status_name: str, series: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                     levels: tuple[np.ndarray, np.ndarray] | None, path: str | Path,
+                     max_keys: int = 12) -> tuple[int, int]:
+    """Numeric key/values of one diagnostic status over time, one small panel per key, plus its level.
+
+    series = key -> (t_s, values); levels = (t_s, level byte: 0 OK, 1 WARN, 2 ERROR, 3 STALE).
+    """
+    keys = list(series)[:max_keys]
+    panels = len(keys) + (1 if levels is not None else 0)
+    if panels == 0:
+        raise MvgError(f'diagnostics plot {status_name!r}: no numeric values')
+    ncols = min(3, panels)
+    nrows = (panels + ncols - 1) // ncols
+    fig = Figure(figsize=(4.2 * ncols, 2.6 * nrows + 0.5))
+    axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
+    for ax, key in zip(axes, keys, strict=False):
+        t_s, values = series[key]
+        ax.plot(t_s, values, '.-', linewidth=1.0, markersize=3, label=key)
+        ax.set_title(key, fontsize=9)
+        ax.set_xlabel('time since bag start [s]', fontsize=8)
+        ax.set_ylabel(key, fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(True, alpha=0.3)
+    if levels is not None:
+        ax = axes[len(keys)]
+        ax.step(levels[0], levels[1], where='post', color='tab:red')
+        ax.set_yticks([0, 1, 2, 3], ['OK', 'WARN', 'ERROR', 'STALE'], fontsize=7)
+        ax.set_ylim(-0.3, 3.3)
+        ax.set_title('level', fontsize=9)
+        ax.set_xlabel('time since bag start [s]', fontsize=8)
+        ax.grid(True, alpha=0.3)
+    for ax in axes[panels:]:
+        ax.set_visible(False)
+    extra = f' (first {max_keys} of {len(series)} keys)' if len(series) > max_keys else ''
+    fig.suptitle(f'Diagnostics: {status_name}{extra}', fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
