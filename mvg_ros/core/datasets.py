@@ -187,8 +187,9 @@ def _default_kitti_poses(seq_dir: Path) -> Path | None:
     return None
 
 
-def _relative_pair(P_left: FloatArray, P_right: FloatArray, size: tuple[int, int], frames: tuple[str, str]
-                   ) -> StereoCameraModel:
+def _relative_pair(
+    P_left: FloatArray, P_right: FloatArray, size: tuple[int, int], frames: tuple[str, str]
+) -> StereoCameraModel:
     """A rectified pair from two KITTI projections; the left one becomes the reference (P[0,3] = 0)."""
     Pl, Pr = P_left.copy(), P_right.copy()
     Pr[:, 3] -= Pl[:, 3]
@@ -242,8 +243,12 @@ def load_kitti(seq_dir: Path, poses: Path | None = None) -> StereoSequence:
             )
         else:
             colour_paths = (c2, c3)
-            colour_camera = _relative_pair(calib['P2'], calib['P3'], _image_size(c2[0]),
-                                           ('stereo_color_left_optical', 'stereo_color_right_optical'))
+            colour_camera = _relative_pair(
+                calib['P2'],
+                calib['P3'],
+                _image_size(c2[0]),
+                ('stereo_color_left_optical', 'stereo_color_right_optical'),
+            )
     poses_path = Path(poses) if poses is not None else _default_kitti_poses(seq_dir)
     gt_stamps = T_world_cam = None
     if poses_path is not None:
@@ -260,13 +265,23 @@ def load_kitti(seq_dir: Path, poses: Path | None = None) -> StereoSequence:
     else:
         notes.append(f'{seq_dir}: no poses file found (give --poses): no ground truth written')
     return StereoSequence(
-        name=seq_dir.name, camera=camera, stamps_ns=stamps, left_paths=left, right_paths=right,
-        rectified=True, world_frame='odom', gt_stamps_ns=gt_stamps, T_world_cam=T_world_cam,
-        colour_paths=colour_paths, colour_camera=colour_camera, notes=tuple(notes),
+        name=seq_dir.name,
+        camera=camera,
+        stamps_ns=stamps,
+        left_paths=left,
+        right_paths=right,
+        rectified=True,
+        world_frame='odom',
+        gt_stamps_ns=gt_stamps,
+        T_world_cam=T_world_cam,
+        colour_paths=colour_paths,
+        colour_camera=colour_camera,
+        notes=tuple(notes),
     )
 
 
 # ---------------------------------------------------------------------------------------------- EuRoC
+
 
 def _read_yaml(path: Path) -> dict:
     if not path.is_file():
@@ -396,7 +411,14 @@ def load_euroc(mav0_dir: Path, rectify_alpha: float = 0.0) -> StereoSequence:
         raise DatasetError(f'{mav0}: cam0 resolution {size0} != cam1 resolution {size1}')
     T_c1_c0 = np.linalg.inv(T_B_c1) @ T_B_c0
     rect = cv2.stereoRectify(
-        K0, D0, K1, D1, size0, T_c1_c0[:3, :3].copy(), T_c1_c0[:3, 3:].copy(), flags=cv2.CALIB_ZERO_DISPARITY,
+        K0,
+        D0,
+        K1,
+        D1,
+        size0,
+        T_c1_c0[:3, :3].copy(),
+        T_c1_c0[:3, 3:].copy(),
+        flags=cv2.CALIB_ZERO_DISPARITY,
         alpha=rectify_alpha,
     )
     R1, R2, P1, P2 = (np.asarray(m, dtype=np.float64) for m in rect[:4])
@@ -435,10 +457,17 @@ def load_euroc(mav0_dir: Path, rectify_alpha: float = 0.0) -> StereoSequence:
     else:
         notes.append(f'{mav0}: no state_groundtruth_estimate0/data.csv: no ground truth written')
     return StereoSequence(
-        name=mav0.parent.name if mav0.name == 'mav0' else mav0.name, camera=camera,
-        stamps_ns=np.array(common, dtype=np.int64), left_paths=tuple(left[s] for s in common),
-        right_paths=tuple(right[s] for s in common), rectified=False, world_frame='world',
-        gt_stamps_ns=gt_stamps, T_world_cam=T_world_cam, imu=imu, notes=tuple(notes),
+        name=mav0.parent.name if mav0.name == 'mav0' else mav0.name,
+        camera=camera,
+        stamps_ns=np.array(common, dtype=np.int64),
+        left_paths=tuple(left[s] for s in common),
+        right_paths=tuple(right[s] for s in common),
+        rectified=False,
+        world_frame='world',
+        gt_stamps_ns=gt_stamps,
+        T_world_cam=T_world_cam,
+        imu=imu,
+        notes=tuple(notes),
     )
 
 

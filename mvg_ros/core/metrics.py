@@ -205,8 +205,13 @@ class ErrorStats:
             nan = math.nan
             return cls(nan, nan, nan, nan, nan, nan, 0)
         return cls(
-            float(np.sqrt(np.mean(e**2))), float(e.mean()), float(np.median(e)), float(e.std()),
-            float(e.min()), float(e.max()), int(e.size),
+            float(np.sqrt(np.mean(e**2))),
+            float(e.mean()),
+            float(np.median(e)),
+            float(e.std()),
+            float(e.min()),
+            float(e.max()),
+            int(e.size),
         )
 
 
@@ -219,8 +224,9 @@ def _check_pair(T_ref: FloatArray, T_est: FloatArray, need: int = 2) -> None:
         raise MetricsError(f'{T_ref.shape[0]} associated poses, need at least {need}')
 
 
-def ate(T_ref: FloatArray, T_est: FloatArray, with_scale: bool = False, align_poses: bool = True
-        ) -> tuple[ErrorStats, float]:
+def ate(
+    T_ref: FloatArray, T_est: FloatArray, with_scale: bool = False, align_poses: bool = True
+) -> tuple[ErrorStats, float]:
     """(position error statistics in m after SE(3)/Sim(3) Umeyama alignment, the alignment scale)."""
     _check_pair(T_ref, T_est, 3)
     est, _, s = align(T_ref, T_est, with_scale) if align_poses else (T_est, None, 1.0)
@@ -281,8 +287,9 @@ class DriftResult:
     per_length: dict[float, tuple[float, float, int]]  # L -> (t %, r deg/m, count)
 
 
-def kitti_drift(T_ref: FloatArray, T_est: FloatArray, lengths_m: tuple[float, ...] | None = None,
-                step_frames: int = 10) -> DriftResult:
+def kitti_drift(
+    T_ref: FloatArray, T_est: FloatArray, lengths_m: tuple[float, ...] | None = None, step_frames: int = 10
+) -> DriftResult:
     """KITTI devkit drift over sub-segments (defaults: :func:`default_segment_lengths`, every 10th frame)."""
     _check_pair(T_ref, T_est)
     dist = _cum_dist(T_ref)
@@ -304,13 +311,15 @@ def kitti_drift(T_ref: FloatArray, T_est: FloatArray, lengths_m: tuple[float, ..
     arr = np.array(allv)
     summary = {
         L: (float(np.mean([v[0] for v in vs]) * 100), float(np.degrees(np.mean([v[1] for v in vs]))), len(vs))
-        for L, vs in per.items() if vs
+        for L, vs in per.items()
+        if vs
     }
     t_pct, r_deg = float(arr[:, 0].mean() * 100), float(np.degrees(arr[:, 1].mean()))
     return DriftResult(t_pct, r_deg, lengths, len(allv), summary)
 
 
 # ------------------------------------------------------------------------------------------ files
+
 
 def read_trajectory(path: Path) -> tuple[IntArray | None, FloatArray]:
     """A TUM (``t x y z qx qy qz qw``, t in s) or KITTI (12 numbers) file: (stamps ns or None, T)."""
