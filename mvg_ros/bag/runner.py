@@ -1,0 +1,493 @@
+"""Replay a bag through real rclpy nodes in one process, in lockstep, and record what they publish.
+
+`run_bag` builds one private rclpy context holding the chosen nodes (in ``namespace``, with the
+remappings and parameter file given, ``use_sim_time=True``), a *feeder* node that publishes each
+bag message (raw CDR, on its absolute bag topic, in log-time order) right after publishing
+``/clock`` = that message's log time, and a *recorder* node that subscribes (raw) to every topic
+the nodes publish and writes it into the output bag at the current sim time.
+
+Determinism (same bag -> byte-identical output bag) comes from running the graph in lockstep:
+every publisher of the graph is wrapped to give each message a global sequence number, and every
+subscription callback (the nodes', their TimeSource's ``/clock`` one, the recorder's) is wrapped
+so that a received message is queued instead of handled. After each bag message the runner
+spins the executor until every subscription holds everything published to it, then runs the
+queued callback with the lowest sequence number (ties: subscription creation order), waits
+again for whatever that callback published, and so on until the graph is idle. The order in
+which callbacks run thus depends only on the bag and the nodes' code, never on DDS timing.
+A message that does not arrive within ``delivery_timeout_s`` is counted as lost (and warned
+about). The context uses ``ROS_AUTOMATIC_DISCOVERY_RANGE=OFF`` while it is created, so no other
+process can inject messages into the run (it works entirely inside this process).
+Wall-clock timers in nodes would break determinism; timers on the node clock follow sim time.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from mvg_ros.bag.io import BagWriter, bag_topics, message_class, msgtype_of, read_messages
+from mvg_ros.errors import BagError
+
+__all__ = ['RunSummary', 'LockstepGraph', 'GraphRunner', 'run_bag', 'recorded_topics', 'EXCLUDED_TOPICS']
+
+CLOCK_TOPIC = '/clock'
+# Topics every rclpy node has; never recorded.
+EXCLUDED_TOPICS = frozenset({'/parameter_events', '/rosout'})
+_DISCOVERY_VAR = 'ROS_AUTOMATIC_DISCOVERY_RANGE'
+
+
+@dataclass
+class RunSummary:
+    """What a run did: messages in and out per topic, losses, wall time."""
+
+    bag: str
+    out_bag: str
+    nodes: list[str]
+    messages_in: dict[str, int] = field(default_factory=dict)  # bag topic -> messages fed
+    skipped: dict[str, int] = field(default_factory=dict)  # bag topic no node subscribes to -> count
+    messages_out: dict[str, int] = field(default_factory=dict)  # recorded topic -> messages
+    lost: dict[str, int] = field(default_factory=dict)  # subscribed topic -> publications never received
+    wall_s: float = 0.0
+    interrupted: bool = False
+
+    @property
+    def total_in(self) -> int:
+        """Bag messages published into the graph."""
+        return sum(self.messages_in.values())
+
+    @property
+    def rate_hz(self) -> float:
+        """Bag messages fed per wall-clock second."""
+        return self.total_in / self.wall_s if self.wall_s > 0 else 0.0
+
+    def format(self) -> str:
+        """One screen of text: inputs, outputs, losses, wall time and rate."""
+        state = 'INTERRUPTED' if self.interrupted else 'done'
+        lines = [f'run {state}: {self.bag} -> {self.out_bag} (nodes: {", ".join(self.nodes)})']
+        lines.append(f'  in : {self.total_in} messages')
+        lines += [f'       {topic:<40} {n}' for topic, n in sorted(self.messages_in.items())]
+        if self.skipped:
+            lines.append(f'  not subscribed by any node (not fed): {sum(self.skipped.values())} messages')
+            lines += [f'       {topic:<40} {n}' for topic, n in sorted(self.skipped.items())]
+        lines.append(f'  out: {sum(self.messages_out.values())} messages')
+        lines += [f'       {topic:<40} {n}' for topic, n in sorted(self.messages_out.items())]
+        lost = sum(self.lost.values())
+        lines.append(f'  lost: {lost}' + ''.join(f'  {t}={n}' for t, n in sorted(self.lost.items())))
+        lines.append(
+            f'  wall {self.wall_s:.2f} s, {self.rate_hz:.1f} msg/s in '
+            f'messages_in={self.total_in} messages_out={sum(self.messages_out.values())} lost={lost} '
+            f'wall_s={self.wall_s:.3f} rate_hz={self.rate_hz:.2f}'
+        )
+        return '\n'.join(lines)
+
+
+class _Inbound:
+    """One wrapped subscription: seq numbers published to it, and messages received, in order."""
+
+    __slots__ = ('sub', 'order', 'topic', 'callback', 'expected', 'inbox')
+
+    def __init__(self, sub: Any, order: int) -> None:
+        self.sub = sub
+        self.order = order
+        self.topic: str = sub.topic_name
+        self.callback: Callable[..., Any] = sub.callback
+        self.expected: deque[int] = deque()
+        self.inbox: deque[tuple[int, tuple[Any, ...]]] = deque()
+
+
+class LockstepGraph:
+    """Deterministic execution of a set of rclpy nodes sharing one context (see module doc)."""
+
+    def __init__(
+        self,
+        context: Any,
+        nodes: Sequence[Any],
+        delivery_timeout_s: float = 2.0,
+        warn: Callable[[str], None] | None = None,
+    ) -> None:
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import QoSCompatibility, qos_check_compatible
+
+        self.delivery_timeout_s = delivery_timeout_s
+        self.lost: Counter[str] = Counter()
+        self.unexpected: Counter[str] = Counter()
+        self._warn = warn or (lambda text: print(text, file=sys.stderr))
+        self._seq = 0
+        self._activity = 0
+        self._inbound: list[_Inbound] = []
+        for node in nodes:
+            for sub in node.subscriptions:
+                self._wrap_subscription(_Inbound(sub, len(self._inbound)))
+            for timer in node.timers:
+                self._wrap_timer(timer)
+        for node in nodes:
+            for pub in node.publishers:
+                routes = [
+                    ib
+                    for ib in self._inbound
+                    if ib.topic == pub.topic_name
+                    and ib.sub.msg_type is pub.msg_type
+                    and qos_check_compatible(pub.qos_profile, ib.sub.qos_profile)[0] != QoSCompatibility.ERROR
+                ]
+                self._wrap_publisher(pub, routes)
+        self.executor = SingleThreadedExecutor(context=context)
+        for node in nodes:
+            self.executor.add_node(node)
+
+    def _wrap_subscription(self, ib: _Inbound) -> None:
+        self._inbound.append(ib)
+
+        def receive(*args: Any) -> None:
+            self._activity += 1
+            if not ib.expected:
+                self.unexpected[ib.topic] += 1  # not published by this graph: ignored
+                return
+            ib.inbox.append((ib.expected.popleft(), args))
+
+        from rclpy.subscription import Subscription
+
+        if ib.sub._callback_type is Subscription.CallbackType.WithMessageInfo:
+            ib.sub.callback = lambda msg, info: receive(msg, info)
+        else:
+            ib.sub.callback = lambda msg: receive(msg)
+
+    def _wrap_timer(self, timer: Any) -> None:
+        callback = timer.callback
+
+        def fire(*args: Any) -> Any:
+            self._activity += 1
+            return callback(*args)
+
+        timer.callback = fire
+
+    def _wrap_publisher(self, pub: Any, routes: list[_Inbound]) -> None:
+        publish = pub.publish
+
+        def counted_publish(msg: Any) -> None:
+            self._seq += 1
+            for ib in routes:
+                ib.expected.append(self._seq)
+            publish(msg)
+
+        pub.publish = counted_publish
+        pub._lockstep_routes = routes
+
+    def wait_matched(self) -> None:
+        """Wait (bounded) until every publisher sees every subscription routed to it."""
+        deadline = time.monotonic() + self.delivery_timeout_s
+        for node in self.executor.get_nodes():
+            for pub in node.publishers:
+                need = len(getattr(pub, '_lockstep_routes', ()))
+                while pub.get_subscription_count() < need and time.monotonic() < deadline:
+                    self.executor.spin_once(timeout_sec=0.01)
+
+    def _outstanding(self) -> int:
+        return sum(len(ib.expected) for ib in self._inbound)
+
+    def _settle(self) -> None:
+        """Spin until everything published has arrived and no timer is ready."""
+        while True:
+            waiting = self._outstanding()
+            deadline = time.monotonic() + self.delivery_timeout_s
+            while waiting:
+                self.executor.spin_once(timeout_sec=0.005)
+                now_waiting = self._outstanding()
+                if now_waiting < waiting:
+                    waiting, deadline = now_waiting, time.monotonic() + self.delivery_timeout_s
+                elif time.monotonic() > deadline:
+                    self._give_up()
+                    break
+            before = self._activity
+            self.executor.spin_once(timeout_sec=0)
+            if self._activity == before and not self._outstanding():
+                return
+
+    def _give_up(self) -> None:
+        for ib in self._inbound:
+            if ib.expected:
+                self.lost[ib.topic] += len(ib.expected)
+                self._warn(
+                    f'lockstep: {len(ib.expected)} message(s) on {ib.topic} not received by '
+                    f'{ib.sub.callback!r} within {self.delivery_timeout_s} s; counted as lost'
+                )
+                ib.expected.clear()
+
+    def drain(self) -> None:
+        """Run every queued callback in sequence order until the graph is idle."""
+        while True:
+            self._settle()
+            best: _Inbound | None = None
+            for ib in self._inbound:
+                if ib.inbox and (best is None or ib.inbox[0][0] < best.inbox[0][0]):
+                    best = ib
+            if best is None:
+                return
+            _, args = best.inbox.popleft()
+            best.callback(*args)
+
+    def shutdown(self) -> None:
+        """Stop the executor (the nodes stay; their owner destroys them)."""
+        self.executor.shutdown(timeout_sec=1.0)
+
+
+def recorded_topics(nodes: Iterable[Any]) -> dict[str, tuple[Any, Any]]:
+    """Topic -> (message class, recorder QoS) of everything the nodes publish (minus EXCLUDED_TOPICS).
+
+    The recorder is reliable unless some publisher of the topic is best effort, keeps 1000
+    messages, and is volatile (matches volatile and transient-local publishers).
+    """
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    found: dict[str, tuple[Any, bool]] = {}
+    for node in nodes:
+        for pub in node.publishers:
+            topic = pub.topic_name
+            if topic in EXCLUDED_TOPICS:
+                continue
+            best_effort = pub.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+            if topic in found:
+                cls, was_best_effort = found[topic]
+                if cls is not pub.msg_type:
+                    raise BagError(
+                        f'topic {topic} is published as {msgtype_of(cls)} and as {msgtype_of(pub.msg_type)}'
+                    )
+                best_effort = best_effort or was_best_effort
+            found[topic] = (pub.msg_type, best_effort)
+    return {
+        topic: (
+            cls,
+            QoSProfile(
+                history=HistoryPolicy.KEEP_LAST,
+                depth=1000,
+                reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.VOLATILE,
+            ),
+        )
+        for topic, (cls, best_effort) in found.items()
+    }
+
+
+@contextmanager
+def _discovery_range(value: str) -> Iterator[None]:
+    old = os.environ.get(_DISCOVERY_VAR)
+    os.environ[_DISCOVERY_VAR] = value
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ[_DISCOVERY_VAR]
+        else:
+            os.environ[_DISCOVERY_VAR] = old
+
+
+@contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Within the block SIGTERM raises KeyboardInterrupt (main thread only), so cleanup runs."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        raise KeyboardInterrupt(f'signal {signum}')
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+class GraphRunner:
+    """Nodes + feeder + recorder in one private context, run in lockstep over bag messages."""
+
+    def __init__(
+        self,
+        writer: BagWriter,
+        nodes: Sequence[str],
+        bag_types: Mapping[str, str],
+        params_file: str | Path | None = None,
+        namespace: str = '/stereo',
+        remaps: Sequence[str] = (),
+        extra_parameters: Mapping[str, Any] | None = None,
+        delivery_timeout_s: float = 2.0,
+        warn: Callable[[str], None] | None = None,
+    ) -> None:
+        import rclpy
+
+        from mvg_ros.ros.dds import default_to_loopback
+
+        self.writer = writer
+        self.now_ns = 0
+        self.node_names = list(nodes)
+        self.fed: dict[str, Any] = {}
+        self._nodes: list[Any] = []
+        self.graph: LockstepGraph | None = None
+        default_to_loopback()
+        self.context = rclpy.Context()
+        with _discovery_range('OFF'):  # nothing outside this process can reach the run
+            rclpy.init(args=[], context=self.context)
+            try:
+                self._build(bag_types, params_file, namespace, remaps, extra_parameters)
+            except BaseException:
+                self.close()
+                raise
+        self.graph = LockstepGraph(self.context, self._nodes, delivery_timeout_s, warn)
+        self.graph.wait_matched()
+
+    def _build(
+        self,
+        bag_types: Mapping[str, str],
+        params_file: str | Path | None,
+        namespace: str,
+        remaps: Sequence[str],
+        extra_parameters: Mapping[str, Any] | None,
+    ) -> None:
+        import rclpy
+        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from rosgraph_msgs.msg import Clock
+
+        from mvg_ros.ros.up import create_nodes
+
+        graph_nodes = create_nodes(
+            self.node_names, self.context, namespace, params_file, remaps, extra_parameters, True
+        )
+        self._nodes += graph_nodes
+        feeder = rclpy.create_node('mvg_ros_bag_feeder', context=self.context)
+        self._nodes.append(feeder)
+        recorder = rclpy.create_node('mvg_ros_bag_recorder', context=self.context)
+        self._nodes.append(recorder)
+
+        # Feed the bag topics some node subscribes to; check the types agree.
+        subscribed: dict[str, Any] = {}
+        for node in graph_nodes:
+            for sub in node.subscriptions:
+                subscribed.setdefault(sub.topic_name, sub.msg_type)
+        reliable = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE
+        )
+        for topic, msgtype in sorted(bag_types.items()):
+            if topic not in subscribed or topic == CLOCK_TOPIC:
+                continue
+            cls = message_class(msgtype)
+            if cls is not subscribed[topic]:
+                wanted = msgtype_of(subscribed[topic])
+                raise BagError(f'topic {topic}: the bag holds {msgtype}, a node subscribes {wanted}')
+            self.fed[topic] = feeder.create_publisher(cls, topic, reliable)
+        self._clock_pub = feeder.create_publisher(Clock, CLOCK_TOPIC, reliable)
+        self._clock_cls = Clock
+
+        for topic, (cls, qos) in sorted(recorded_topics(graph_nodes).items()):
+            recorder.create_subscription(
+                cls, topic, self._recorder_callback(topic, msgtype_of(cls)), qos, raw=True
+            )
+
+    def _recorder_callback(self, topic: str, msgtype: str) -> Callable[[bytes], None]:
+        def record(data: bytes) -> None:
+            self.writer.write_raw(topic, msgtype, data, self.now_ns)
+
+        return record
+
+    def feed(self, topic: str, data: bytes, stamp_ns: int) -> None:
+        """Publish /clock = stamp_ns, then the raw message; run the graph until idle."""
+        from builtin_interfaces.msg import Time
+
+        self.now_ns = stamp_ns
+        self._clock_pub.publish(self._clock_cls(clock=Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)))
+        self.fed[topic].publish(data)
+        assert self.graph is not None
+        try:
+            self.graph.drain()
+        except RuntimeError as exc:  # rclpy could not take (deserialise) the message
+            raise BagError(f'{topic} at {stamp_ns} ns: message could not be delivered: {exc}') from exc
+
+    def close(self) -> None:
+        """Destroy every node and shut the context down (idempotent)."""
+        if self.graph is not None:
+            self.graph.shutdown()
+            self.graph = None
+        for node in self._nodes:
+            node.destroy_node()
+        self._nodes = []
+        self.context.try_shutdown()
+
+
+def run_bag(
+    bag: str | Path,
+    out_bag: str | Path,
+    nodes: str | Sequence[str],
+    params_file: str | Path | None = None,
+    namespace: str = '/stereo',
+    remaps: Sequence[str] = (),
+    progress: bool = True,
+    extra_parameters: Mapping[str, Any] | None = None,
+    overwrite: bool = False,
+    storage: str = 'mcap',
+    delivery_timeout_s: float = 2.0,
+) -> RunSummary:
+    """Feed ``bag`` through ``nodes`` in lockstep with sim time; record their outputs in ``out_bag``.
+
+    ``nodes``: registry names or ``module:Class`` (list or ``'a,b'``). ``remaps``: ``from:=to``.
+    ``extra_parameters``: ``{name: value}`` given to every node (overrides ``params_file``).
+    The output bag is closed and readable after an error, SIGINT or SIGTERM (KeyboardInterrupt
+    is re-raised after closing). Raises BagError / ParameterError on bad input.
+    """
+    from tqdm import tqdm
+
+    from mvg_ros.ros.up import parse_node_list
+
+    names = parse_node_list(nodes)
+    types_counts = bag_topics(bag)
+    summary = RunSummary(str(bag), str(out_bag), names)
+    start = time.monotonic()
+    runner: GraphRunner | None = None
+    bar = None
+    with (
+        sigterm_as_interrupt(),
+        BagWriter(out_bag, storage=storage, keep_partial=True, overwrite=overwrite) as writer,
+    ):
+        try:
+            runner = GraphRunner(
+                writer,
+                names,
+                {topic: msgtype for topic, (msgtype, _) in types_counts.items()},
+                params_file,
+                namespace,
+                remaps,
+                extra_parameters,
+                delivery_timeout_s,
+                warn=lambda text: tqdm.write(text, file=sys.stderr),
+            )
+            summary.skipped = {t: n for t, (_, n) in types_counts.items() if t not in runner.fed and n}
+            total = sum(types_counts[t][1] for t in runner.fed)
+            bar = tqdm(
+                total=total, unit='msg', desc='run', file=sys.stderr, disable=not progress, leave=False
+            )
+            if runner.fed:
+                for msg in read_messages(bag, topics=sorted(runner.fed)):
+                    runner.feed(msg.topic, msg.data, msg.stamp_ns)
+                    summary.messages_in[msg.topic] = summary.messages_in.get(msg.topic, 0) + 1
+                    bar.update()
+        except KeyboardInterrupt:
+            summary.interrupted = True
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+            if runner is not None:
+                summary.lost = dict(runner.graph.lost) if runner.graph is not None else {}
+                runner.close()
+            summary.messages_out = dict(writer.counts)
+            summary.wall_s = time.monotonic() - start
+            if summary.interrupted and progress:
+                print(summary.format(), file=sys.stderr)
+    return summary

@@ -1,0 +1,148 @@
+"""`mvg-ros up`: start chosen nodes live in one process on a multi-threaded executor.
+
+This is what a component container does: every node shares one process and one rclpy context,
+callbacks run on a MultiThreadedExecutor, and SIGINT / SIGTERM shut everything down cleanly.
+:func:`create_nodes` is also how the bag runner instantiates its nodes, so `mvg-ros up` and
+`mvg-ros run` start a node with exactly the same namespace, remappings and parameters.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from mvg_ros.errors import ParameterError
+
+__all__ = ['DEFAULT_NODES', 'parse_node_list', 'node_cli_args', 'create_nodes', 'add_arguments', 'run']
+
+DEFAULT_NODES = 'disparity,point_cloud'
+_REMAP = re.compile(r'^[^:=\s]+(:[^:=\s]+)?:=\S+$')
+
+
+def parse_node_list(nodes: str | Iterable[str]) -> list[str]:
+    """``'a,b'`` or ``['a', 'b']`` -> ``['a', 'b']``; ParameterError if empty."""
+    names = [n.strip() for n in (nodes.split(',') if isinstance(nodes, str) else nodes) if n.strip()]
+    if not names:
+        raise ParameterError(f'--nodes: no node named in {nodes!r}')
+    return names
+
+
+def node_cli_args(
+    params_file: str | Path | None = None,
+    remaps: Sequence[str] = (),
+    extra_parameters: Mapping[str, Any] | None = None,
+    use_sim_time: bool = False,
+) -> list[str]:
+    """The ``cli_args`` of every node: ``--ros-args -r from:=to ... --params-file F -p k:=v``.
+
+    Later arguments win in rcl, so ``extra_parameters`` and ``use_sim_time`` override the file.
+    """
+    args = ['--ros-args']
+    for remap in remaps:
+        if not _REMAP.match(remap):
+            raise ParameterError(f'--remap {remap!r}: expected from:=to (or node:from:=to)')
+        args += ['-r', remap]
+    if params_file is not None:
+        args += ['--params-file', str(_check_params_file(Path(params_file)))]
+    for name, value in (extra_parameters or {}).items():
+        args += ['-p', f'{name}:={json.dumps(value)}']  # JSON scalars/lists are valid YAML
+    if use_sim_time:
+        args += ['-p', 'use_sim_time:=true']
+    return args
+
+
+def _check_params_file(path: Path) -> Path:
+    import yaml
+
+    if not path.is_file():
+        raise ParameterError(f'--params {path}: no such file')
+    try:
+        content = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ParameterError(f'--params {path}: not valid YAML: {" ".join(str(exc).split())}') from exc
+    if not isinstance(content, dict):
+        raise ParameterError(
+            f'--params {path}: expected a mapping of node names, got {type(content).__name__}'
+        )
+    return path.resolve()
+
+
+def create_nodes(
+    names: Iterable[str],
+    context: Any,
+    namespace: str = '/stereo',
+    params_file: str | Path | None = None,
+    remaps: Sequence[str] = (),
+    extra_parameters: Mapping[str, Any] | None = None,
+    use_sim_time: bool = False,
+) -> list[Any]:
+    """Instantiate registry / ``module:Class`` nodes in ``context``; destroy them all on failure."""
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+    from mvg_ros.ros.registry import load_node_class
+
+    names = list(names)
+    classes = [load_node_class(name) for name in names]  # fail before creating anything
+    cli_args = node_cli_args(params_file, remaps, extra_parameters, use_sim_time)
+    nodes: list[Any] = []
+    try:
+        for name, cls in zip(names, classes, strict=True):
+            try:
+                nodes.append(cls(context=context, namespace=namespace, cli_args=cli_args))
+            except (_rclpy.RCLError, TypeError) as exc:
+                raise ParameterError(f'node {name!r}: cannot start with {" ".join(cli_args)}: {exc}') from exc
+    except BaseException:
+        for node in nodes:
+            node.destroy_node()
+        raise
+    return nodes
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `mvg-ros up`."""
+    parser.add_argument('--nodes', default=DEFAULT_NODES, help=f'comma-separated (default {DEFAULT_NODES})')
+    parser.add_argument('--params', metavar='FILE.yaml', help='ROS 2 parameter file for the nodes')
+    parser.add_argument('--namespace', default='/stereo', help='namespace of the nodes (default /stereo)')
+    parser.add_argument('--remap', action='append', default=[], metavar='FROM:=TO', help='topic remapping')
+    parser.add_argument('--use-sim-time', action='store_true', help='nodes follow /clock')
+    parser.add_argument('--threads', type=int, default=None, help='executor threads (default: CPU count)')
+
+
+def run(args: argparse.Namespace) -> int:
+    """Start the nodes and spin until SIGINT / SIGTERM; return 0 on a clean shutdown."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+
+    from mvg_ros.ros.dds import default_to_loopback
+
+    names = parse_node_list(args.nodes)
+    default_to_loopback()
+    rclpy.init(args=[])  # the default context: rclpy turns SIGINT / SIGTERM into a shutdown
+    context = rclpy.get_default_context()
+    nodes: list[Any] = []
+    executor = None
+    try:
+        nodes = create_nodes(
+            names, context, args.namespace, args.params, args.remap, use_sim_time=args.use_sim_time
+        )
+        executor = MultiThreadedExecutor(num_threads=args.threads, context=context)
+        for node in nodes:
+            executor.add_node(node)
+        listing = ', '.join(node.get_fully_qualified_name() for node in nodes)
+        print(f'mvg-ros up: running {listing} (Ctrl-C to stop)', file=sys.stderr, flush=True)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if executor is not None:
+            executor.shutdown()
+        for node in nodes:
+            node.destroy_node()
+        context.try_shutdown()
+    print('mvg-ros up: stopped', file=sys.stderr, flush=True)
+    return 0

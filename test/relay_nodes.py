@@ -1,0 +1,41 @@
+"""Trivial nodes for runner / multi-process tests (importable as ``relay_nodes:InvertNode``).
+
+InvertNode subscribes ``left/image_rect`` (mono8) and publishes
+- ``inverted``: 255 - image, same header (stamp and frame_id) as the input;
+- ``seen``: a std_msgs/Header whose stamp is the node clock (sim time under the runner) at the
+  moment the image was handled, frame_id = the input's frame_id.
+Parameter ``offset`` (int, default 0) is added (mod 256) to the inverted pixel values.
+"""
+
+import numpy as np
+from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import Image
+from std_msgs.msg import Header
+
+from mvg_ros.ros.node_main import spin_node
+
+
+class InvertNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__('invert', **kwargs)
+        self.offset = self.declare_parameter('offset', 0).value
+        self.pub = self.create_publisher(Image, 'inverted', 10)
+        self.seen = self.create_publisher(Header, 'seen', 10)
+        self.create_subscription(Image, 'left/image_rect', self.on_image, qos_profile_sensor_data)
+
+    def on_image(self, msg):
+        pixels = np.frombuffer(msg.data, np.uint8)
+        out = Image(header=msg.header, height=msg.height, width=msg.width, encoding=msg.encoding)
+        out.step = msg.step
+        out.data = ((255 - pixels.astype(np.int64) + self.offset) % 256).astype(np.uint8).tobytes()
+        self.pub.publish(out)
+        self.seen.publish(Header(stamp=self.get_clock().now().to_msg(), frame_id=msg.header.frame_id))
+
+
+def main(args=None):
+    return spin_node(InvertNode, args)
+
+
+if __name__ == '__main__':
+    main()
