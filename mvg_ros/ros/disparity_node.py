@@ -1,0 +1,146 @@
+"""Disparity node: stereo_image_proc's DisparityNode interface, plus depth and a colour view.
+
+Subscribes (relative names, sync of all four): ``left/image_rect``, ``right/image_rect``
+(sensor_msgs/Image mono8, mono16, bgr8 or rgb8), ``left/camera_info``, ``right/camera_info``.
+Publishes ``disparity`` (stereo_msgs/DisparityImage, 32FC1, header from the left camera_info,
+``f`` = right fx, ``T`` = baseline, ``delta_d`` = 1/16, ``min_disparity``,
+``max_disparity`` = min + range - 1, ``valid_window``; invalid pixels below min_disparity),
+``depth`` (sensor_msgs/Image 32FC1, metres, left optical frame, NaN invalid) and
+``disparity/image`` (bgr8 colour map of the disparity). Algorithm parameters are those of
+:class:`mvg_ros.core.stereo.StereoParams` and change at run time through one validated callback.
+
+``preset`` (``compatible`` | ``accuracy``) sets every matcher field to the preset's values; at
+start-up parameters given explicitly (params file, overrides) win over the preset, and at run
+time fields set in the same call as ``preset`` win. The ROS parameters are then updated so
+``ros2 param get`` shows the values in force.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import CameraInfo, Image
+from stereo_msgs.msg import DisparityImage
+
+from mvg_ros.core.stereo import (
+    StereoMatcher,
+    StereoParams,
+    colorize_disparity,
+    disparity_to_depth,
+    valid_window,
+)
+from mvg_ros.ros import convert
+from mvg_ros.ros.node_main import spin_node
+from mvg_ros.ros.params import declare_params, on_params_change
+from mvg_ros.ros.stereo_common import StereoFrame, StereoIOParams, StereoNodeBase
+
+__all__ = ['DisparityNode', 'STEREO_INPUTS', 'NODE_NAME', 'PARAM_CLASSES', 'main']
+
+_FIELDS = [f.name for f in dataclasses.fields(StereoParams)]
+NODE_NAME = 'disparity_node'
+PARAM_CLASSES = (StereoIOParams, StereoParams)
+
+STEREO_INPUTS: list[tuple[str, type]] = [
+    ('left/image_rect', Image),
+    ('right/image_rect', Image),
+    ('left/camera_info', CameraInfo),
+    ('right/camera_info', CameraInfo),
+]
+
+
+class DisparityNode(StereoNodeBase):
+    """Dense disparity (and depth, colour view) from a rectified stereo pair."""
+
+    def __init__(
+        self,
+        node_name: str = NODE_NAME,
+        subscribe: bool = True,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(node_name, **kwargs)
+        declared = declare_params(self, StereoParams)
+        explicit = {
+            f: getattr(declared, f) for f in _FIELDS if f in self._parameter_overrides and f != 'preset'
+        }
+        self.params: StereoParams = StereoParams.for_preset(declared.preset, **explicit)
+        self._param_sync: list[Parameter] = self._ros_updates(declared, self.params)
+        self._sync_ros_params()
+        self.matcher = StereoMatcher(self.params)
+        on_params_change(self, StereoParams, lambda: self.params, self._apply_params)
+        self.add_post_set_parameters_callback(lambda _params: self._sync_ros_params())
+        self.pub_disparity = self.create_output(DisparityImage, 'disparity')
+        self.pub_depth = self.create_output(Image, 'depth')
+        self.pub_disparity_image = self.create_output(Image, 'disparity/image')
+        if subscribe:
+            self.start(STEREO_INPUTS)
+
+    @staticmethod
+    def _ros_updates(old: StereoParams, new: StereoParams) -> list[Parameter]:
+        return [Parameter(f, value=getattr(new, f)) for f in _FIELDS if getattr(old, f) != getattr(new, f)]
+
+    def _sync_ros_params(self) -> None:
+        """Write the values a preset change set back to the ROS parameters (after the set call)."""
+        pending, self._param_sync = self._param_sync, []
+        if pending:
+            self.set_parameters(pending)
+
+    def _apply_params(self, requested: StereoParams) -> None:
+        """Validated change of the algorithm parameters; a preset change applies the preset."""
+        params = requested
+        if requested.preset != self.params.preset:
+            changed = {
+                f: getattr(requested, f)
+                for f in _FIELDS
+                if f != 'preset' and getattr(requested, f) != getattr(self.params, f)
+            }
+            params = StereoParams.for_preset(requested.preset, **changed)
+            self._param_sync = self._ros_updates(requested, params)
+        self.matcher = StereoMatcher(params)
+        self.params = params
+        self.get_logger().info(f'stereo parameters changed (preset {params.preset!r})')
+
+    def process(self, msgs: tuple[Any, ...]) -> None:
+        """Match one synchronised pair and publish disparity, depth and the colour view."""
+        frame = self.stereo_frame(*msgs[:4])
+        if frame is not None:
+            self.publish_disparity(frame, self.match(frame))
+
+    def match(self, frame: StereoFrame) -> np.ndarray:
+        """Disparity in pixels (float32 HxW, NaN invalid) of a rectified grey pair."""
+        return self.matcher.compute(frame.left_gray, frame.right_gray)
+
+    def publish_disparity(self, frame: StereoFrame, disparity_px: np.ndarray) -> None:
+        """Publish ``disparity`` always, ``depth`` and ``disparity/image`` when subscribed."""
+        p = self.params
+        min_d, max_d = float(p.min_disparity), float(p.max_disparity)
+        h, w = disparity_px.shape
+        self.pub_disparity.publish(
+            convert.disparity_to_msg(
+                disparity_px,
+                frame.stamp_ns,
+                frame.frame_id,
+                f=frame.model.right.fx,
+                T=frame.model.baseline_m,
+                min_disparity=min_d,
+                max_disparity=max_d,
+                delta_d=1.0 / 16.0,
+                valid_window=valid_window(p, w, h),
+            )
+        )
+        if self.wanted(self.pub_depth):
+            m = frame.model
+            depth_m = disparity_to_depth(disparity_px, m.fx, m.baseline_m, m.delta_cx)
+            self.pub_depth.publish(convert.array_to_image(depth_m, '32FC1', frame.stamp_ns, frame.frame_id))
+        if self.wanted(self.pub_disparity_image):
+            bgr = colorize_disparity(disparity_px, min_d, max_d)
+            self.pub_disparity_image.publish(
+                convert.array_to_image(bgr, 'bgr8', frame.stamp_ns, frame.frame_id)
+            )
+
+
+def main(args: list[str] | None = None) -> None:
+    """Console script ``disparity_node``."""
+    spin_node(DisparityNode, args)

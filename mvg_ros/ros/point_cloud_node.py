@@ -1,0 +1,113 @@
+"""Point-cloud node: stereo_image_proc's PointCloudNode interface.
+
+Subscribes (relative names, sync of all four): ``left/image_rect_color`` (sensor_msgs/Image
+mono8, mono16, bgr8 or rgb8), ``left/camera_info``, ``right/camera_info``, ``disparity``
+(stereo_msgs/DisparityImage). Publishes ``points2`` (sensor_msgs/PointCloud2, organized
+HxW in the left camera optical frame, metres, NaN xyz for invalid pixels, x y z rgb fields;
+16-byte points with ``avoid_point_cloud_padding``, else stereo_image_proc's padded 32-byte
+layout; ``use_color`` false writes white).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from stereo_msgs.msg import DisparityImage
+
+from mvg_ros.core.camera import StereoCameraModel
+from mvg_ros.core.params import spec
+from mvg_ros.core.stereo import disparity_to_points
+from mvg_ros.errors import ConversionError
+from mvg_ros.ros import convert
+from mvg_ros.ros.node_main import spin_node
+from mvg_ros.ros.params import declare_params, on_params_change
+from mvg_ros.ros.stereo_common import StereoIOParams, StereoNodeBase
+
+__all__ = ['PointCloudNode', 'CloudParams', 'make_cloud', 'colour_rgb', 'NODE_NAME', 'PARAM_CLASSES', 'main']
+
+
+@dataclasses.dataclass(frozen=True)
+class CloudParams:
+    """stereo_image_proc's point-cloud parameters (may change at run time)."""
+
+    avoid_point_cloud_padding: bool = spec(
+        False, 'write 16-byte points (x y z rgb) instead of the padded 32-byte layout'
+    )
+    use_color: bool = spec(True, 'fill the rgb field from the left image (false: white)')
+
+
+NODE_NAME = 'point_cloud_node'
+PARAM_CLASSES = (StereoIOParams, CloudParams)
+_WHITE = np.array([255, 255, 255], np.uint8)
+
+
+def colour_rgb(image: np.ndarray, encoding: str) -> np.ndarray:
+    """RGB uint8 (H,W,3) from an image array of a mono8 / mono16 / bgr8 / rgb8 (or bgra8 / rgba8) image."""
+    if encoding in ('rgb8', 'rgba8'):
+        return np.ascontiguousarray(image[..., :3])
+    if encoding in ('bgr8', 'bgra8'):
+        return np.ascontiguousarray(image[..., 2::-1])
+    grey = convert.to_gray8(image, encoding)
+    return np.repeat(grey[..., None], 3, axis=2)
+
+
+def make_cloud(
+    model: StereoCameraModel,
+    disparity_px: np.ndarray,
+    rgb: np.ndarray | None,
+    stamp_ns: int,
+    frame_id: str,
+    params: CloudParams,
+) -> PointCloud2:
+    """The organized cloud (HxW, left optical frame, metres, NaN invalid) of one disparity image."""
+    xyz = disparity_to_points(disparity_px, model)
+    if rgb is None or not params.use_color:
+        rgb = np.broadcast_to(_WHITE, xyz.shape)
+    return convert.points_to_cloud(xyz, stamp_ns, frame_id, rgb=rgb, pad=not params.avoid_point_cloud_padding)
+
+
+class PointCloudNode(StereoNodeBase):
+    """Organized xyz+rgb cloud from a disparity image and the left colour image."""
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
+        inputs = [
+            ('left/image_rect_color', Image),
+            ('left/camera_info', CameraInfo),
+            ('right/camera_info', CameraInfo),
+            ('disparity', DisparityImage),
+        ]
+        super().__init__(node_name, **kwargs)
+        self.cloud_params: CloudParams = declare_params(self, CloudParams)
+        on_params_change(self, CloudParams, lambda: self.cloud_params, self._apply_params)
+        self.pub_points = self.create_output(PointCloud2, 'points2')
+        self.start(inputs)
+
+    def _apply_params(self, params: CloudParams) -> None:
+        self.cloud_params = params
+
+    def process(self, msgs: tuple[Any, ...]) -> None:
+        """Build and publish the cloud of one synchronised (image, infos, disparity) set."""
+        image_msg, left_info, right_info, disparity_msg = msgs
+        model = self.stereo_model(left_info, right_info, image_msg.header.frame_id)
+        if model is None:
+            return
+        disparity_px, _ = convert.msg_to_disparity(disparity_msg)
+        image = self.image_array(image_msg, 'left/image_rect_color', model, 'left')
+        if disparity_px.shape != image.shape[:2]:
+            raise ConversionError(
+                f'{self.resolve_topic_name("disparity")}: {disparity_px.shape[1]}x{disparity_px.shape[0]} '
+                f'differs from the image {image.shape[1]}x{image.shape[0]}'
+            )
+        rgb = colour_rgb(image, image_msg.encoding) if self.cloud_params.use_color else None
+        stamp_ns = convert.stamp_to_ns(left_info.header.stamp)
+        self.pub_points.publish(
+            make_cloud(model, disparity_px, rgb, stamp_ns, left_info.header.frame_id, self.cloud_params)
+        )
+
+
+def main(args: list[str] | None = None) -> None:
+    """Console script ``point_cloud_node``."""
+    spin_node(PointCloudNode, args)
