@@ -23,6 +23,8 @@ from mvg_ros.errors import MvgError
 
 __all__ = [
     'StripRow',
+    'robust_range',
+    'colorize',
     'png_size',
     'plot_image_strip',
     'plot_trajectories',
@@ -34,6 +36,7 @@ __all__ = [
 DPI = 100
 MAX_CLOUD_POINTS = 60000
 _PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
+CMAPS = {'disparity': 'turbo', 'depth': 'viridis_r', 'gray': 'gray'}  # per StripRow kind
 
 
 def png_size(path: str | Path) -> tuple[int, int]:
@@ -65,7 +68,8 @@ class StripRow:
     frames: list[np.ndarray | None] = field(default_factory=list)
 
 
-def _robust_range(values: list[np.ndarray]) -> tuple[float, float]:
+def robust_range(values: Sequence[np.ndarray | None]) -> tuple[float, float]:
+    """1st..99th percentile of the finite values of all arrays (0, 1 if none): a shared colour range."""
     finite = [v[np.isfinite(v)] for v in values if v is not None]
     allv = np.concatenate(finite) if finite else np.zeros(0)
     if allv.size == 0:
@@ -76,8 +80,12 @@ def _robust_range(values: list[np.ndarray]) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
-def plot_image_strip(rows: Sequence[StripRow], col_titles: Sequence[str], path: str | Path,
-                     shared_range: Mapping[str, tuple[float, float]] | None = None) -> tuple[int, int]:
+def plot_image_strip(
+    rows: Sequence[StripRow],
+    col_titles: Sequence[str],
+    path: str | Path,
+    shared_range: Mapping[str, tuple[float, float]] | None = None,
+) -> tuple[int, int]:
     """Grid of frames: one row per topic, one column per chosen stamp, a colour bar per row.
 
     Disparity rows share one colour range (so estimate and ground truth compare by colour)
@@ -90,7 +98,7 @@ def plot_image_strip(rows: Sequence[StripRow], col_titles: Sequence[str], path: 
     for kind in ('disparity', 'depth'):
         if kind not in ranges:
             frames = [f for r in rows if r.kind == kind for f in r.frames if f is not None]
-            ranges[kind] = _robust_range(frames)
+            ranges[kind] = robust_range(frames)
     aspect = 0.75
     for r in rows:
         sample = next((f for f in r.frames if f is not None), None)
@@ -99,10 +107,18 @@ def plot_image_strip(rows: Sequence[StripRow], col_titles: Sequence[str], path: 
             break
     cell_w = 3.2
     fig = Figure(figsize=(cell_w * ncols + 1.4, (cell_w * aspect + 0.5) * len(rows) + 0.6))
-    grid = fig.add_gridspec(len(rows), ncols + 1, width_ratios=[1.0] * ncols + [0.05],
-                            left=0.02, right=0.93, top=0.93, bottom=0.03, wspace=0.05, hspace=0.3)
+    grid = fig.add_gridspec(
+        len(rows),
+        ncols + 1,
+        width_ratios=[1.0] * ncols + [0.05],
+        left=0.02,
+        right=0.93,
+        top=0.93,
+        bottom=0.03,
+        wspace=0.05,
+        hspace=0.3,
+    )
     units = {'disparity': 'disparity [px]', 'depth': 'depth [m]', 'gray': 'intensity'}
-    cmaps = {'disparity': 'turbo', 'depth': 'viridis_r', 'gray': 'gray'}
     for i, row in enumerate(rows):
         lo, hi = ranges.get(row.kind, (0.0, 255.0))
         im = None
@@ -119,14 +135,21 @@ def plot_image_strip(rows: Sequence[StripRow], col_titles: Sequence[str], path: 
                 ax.text(0.5, 0.5, 'no frame', ha='center', va='center', transform=ax.transAxes)
                 continue
             img = np.ma.masked_invalid(frame.astype(np.float32))
-            cmap = _cmap(cmaps.get(row.kind, 'gray'))
+            cmap = _cmap(CMAPS.get(row.kind, 'gray'))
             if row.kind == 'gray':
                 im = ax.imshow(img, cmap=cmap, vmin=0, vmax=255 if frame.dtype == np.uint8 else None)
             else:
                 im = ax.imshow(img, cmap=cmap, vmin=lo, vmax=hi, interpolation='nearest')
                 valid = float(np.isfinite(frame).mean() * 100.0)
-                ax.text(0.01, 0.01, f'valid {valid:.0f}%', fontsize=7, color='white', transform=ax.transAxes,
-                        bbox={'facecolor': 'black', 'alpha': 0.5, 'pad': 1, 'linewidth': 0})
+                ax.text(
+                    0.01,
+                    0.01,
+                    f'valid {valid:.0f}%',
+                    fontsize=7,
+                    color='white',
+                    transform=ax.transAxes,
+                    bbox={'facecolor': 'black', 'alpha': 0.5, 'pad': 1, 'linewidth': 0},
+                )
         if im is not None:
             cax = fig.add_subplot(grid[i, ncols])
             bar = fig.colorbar(im, cax=cax)
@@ -136,14 +159,22 @@ def plot_image_strip(rows: Sequence[StripRow], col_titles: Sequence[str], path: 
     return _save(fig, path)
 
 
+def colorize(values: np.ndarray, lo: float, hi: float, cmap: str = 'turbo') -> np.ndarray:
+    """uint8 RGB (H,W,3) of values mapped linearly from [lo, hi] through cmap; NaN in the 'invalid' grey."""
+    norm = (np.asarray(values, dtype=np.float32) - np.float32(lo)) / np.float32(hi - lo)
+    rgba = _cmap(cmap)(np.ma.masked_invalid(norm), bytes=True)
+    return np.ascontiguousarray(rgba[..., :3])
+
+
 def _cmap(name: str) -> Colormap:
     cmap = colormaps[name].copy()
     cmap.set_bad('0.6')
     return cmap
 
 
-def plot_trajectories(trajectories: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
-                      frame: str = 'odom') -> tuple[int, int]:
+def plot_trajectories(
+    trajectories: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str | Path, frame: str = 'odom'
+) -> tuple[int, int]:
     """Top view (x-y, equal axes) and height z over time; trajectories = label -> (t_s (N,), xyz_m (N,3))."""
     if not trajectories:
         raise MvgError('trajectory plot: no trajectories')
@@ -151,7 +182,7 @@ def plot_trajectories(trajectories: Mapping[str, tuple[np.ndarray, np.ndarray]],
     ax_top, ax_z = fig.subplots(1, 2, gridspec_kw={'width_ratios': [1.1, 1.0]})
     for label, (t_s, xyz) in trajectories.items():
         style = '--' if 'ground' in label or 'gt' in label.lower().split('/') else '-'
-        line, = ax_top.plot(xyz[:, 0], xyz[:, 1], style, label=label, linewidth=1.5)
+        (line,) = ax_top.plot(xyz[:, 0], xyz[:, 1], style, label=label, linewidth=1.5)
         ax_top.plot(xyz[:1, 0], xyz[:1, 1], 'o', color=line.get_color(), markersize=5)
         ax_z.plot(t_s, xyz[:, 2], style, color=line.get_color(), label=label, linewidth=1.5)
     ax_top.set_aspect('equal', adjustable='datalim')
@@ -160,7 +191,7 @@ def plot_trajectories(trajectories: Mapping[str, tuple[np.ndarray, np.ndarray]],
     ax_top.set_title('Trajectory from above (dot = start)')
     ax_top.grid(True, alpha=0.3)
     ax_top.legend(fontsize=8, loc='best')
-    ax_z.set_xlabel('time since bag start [s]')
+    ax_z.set_xlabel('time since first stamp [s]')
     ax_z.set_ylabel(f'height z [m] ({frame})')
     ax_z.set_title('Height over time')
     ax_z.grid(True, alpha=0.3)
@@ -169,8 +200,11 @@ def plot_trajectories(trajectories: Mapping[str, tuple[np.ndarray, np.ndarray]],
     return _save(fig, path)
 
 
-def plot_errors(errors: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
-                title: str = 'Position error after SE(3) alignment') -> tuple[int, int]:
+def plot_errors(
+    errors: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    path: str | Path,
+    title: str = 'Position error after SE(3) alignment',
+) -> tuple[int, int]:
     """Position error over time; errors = label -> (t_s (N,), error_m (N,))."""
     if not errors:
         raise MvgError('error plot: no error series')
@@ -179,7 +213,7 @@ def plot_errors(errors: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str |
     for label, (t_s, err_m) in errors.items():
         rmse = float(np.sqrt(np.mean(np.square(err_m)))) if err_m.size else float('nan')
         ax.plot(t_s, err_m, '-', linewidth=1.5, label=f'{label} (RMSE {rmse:.3f} m)')
-    ax.set_xlabel('time since bag start [s]')
+    ax.set_xlabel('time since first stamp [s]')
     ax.set_ylabel('position error [m]')
     ax.set_ylim(bottom=0.0)
     ax.set_title(title)
@@ -189,8 +223,15 @@ def plot_errors(errors: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str |
     return _save(fig, path)
 
 
-def _scatter(ax: Axes, a: np.ndarray, b: np.ndarray, colours: np.ndarray | None, depth: np.ndarray,
-             fig: Figure, depth_label: str) -> None:
+def _scatter(
+    ax: Axes,
+    a: np.ndarray,
+    b: np.ndarray,
+    colours: np.ndarray | None,
+    depth: np.ndarray,
+    fig: Figure,
+    depth_label: str,
+) -> None:
     if colours is not None:
         ax.scatter(a, b, c=colours / 255.0, s=1.0, marker='.', linewidths=0)
     else:
@@ -198,8 +239,14 @@ def _scatter(ax: Axes, a: np.ndarray, b: np.ndarray, colours: np.ndarray | None,
         fig.colorbar(sc, ax=ax, label=depth_label)
 
 
-def plot_cloud_views(xyz: np.ndarray, rgb: np.ndarray | None, path: str | Path, title: str,
-                     optical: bool = True, frame: str = '') -> tuple[int, int]:
+def plot_cloud_views(
+    xyz: np.ndarray,
+    rgb: np.ndarray | None,
+    path: str | Path,
+    title: str,
+    optical: bool = True,
+    frame: str = '',
+) -> tuple[int, int]:
     """A point cloud (metres) from above and from the camera, points coloured by rgb or by range.
 
     optical=True: camera optical frame (x right, y down, z forward): above = (x, z), camera = (x, -y).
@@ -241,9 +288,13 @@ def plot_cloud_views(xyz: np.ndarray, rgb: np.ndarray | None, path: str | Path, 
     return _save(fig, path)
 
 
-def plot_diagnostics(status_name: str, series: Mapping[str, tuple[np.ndarray, np.ndarray]],
-                     levels: tuple[np.ndarray, np.ndarray] | None, path: str | Path,
-                     max_keys: int = 12) -> tuple[int, int]:
+def plot_diagnostics(
+    status_name: str,
+    series: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    levels: tuple[np.ndarray, np.ndarray] | None,
+    path: str | Path,
+    max_keys: int = 12,
+) -> tuple[int, int]:
     """Numeric key/values of one diagnostic status over time, one small panel per key, plus its level.
 
     series = key -> (t_s, values); levels = (t_s, level byte: 0 OK, 1 WARN, 2 ERROR, 3 STALE).
@@ -260,7 +311,7 @@ def plot_diagnostics(status_name: str, series: Mapping[str, tuple[np.ndarray, np
         t_s, values = series[key]
         ax.plot(t_s, values, '.-', linewidth=1.0, markersize=3, label=key)
         ax.set_title(key, fontsize=9)
-        ax.set_xlabel('time since bag start [s]', fontsize=8)
+        ax.set_xlabel('time since first stamp [s]', fontsize=8)
         ax.set_ylabel(key, fontsize=8)
         ax.tick_params(labelsize=7)
         ax.grid(True, alpha=0.3)
@@ -270,7 +321,7 @@ def plot_diagnostics(status_name: str, series: Mapping[str, tuple[np.ndarray, np
         ax.set_yticks([0, 1, 2, 3], ['OK', 'WARN', 'ERROR', 'STALE'], fontsize=7)
         ax.set_ylim(-0.3, 3.3)
         ax.set_title('level', fontsize=9)
-        ax.set_xlabel('time since bag start [s]', fontsize=8)
+        ax.set_xlabel('time since first stamp [s]', fontsize=8)
         ax.grid(True, alpha=0.3)
     for ax in axes[panels:]:
         ax.set_visible(False)

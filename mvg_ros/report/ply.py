@@ -86,11 +86,12 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
         dtype = np.dtype([(p[-1], type_map[p[1]]) for p in props])
     except KeyError as exc:
         raise MvgError(f'{path}: unsupported PLY property type {exc.args[0]!r}') from exc
-    body = data[end + len(b'end_header\n'):]
+    body = data[end + len(b'end_header\n') :]
     if fmt == 'binary_little_endian':
         if len(body) < count * dtype.itemsize:
-            raise MvgError(f'{path}: truncated, {len(body)} bytes for {count} vertices '
-                           f'of {dtype.itemsize} bytes')
+            raise MvgError(
+                f'{path}: truncated, {len(body)} bytes for {count} vertices of {dtype.itemsize} bytes'
+            )
         rows = np.frombuffer(body, dtype=dtype, count=count)
     else:
         table = np.loadtxt(body.decode('ascii').splitlines(), ndmin=2) if count else np.zeros((0, len(names)))

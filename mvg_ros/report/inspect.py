@@ -1,0 +1,921 @@
+"""`mvg-ros inspect`: a headless report of a bag (or of live topics) as index.html + PNGs + PLY.
+
+Two passes over the bag: the first reads every stamp (header stamps are read from the CDR bytes
+of large messages without deserialising them) and the small messages (odometry, paths,
+diagnostics, camera_info); the second deserialises only the frames the report draws. The report
+is built in a hidden sibling directory and renamed into place when complete, so a failure never
+leaves a half-written report behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import html
+import os
+import re
+import shutil
+import struct
+import sys
+import tempfile
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from mvg_ros.errors import BagError, MvgError, ParameterError
+from mvg_ros.report import plots
+from mvg_ros.report.ply import write_ply
+
+__all__ = ['add_arguments', 'run', 'build_report', 'record_live', 'Report']
+
+IMAGE = 'sensor_msgs/msg/Image'
+CAMERA_INFO = 'sensor_msgs/msg/CameraInfo'
+DISPARITY = 'stereo_msgs/msg/DisparityImage'
+CLOUD = 'sensor_msgs/msg/PointCloud2'
+ODOMETRY = 'nav_msgs/msg/Odometry'
+PATH = 'nav_msgs/msg/Path'
+POSE_STAMPED = 'geometry_msgs/msg/PoseStamped'
+DIAGNOSTICS = 'diagnostic_msgs/msg/DiagnosticArray'
+INSPECTABLE = (IMAGE, CAMERA_INFO, DISPARITY, CLOUD, ODOMETRY, PATH, POSE_STAMPED, DIAGNOSTICS)
+SMALL_TYPES = (CAMERA_INFO, ODOMETRY, PATH, POSE_STAMPED, DIAGNOSTICS)
+DEFAULT_FRAMES = 4
+LIVE_SKIP = ('/rosout', '/parameter_events')
+
+
+# ---------------------------------------------------------------------------------------------
+# Report content (what both the HTML and the Rerun recording show)
+
+
+@dataclass
+class TopicRow:
+    """One topic of the table; gaps and rate from header stamps when the type has a header."""
+
+    topic: str
+    msgtype: str
+    count: int
+    stamp_source: str
+    span_s: float
+    rate_hz: float
+    gap_median_ms: float
+    gap_max_ms: float
+    backwards: int
+
+
+@dataclass
+class OffsetRow:
+    """Stamp offsets between two inputs: for each message of a, the nearest stamp of b."""
+
+    a: str
+    b: str
+    pairs: int
+    exact: int
+    median_ms: float
+    max_ms: float
+
+
+@dataclass
+class CloudFrame:
+    """A point cloud of one chosen frame (metres, in frame_id) and where it came from."""
+
+    label: str
+    stamp_ns: int
+    xyz: np.ndarray
+    rgb: np.ndarray | None
+    optical: bool
+    frame_id: str
+    source: str
+
+
+@dataclass
+class DiagSeries:
+    """Numeric key/values of one diagnostic status name over time (stamps in ns)."""
+
+    values: dict[str, tuple[list[int], list[float]]] = field(default_factory=dict)
+    levels: tuple[list[int], list[int]] = field(default_factory=lambda: ([], []))
+
+
+@dataclass
+class Report:
+    """Everything the report shows; t0_ns is the first stamp of the bag (times are relative to it)."""
+
+    bag: str
+    t0_ns: int
+    topics: list[TopicRow] = field(default_factory=list)
+    offsets: list[OffsetRow] = field(default_factory=list)
+    strip: list[plots.StripRow] = field(default_factory=list)
+    strip_stamps_ns: list[int] = field(default_factory=list)
+    strip_ref: str = ''
+    trajectories: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    gt_label: str = ''
+    errors: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    error_note: str = ''
+    clouds: list[CloudFrame] = field(default_factory=list)
+    diagnostics: dict[str, DiagSeries] = field(default_factory=dict)
+    missing: dict[str, str] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------
+# Bag traversal
+
+
+def _has_header(msgtype: str) -> bool:
+    from mvg_ros.bag.io import message_class
+
+    try:
+        fields = message_class(msgtype).get_fields_and_field_types()
+    except BagError:
+        return False
+    first = next(iter(fields.items()), ('', ''))
+    return first == ('header', 'std_msgs/Header')
+
+
+def _peek_stamp_ns(data: bytes) -> int:
+    """header.stamp of a CDR message whose first field is std_msgs/Header (after the 4-byte encapsulation)."""
+    endian = '<' if data[1] & 1 else '>'
+    sec, nsec = struct.unpack_from(endian + 'iI', data, 4)
+    return sec * 1_000_000_000 + nsec
+
+
+def _slug(topic: str) -> str:
+    return re.sub(r'[^A-Za-z0-9]+', '_', topic).strip('_') or 'topic'
+
+
+def _is_gt(topic: str) -> bool:
+    return 'ground_truth' in topic or '/gt/' in topic or topic.endswith('/gt')
+
+
+def _level(value: Any) -> int:
+    return int.from_bytes(value, 'little') if isinstance(value, bytes) else int(value)
+
+
+@dataclass
+class _Scan:
+    types: dict[str, str] = field(default_factory=dict)
+    log_ns: dict[str, list[int]] = field(default_factory=dict)
+    stamps_ns: dict[str, list[int]] = field(default_factory=dict)
+    header: dict[str, bool] = field(default_factory=dict)
+    first_msg: dict[str, Any] = field(default_factory=dict)
+    poses: dict[str, tuple[list[int], list[np.ndarray]]] = field(default_factory=dict)
+    diagnostics: dict[str, DiagSeries] = field(default_factory=dict)
+
+
+def _scan(bag: Path, counts: dict[str, tuple[str, int]], progress: bool) -> _Scan:
+    from mvg_ros.bag.io import deserialize, read_messages
+    from mvg_ros.ros.convert import odometry_to_pose, stamp_to_ns
+
+    scan = _Scan()
+    total = sum(n for _, n in counts.values())
+    with tqdm(total=total, desc='inspect: scan', unit='msg', disable=not progress, file=sys.stderr) as bar:
+        for m in read_messages(bag):
+            bar.update(1)
+            if m.topic not in scan.types:
+                scan.types[m.topic] = m.msgtype
+                scan.header[m.topic] = _has_header(m.msgtype)
+                scan.log_ns[m.topic], scan.stamps_ns[m.topic] = [], []
+            scan.log_ns[m.topic].append(m.stamp_ns)
+            if scan.header[m.topic]:
+                scan.stamps_ns[m.topic].append(_peek_stamp_ns(m.data))
+            first = m.topic not in scan.first_msg
+            if m.msgtype not in SMALL_TYPES and not (first and m.msgtype == IMAGE):
+                continue
+            msg = deserialize(m.data, m.msgtype)
+            if first:
+                scan.first_msg[m.topic] = msg
+            if m.msgtype == ODOMETRY:
+                stamp_ns, T = odometry_to_pose(msg)
+                ts, xyz = scan.poses.setdefault(m.topic, ([], []))
+                ts.append(stamp_ns)
+                xyz.append(np.asarray(T, dtype=np.float64)[:3, 3])
+            elif m.msgtype == POSE_STAMPED:
+                ts, xyz = scan.poses.setdefault(m.topic, ([], []))
+                ts.append(stamp_to_ns(msg.header.stamp))
+                p = msg.pose.position
+                xyz.append(np.array([p.x, p.y, p.z]))
+            elif m.msgtype == PATH and msg.poses:  # the last path of the topic is the trajectory
+                scan.poses[m.topic] = (
+                    [stamp_to_ns(ps.header.stamp) for ps in msg.poses],
+                    [
+                        np.array([ps.pose.position.x, ps.pose.position.y, ps.pose.position.z])
+                        for ps in msg.poses
+                    ],
+                )
+            elif m.msgtype == DIAGNOSTICS:
+                stamp_ns = stamp_to_ns(msg.header.stamp) or m.stamp_ns
+                for status in msg.status:
+                    series = scan.diagnostics.setdefault(status.name or '(unnamed)', DiagSeries())
+                    series.levels[0].append(stamp_ns)
+                    series.levels[1].append(_level(status.level))
+                    for kv in status.values:
+                        try:
+                            value = float(kv.value)
+                        except ValueError:
+                            continue  # text values are not plotted
+                        ts_v, vs = series.values.setdefault(kv.key, ([], []))
+                        ts_v.append(stamp_ns)
+                        vs.append(value)
+    return scan
+
+
+def _topic_rows(scan: _Scan) -> list[TopicRow]:
+    rows = []
+    for topic in sorted(scan.types):
+        use_header = scan.header[topic] and any(scan.stamps_ns[topic])
+        stamps = np.asarray(scan.stamps_ns[topic] if use_header else scan.log_ns[topic], dtype=np.int64)
+        gaps = np.diff(stamps)
+        span_s = float(stamps.max() - stamps.min()) * 1e-9 if stamps.size else 0.0
+        rows.append(
+            TopicRow(
+                topic=topic,
+                msgtype=scan.types[topic],
+                count=int(stamps.size),
+                stamp_source='header' if use_header else 'log time',
+                span_s=span_s,
+                rate_hz=(stamps.size - 1) / span_s if span_s > 0 else float('nan'),
+                gap_median_ms=float(np.median(gaps)) * 1e-6 if gaps.size else float('nan'),
+                gap_max_ms=float(gaps.max()) * 1e-6 if gaps.size else float('nan'),
+                backwards=int((gaps < 0).sum()),
+            )
+        )
+    return rows
+
+
+def _nearest(sorted_ns: np.ndarray, query_ns: np.ndarray) -> np.ndarray:
+    """Index into sorted_ns of the nearest stamp to each query stamp."""
+    idx = np.clip(np.searchsorted(sorted_ns, query_ns), 1, max(len(sorted_ns) - 1, 1))
+    left = np.clip(idx - 1, 0, len(sorted_ns) - 1)
+    right = np.clip(idx, 0, len(sorted_ns) - 1)
+    return np.where(np.abs(query_ns - sorted_ns[left]) <= np.abs(sorted_ns[right] - query_ns), left, right)
+
+
+def _offset(scan: _Scan, a: str, b: str) -> OffsetRow:
+    sa = np.asarray(scan.stamps_ns[a], dtype=np.int64)
+    sb = np.sort(np.asarray(scan.stamps_ns[b], dtype=np.int64))
+    diff = np.abs(sb[_nearest(sb, sa)] - sa) if sa.size and sb.size else np.zeros(0, dtype=np.int64)
+    return OffsetRow(
+        a,
+        b,
+        int(diff.size),
+        int((diff == 0).sum()),
+        float(np.median(diff)) * 1e-6 if diff.size else float('nan'),
+        float(diff.max()) * 1e-6 if diff.size else float('nan'),
+    )
+
+
+def _offset_pairs(scan: _Scan) -> list[tuple[str, str]]:
+    """Stereo inputs to compare: left vs right, image vs its camera_info, disparity vs left image."""
+    stamped = {t for t in scan.types if scan.header[t] and scan.stamps_ns[t]}
+    pairs: list[tuple[str, str]] = []
+    for t in sorted(stamped):
+        if 'left' in t and (r := t.replace('left', 'right')) in stamped and scan.types[r] == scan.types[t]:
+            pairs.append((t, r))
+    for t in sorted(stamped):
+        ns = t.rsplit('/', 1)[0]
+        if scan.types[t] == IMAGE and (info := f'{ns}/camera_info') in stamped:
+            pairs.append((t, info))
+        if scan.types[t] == DISPARITY:
+            left = next(
+                (c for c in (f'{ns}/left/image_rect', f'{ns}/left/image_rect_color') if c in stamped), None
+            )
+            if left:
+                pairs.append((t, left))
+    return pairs
+
+
+def _choose_frames(n: int, frames: Sequence[int] | None, topic: str) -> list[int]:
+    if frames is None:
+        return sorted({int(round(i)) for i in np.linspace(0, n - 1, min(DEFAULT_FRAMES, n))})
+    chosen = []
+    for f in frames:
+        if not -n <= f < n:
+            raise ParameterError(
+                f'--frames {f}: out of range, {topic} has {n} messages (valid 0..{n - 1} or negative)'
+            )
+        chosen.append(f % n)
+    return sorted(set(chosen))
+
+
+@dataclass
+class _FrameTopic:
+    topic: str
+    kind: str  # 'gray' | 'disparity' | 'depth' | 'cloud'
+    wanted: dict[int, int] = field(default_factory=dict)  # message index -> column
+
+
+def _frame_topics(scan: _Scan) -> list[_FrameTopic]:
+    out: list[_FrameTopic] = []
+    images = [t for t, mt in sorted(scan.types.items()) if mt == IMAGE and t in scan.first_msg]
+    gray = [
+        t
+        for t in images
+        if scan.first_msg[t].encoding in ('mono8', 'mono16', 'bgr8', 'rgb8', 'bgra8', 'rgba8')
+    ]
+    left = sorted((t for t in gray if 'left' in t), key=lambda t: ('image_rect' not in t, t))
+    if left or gray:
+        out.append(_FrameTopic((left or gray)[0], 'gray'))
+    disp = [t for t, mt in sorted(scan.types.items()) if mt == DISPARITY]
+    disp += [t for t in images if scan.first_msg[t].encoding == '32FC1' and 'disparity' in t]
+    out += [_FrameTopic(t, 'disparity') for t in sorted(disp, key=lambda t: (_is_gt(t), t))]
+    depth = [
+        t
+        for t in images
+        if t not in disp
+        and (
+            scan.first_msg[t].encoding == '32FC1' or (scan.first_msg[t].encoding == '16UC1' and 'depth' in t)
+        )
+    ]
+    out += [_FrameTopic(t, 'depth') for t in depth]
+    out += [_FrameTopic(t, 'cloud') for t, mt in sorted(scan.types.items()) if mt == CLOUD]
+    return out
+
+
+def _stereo_model(scan: _Scan) -> Any:
+    """StereoCameraModel from the first left/right camera_info pair of the bag, or None."""
+    from mvg_ros.ros.convert import camera_infos_to_model
+
+    infos = sorted(t for t, mt in scan.types.items() if mt == CAMERA_INFO and 'left' in t)
+    for left in infos:
+        right = left.replace('left', 'right')
+        if right in scan.first_msg:
+            return camera_infos_to_model(scan.first_msg[left], scan.first_msg[right], topic=left)
+    return None
+
+
+def _read_frames(
+    bag: Path, scan: _Scan, report: Report, frames: Sequence[int] | None, progress: bool
+) -> tuple[dict[tuple[str, int], Any], list[_FrameTopic]]:
+    """Choose the columns and deserialise the wanted frames; fills report.strip_stamps_ns."""
+    from mvg_ros.bag.io import deserialize, read_messages
+
+    ftopics = _frame_topics(scan)
+    if not ftopics:
+        return {}, []
+    ref = next(f for kind in ('disparity', 'depth', 'cloud', 'gray') for f in ftopics if f.kind == kind)
+    ref_stamps = np.asarray(scan.stamps_ns[ref.topic], dtype=np.int64)
+    cols = _choose_frames(len(ref_stamps), frames, ref.topic)
+    report.strip_ref = ref.topic
+    report.strip_stamps_ns = [int(ref_stamps[i]) for i in cols]
+    gaps = np.diff(np.sort(ref_stamps))
+    tol_ns = max(int(np.median(gaps)) // 2 if gaps.size else 0, 1_000_000)
+    for ft in ftopics:
+        stamps = np.asarray(scan.stamps_ns[ft.topic], dtype=np.int64)
+        order = np.argsort(stamps, kind='stable')
+        near = order[_nearest(stamps[order], np.asarray(report.strip_stamps_ns, dtype=np.int64))]
+        for col, (i, want) in enumerate(zip(near, report.strip_stamps_ns, strict=True)):
+            if abs(int(stamps[i]) - want) <= tol_ns:
+                ft.wanted[int(i)] = col
+    got: dict[tuple[str, int], Any] = {}
+    counter = dict.fromkeys(scan.types, 0)
+    total = sum(len(ft.wanted) for ft in ftopics)
+    wanted = {ft.topic: ft.wanted for ft in ftopics}
+    with tqdm(
+        total=total, desc='inspect: frames', unit='frame', disable=not progress, file=sys.stderr
+    ) as bar:
+        for m in read_messages(bag, topics=list(wanted)):
+            i = counter[m.topic]
+            counter[m.topic] += 1
+            if i in wanted[m.topic]:
+                got[(m.topic, wanted[m.topic][i])] = deserialize(m.data, m.msgtype)
+                bar.update(1)
+    return got, ftopics
+
+
+def _fill_frames(
+    report: Report, scan: _Scan, got: dict[tuple[str, int], Any], ftopics: list[_FrameTopic]
+) -> None:
+    from mvg_ros.core.stereo import disparity_to_points
+    from mvg_ros.ros.convert import (
+        cloud_to_points,
+        image_to_array,
+        msg_to_disparity,
+        stamp_to_ns,
+        to_gray8,
+        to_rgb8,
+    )
+
+    ncols = len(report.strip_stamps_ns)
+    rgb_cols: dict[int, np.ndarray] = {}
+    disp_frames: dict[str, list[tuple[int, np.ndarray, Any]]] = {}
+    for ft in ftopics:
+        if ft.kind == 'cloud':
+            for col in range(ncols):
+                msg = got.get((ft.topic, col))
+                if msg is None:
+                    continue
+                xyz, rgb = cloud_to_points(msg, topic=ft.topic)
+                report.clouds.append(
+                    CloudFrame(
+                        ft.topic,
+                        stamp_to_ns(msg.header.stamp),
+                        xyz,
+                        rgb,
+                        'optical' in msg.header.frame_id,
+                        msg.header.frame_id,
+                        ft.topic,
+                    )
+                )
+            continue
+        row = plots.StripRow(ft.topic, ft.kind, [None] * ncols)
+        for col in range(ncols):
+            msg = got.get((ft.topic, col))
+            if msg is None:
+                continue
+            if ft.kind == 'gray':
+                arr = image_to_array(msg, topic=ft.topic)
+                row.frames[col] = to_gray8(arr, msg.encoding)
+                rgb_cols[col] = to_rgb8(arr, msg.encoding)
+            elif ft.kind == 'disparity' and scan.types[ft.topic] == DISPARITY:
+                disparity_px, _ = msg_to_disparity(msg, topic=ft.topic)
+                row.frames[col] = disparity_px
+                disp_frames.setdefault(ft.topic, []).append((col, disparity_px, msg))
+            else:
+                arr = image_to_array(msg, topic=ft.topic).astype(np.float32)
+                if msg.encoding == '16UC1':  # depth in millimetres, 0 = invalid (REP-118)
+                    arr = np.where(arr > 0, arr * np.float32(1e-3), np.float32(np.nan))
+                row.frames[col] = arr
+                if ft.kind == 'disparity':
+                    disp_frames.setdefault(ft.topic, []).append((col, arr, msg))
+        report.strip.append(row)
+    if report.clouds or not disp_frames:
+        return
+    model = _stereo_model(scan)
+    topic = next(iter(disp_frames))  # estimates are sorted before ground truth
+    for col, disparity_px, msg in disp_frames[topic]:
+        if model is not None:
+            xyz = disparity_to_points(disparity_px, model)
+            source = f'{topic} + camera_info'
+        elif scan.types[topic] == DISPARITY:
+            h, w = disparity_px.shape
+            xyz = disparity_to_points(
+                disparity_px, fx=msg.f, fy=msg.f, cx=(w - 1) / 2, cy=(h - 1) / 2, baseline_m=msg.t
+            )
+            source = f'{topic} (f, T of the message; no camera_info: principal point at the image centre)'
+        else:
+            continue
+        rgb = rgb_cols.get(col)
+        if rgb is not None and rgb.shape[:2] != disparity_px.shape:
+            rgb = None
+        report.clouds.append(
+            CloudFrame(
+                f'{topic} (from disparity)',
+                stamp_to_ns(msg.header.stamp),
+                xyz,
+                rgb,
+                True,
+                msg.header.frame_id,
+                source,
+            )
+        )
+
+
+def _align_positions(est_xyz: np.ndarray, gt_xyz: np.ndarray) -> np.ndarray:
+    """Est positions (N,3) mapped onto gt by the least-squares SE(3) alignment (Umeyama, no scale)."""
+    from mvg_ros.core.metrics import umeyama
+
+    R, t, _ = umeyama(est_xyz, gt_xyz, with_scale=False)
+    return est_xyz @ R.T + t
+
+
+def _fill_trajectories(report: Report, scan: _Scan, max_dt_ns: int) -> None:
+    from mvg_ros.core.metrics import associate
+
+    for topic in sorted(scan.poses, key=lambda t: (not _is_gt(t), t)):
+        stamps = np.asarray(scan.poses[topic][0], dtype=np.int64)
+        order = np.argsort(stamps, kind='stable')
+        report.trajectories[topic] = (stamps[order], np.asarray(scan.poses[topic][1])[order])
+    gts = [t for t in report.trajectories if _is_gt(t)]
+    if not gts:
+        if report.trajectories:
+            report.missing['error'] = 'no ground-truth trajectory (a topic named */ground_truth/*)'
+        return
+    report.gt_label = gts[0]
+    gt_t, gt_xyz = report.trajectories[gts[0]]
+    notes = []
+    for topic, (t, pos) in report.trajectories.items():
+        if topic == report.gt_label:
+            continue
+        i_est, i_gt = associate(t, gt_t, max_dt_ns)
+        if i_est.size < 3:
+            notes.append(
+                f'{topic}: only {i_est.size} stamps within {max_dt_ns * 1e-6:g} ms of {report.gt_label}'
+            )
+            continue
+        aligned = _align_positions(pos[i_est], gt_xyz[i_gt])
+        report.errors[topic] = (t[i_est], np.linalg.norm(aligned - gt_xyz[i_gt], axis=1))
+    report.error_note = (
+        f'stamps matched one-to-one to {report.gt_label} within {max_dt_ns * 1e-6:g} ms; '
+        'positions aligned by SE(3) (Umeyama, no scale)'
+    )
+    if not report.errors:
+        report.missing['error'] = '; '.join(notes) or f'no estimate trajectory besides {report.gt_label}'
+
+
+def build_report(
+    bag: str | Path, frames: Sequence[int] | None = None, max_dt_ms: float = 20.0, progress: bool = True
+) -> Report:
+    """Read a bag and collect everything the report shows. BagError if nothing is inspectable."""
+    from mvg_ros.bag.io import bag_topics
+
+    bag = Path(bag)
+    counts = bag_topics(bag)
+    inspectable = {t: mt for t, (mt, n) in counts.items() if mt in INSPECTABLE and n > 0}
+    if not inspectable:
+        found = ', '.join(f'{t} ({mt}, {n})' for t, (mt, n) in sorted(counts.items())) or 'no topics'
+        raise BagError(f'{bag}: nothing to inspect: no messages of {", ".join(INSPECTABLE)}; bag has {found}')
+    scan = _scan(bag, counts, progress)
+    used = [scan.stamps_ns[t] if any(scan.stamps_ns[t]) else scan.log_ns[t] for t in scan.types]
+    firsts = [min(v) for v in used if v]
+    report = Report(bag=str(bag), t0_ns=min(firsts) if firsts else 0)
+    report.topics = _topic_rows(scan)
+    report.offsets = [_offset(scan, a, b) for a, b in _offset_pairs(scan)]
+    got, ftopics = _read_frames(bag, scan, report, frames, progress)
+    _fill_frames(report, scan, got, ftopics)
+    _fill_trajectories(report, scan, int(max_dt_ms * 1e6))
+    report.diagnostics = scan.diagnostics
+    if not report.offsets:
+        report.missing['offsets'] = (
+            'no stereo pair (left/right topics, image + camera_info) with header stamps'
+        )
+    if not report.strip:
+        report.missing['frames'] = f'no {IMAGE}, {DISPARITY} or 32FC1 depth topic'
+    if not report.trajectories:
+        report.missing['trajectory'] = f'no {ODOMETRY}, {PATH} or {POSE_STAMPED} topic'
+    if not report.trajectories:
+        report.missing['error'] = 'no trajectory'
+    if not report.clouds:
+        report.missing['clouds'] = f'no {CLOUD} topic and no disparity (+ camera_info) to compute one from'
+    if not any(d.values or d.levels[0] for d in report.diagnostics.values()):
+        report.missing['diagnostics'] = f'no {DIAGNOSTICS} topic'
+    return report
+
+
+# ---------------------------------------------------------------------------------------------
+# HTML
+
+
+def _fmt(v: float, digits: int = 2) -> str:
+    return '–' if not np.isfinite(v) else f'{v:.{digits}f}'
+
+
+def _img(name: str, size: tuple[int, int], alt: str) -> str:
+    return f'<img src="{name}" width="{size[0]}" height="{size[1]}" alt="{html.escape(alt)}">'
+
+
+def _missing(text: str) -> str:
+    return f'<p class="missing">Not in this bag: {html.escape(text)}.</p>'
+
+
+def _table(head: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
+    out = ['<table><tr>' + ''.join(f'<th>{html.escape(h)}</th>' for h in head) + '</tr>']
+    out += ['<tr>' + ''.join(f'<td>{html.escape(c)}</td>' for c in r) + '</tr>' for r in rows]
+    return '\n'.join(out) + '</table>'
+
+
+_CSS = (
+    'body{font-family:sans-serif;margin:1.5em;max-width:1400px}'
+    'table{border-collapse:collapse;font-size:13px}'
+    'td,th{border:1px solid #bbb;padding:2px 6px;text-align:right}'
+    'td:first-child,th:first-child,td:nth-child(2){text-align:left}'
+    '.missing{color:#a50;font-style:italic}'
+    'img{max-width:100%;height:auto;display:block;margin:6px 0}h2{margin-top:1.4em}'
+)
+
+
+def write_html(report: Report, out: Path, ascii_ply: bool = False) -> list[str]:
+    """Write index.html, the PNGs and the PLY files of report into out; return the file names."""
+    t0 = report.t0_ns
+    files: list[str] = []
+    parts = [
+        f'<!DOCTYPE html><html><head><meta charset="utf-8"><title>mvg_ros inspect: '
+        f'{html.escape(report.bag)}</title><style>{_CSS}</style></head><body>',
+        f'<h1>Bag report: {html.escape(report.bag)}</h1>',
+    ]
+    parts.append('<h2>Topics</h2>')
+    parts.append(
+        _table(
+            [
+                'topic',
+                'type',
+                'count',
+                'stamps',
+                'span [s]',
+                'rate [Hz]',
+                'median gap [ms]',
+                'max gap [ms]',
+                'stamps going back',
+            ],
+            [
+                [
+                    r.topic,
+                    r.msgtype,
+                    str(r.count),
+                    r.stamp_source,
+                    _fmt(r.span_s),
+                    _fmt(r.rate_hz),
+                    _fmt(r.gap_median_ms),
+                    _fmt(r.gap_max_ms),
+                    str(r.backwards),
+                ]
+                for r in report.topics
+            ],
+        )
+    )
+    parts.append('<h2>Offsets between stereo inputs</h2>')
+    if report.offsets:
+        parts.append('<p>For every message of A, the header stamp of the nearest message of B.</p>')
+        parts.append(
+            _table(
+                ['A', 'B', 'messages of A', 'exact matches', 'median |offset| [ms]', 'max |offset| [ms]'],
+                [
+                    [o.a, o.b, str(o.pairs), str(o.exact), _fmt(o.median_ms, 3), _fmt(o.max_ms, 3)]
+                    for o in report.offsets
+                ],
+            )
+        )
+    else:
+        parts.append(_missing(report.missing['offsets']))
+
+    parts.append('<h2>Disparity and depth frames</h2>')
+    if report.strip:
+        titles = [f't = {(s - t0) * 1e-9:.2f} s' for s in report.strip_stamps_ns]
+        size = plots.plot_image_strip(report.strip, titles, out / 'frames.png')
+        files.append('frames.png')
+        parts.append(
+            f'<p>Columns: messages of {html.escape(report.strip_ref)} at the chosen frames; other rows '
+            'show the message with the nearest header stamp (within half a frame period).</p>'
+        )
+        parts.append(_img('frames.png', size, 'disparity and depth frames'))
+    else:
+        parts.append(_missing(report.missing['frames']))
+
+    parts.append('<h2>Trajectory</h2>')
+    if report.trajectories:
+        traj = {t: ((ts - t0) * 1e-9, xyz) for t, (ts, xyz) in report.trajectories.items()}
+        size = plots.plot_trajectories(traj, out / 'trajectory.png')
+        files.append('trajectory.png')
+        parts.append(_img('trajectory.png', size, 'trajectory from above and height over time'))
+    else:
+        parts.append(_missing(report.missing['trajectory']))
+
+    parts.append('<h2>Position error over time</h2>')
+    if report.errors:
+        errs = {t: ((ts - t0) * 1e-9, e) for t, (ts, e) in report.errors.items()}
+        size = plots.plot_errors(errs, out / 'error.png', title=f'Position error against {report.gt_label}')
+        files.append('error.png')
+        parts.append(f'<p>{html.escape(report.error_note)}.</p>')
+        parts.append(
+            _table(
+                ['estimate', 'matched poses', 'ATE RMSE [m]', 'max error [m]'],
+                [
+                    [t, str(e.size), _fmt(float(np.sqrt(np.mean(e**2))), 4), _fmt(float(e.max()), 4)]
+                    for t, (_, e) in report.errors.items()
+                ],
+            )
+        )
+        parts.append(_img('error.png', size, 'position error over time'))
+    else:
+        parts.append(_missing(report.missing['error']))
+
+    parts.append('<h2>Point clouds</h2>')
+    if report.clouds:
+        for k, c in enumerate(report.clouds):
+            base = f'cloud_{_slug(c.label)}_{k}'
+            n = write_ply(out / f'{base}.ply', c.xyz, c.rgb, binary=not ascii_ply)
+            files.append(f'{base}.ply')
+            title = f'{c.label} at t = {(c.stamp_ns - t0) * 1e-9:.2f} s'
+            parts.append(
+                f'<h3>{html.escape(title)}</h3><p>Source: {html.escape(c.source)}; frame '
+                f'{html.escape(c.frame_id or "?")}; {n} finite points; '
+                f'<a href="{base}.ply">{base}.ply</a></p>'
+            )
+            if n:
+                size = plots.plot_cloud_views(
+                    c.xyz, c.rgb, out / f'{base}.png', title, optical=c.optical, frame=c.frame_id
+                )
+                files.append(f'{base}.png')
+                parts.append(_img(f'{base}.png', size, title))
+    else:
+        parts.append(_missing(report.missing['clouds']))
+
+    parts.append('<h2>Diagnostics over time</h2>')
+    if 'diagnostics' not in report.missing:
+        for k, (name, d) in enumerate(sorted(report.diagnostics.items())):
+            series = {
+                key: ((np.asarray(ts) - t0) * 1e-9, np.asarray(vs))
+                for key, (ts, vs) in sorted(d.values.items())
+            }
+            levels = ((np.asarray(d.levels[0]) - t0) * 1e-9, np.asarray(d.levels[1]))
+            fname = f'diagnostics_{k}.png'
+            size = plots.plot_diagnostics(name, series, levels, out / fname)
+            files.append(fname)
+            parts.append(f'<h3>{html.escape(name)}</h3>' + _img(fname, size, f'diagnostics {name}'))
+    else:
+        parts.append(_missing(report.missing['diagnostics']))
+    parts.append(
+        f'<p><small>Written by mvg-ros inspect at {time.strftime("%Y-%m-%d %H:%M:%S %Z")}; times are '
+        'seconds since the first stamp of the bag.</small></p></body></html>'
+    )
+    (out / 'index.html').write_text('\n'.join(parts), encoding='utf-8')
+    return ['index.html', *files]
+
+
+def _install(tmp: Path, out: Path) -> None:
+    """Move a finished report directory into place, replacing an earlier report at out."""
+    if out.exists():
+        if not out.is_dir() or (any(out.iterdir()) and not (out / 'index.html').exists()):
+            raise MvgError(f'{out}: exists and is not an earlier report (no index.html); not overwriting')
+        shutil.rmtree(out)
+    tmp.rename(out)
+
+
+def write_report(
+    report: Report, out: str | Path, rerun: str | Path | None = None, ascii_ply: bool = False
+) -> list[str]:
+    """Write the report to out (and a Rerun recording); all or nothing."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise MvgError(f'{out}: exists and is not a directory')
+    tmp = Path(tempfile.mkdtemp(prefix=f'.{out.name}.partial-', dir=out.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    tmp.chmod(0o777 & ~umask)
+    rrd_tmp = None
+    try:
+        files = write_html(report, tmp, ascii_ply=ascii_ply)
+        if rerun is not None:
+            from mvg_ros.report.rerun_export import write_rrd
+
+            rrd_tmp = Path(rerun).with_name(f'.{Path(rerun).name}.partial')
+            write_rrd(report, rrd_tmp)
+        _install(tmp, out)
+        if rrd_tmp is not None and rerun is not None:
+            os.replace(rrd_tmp, rerun)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if rrd_tmp is not None:
+            rrd_tmp.unlink(missing_ok=True)
+    return files
+
+
+# ---------------------------------------------------------------------------------------------
+# Live recording
+
+
+def _qos_for(node: Any, topic: str) -> Any:
+    """A subscription QoS that matches every publisher of topic (best effort / transient local if needed)."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    infos = node.get_publishers_info_by_topic(topic)
+    qos = QoSProfile(depth=100)
+    if any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos):
+        qos.reliability = ReliabilityPolicy.BEST_EFFORT
+    if infos and all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos):
+        qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
+    return qos
+
+
+def record_live(
+    bag: str | Path, duration_s: float, topics: Sequence[str] | None = None, progress: bool = True
+) -> dict[str, int]:
+    """Record live topics (all discovered, or the named ones) for duration_s seconds into bag.
+
+    Log time is the receive time (system clock, ns). Returns topic -> message count. Its own
+    rclpy context, on loopback unless ROS_AUTOMATIC_DISCOVERY_RANGE says otherwise.
+    """
+    from mvg_ros.ros.dds import default_to_loopback
+
+    default_to_loopback()
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from mvg_ros.bag.io import BagWriter, message_class
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('mvg_ros_inspect_live', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    subs: dict[str, Any] = {}
+    skipped: dict[str, str] = {}
+    try:
+        with BagWriter(bag, keep_partial=True) as writer:
+
+            def make_cb(topic: str, msgtype: str) -> Any:
+                return lambda data: writer.write_raw(topic, msgtype, data, time.time_ns())
+
+            def subscribe_new() -> None:
+                for name, types in node.get_topic_names_and_types():
+                    if name in subs or name in skipped or (topics and name not in topics):
+                        continue
+                    if not topics and name in LIVE_SKIP:
+                        continue
+                    try:
+                        cls = message_class(types[0])
+                    except BagError as exc:
+                        skipped[name] = str(exc)
+                        print(f'mvg-ros inspect: skipping {name}: {exc}', file=sys.stderr)
+                        continue
+                    subs[name] = node.create_subscription(
+                        cls, name, make_cb(name, types[0]), _qos_for(node, name), raw=True
+                    )
+
+            start = time.monotonic()
+            next_scan = start
+            with tqdm(
+                total=round(duration_s, 1),
+                desc='inspect: live',
+                unit='s',
+                disable=not progress,
+                file=sys.stderr,
+                bar_format='{l_bar}{bar}| {n:.1f}/{total:.1f} s',
+            ) as bar:
+                while (now := time.monotonic()) < start + duration_s:
+                    if now >= next_scan:
+                        subscribe_new()
+                        next_scan = now + 0.5
+                    executor.spin_once(timeout_sec=0.05)
+                    bar.n = round(min(now - start, duration_s), 1)
+                    bar.refresh()
+            counts = dict(writer.counts)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    if topics and (absent := [t for t in topics if t not in subs]):
+        print(f'mvg-ros inspect: never saw {", ".join(absent)} in the graph', file=sys.stderr)
+    if not any(counts.values()):
+        seen = ', '.join(sorted(subs)) or 'none'
+        raise BagError(f'live: no message received in {duration_s:g} s (subscribed topics: {seen})')
+    return counts
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `mvg-ros inspect`."""
+    parser.add_argument(
+        'bag', nargs='?', help='bag to inspect (rosbag2 directory, .mcap, .db3 or ROS 1 .bag)'
+    )
+    parser.add_argument('--out', required=True, help='report directory (index.html + PNGs + PLY)')
+    parser.add_argument(
+        '--frames',
+        type=int,
+        nargs='+',
+        metavar='I',
+        help=f'message indices of the reference disparity/depth topic to draw '
+        f'(default: {DEFAULT_FRAMES} evenly spaced; negative counts from the end)',
+    )
+    parser.add_argument('--rerun', metavar='FILE.rrd', help='also write the content as a Rerun recording')
+    parser.add_argument('--live', action='store_true', help='record live topics instead of reading a bag')
+    parser.add_argument('--duration', type=float, default=10.0, help='--live: seconds to record (default 10)')
+    parser.add_argument(
+        '--topics', nargs='+', metavar='T', help='--live: topics to record (default: all seen)'
+    )
+    parser.add_argument(
+        '--max-dt-ms',
+        type=float,
+        default=20.0,
+        help='stamp tolerance matching estimate to ground-truth poses [ms] (default 20)',
+    )
+    parser.add_argument('--ascii-ply', action='store_true', help='write PLY as ASCII instead of binary')
+    parser.add_argument('--no-progress', action='store_true', help='no progress bars')
+
+
+def run(args: argparse.Namespace) -> int:
+    """Build the report of a bag (or of a live recording) and print a one-line summary."""
+    started = time.monotonic()
+    progress = not args.no_progress
+    if args.live == bool(args.bag):
+        raise ParameterError('give either a BAG or --live (with --duration S), not both or neither')
+    if args.live and not args.duration > 0:
+        raise ParameterError(f'--duration {args.duration}: must be > 0 s')
+    if args.rerun:
+        from mvg_ros.report.rerun_export import check_available
+
+        check_available()
+    with tempfile.TemporaryDirectory(prefix='mvg_ros_inspect_') as tmpdir:
+        bag = Path(args.bag) if args.bag else Path(tmpdir) / 'live'
+        if args.live:
+            record_live(bag, args.duration, args.topics, progress=progress)
+        report = build_report(bag, frames=args.frames, max_dt_ms=args.max_dt_ms, progress=progress)
+        files = write_report(report, args.out, rerun=args.rerun, ascii_ply=args.ascii_ply)
+    shown = [
+        s
+        for s in ('offsets', 'frames', 'trajectory', 'error', 'clouds', 'diagnostics')
+        if s not in report.missing
+    ]
+    msgs = sum(r.count for r in report.topics)
+    extra = f' + {args.rerun}' if args.rerun else ''
+    print(
+        f'inspect: {len(report.topics)} topics, {msgs} messages -> {Path(args.out) / "index.html"}{extra} '
+        f'({len(files)} files; sections: topics {" ".join(shown)}) '
+        f'topics={len(report.topics)} messages={msgs} '
+        f'files={len(files)} seconds={time.monotonic() - started:.1f}'
+    )
+    return 0
