@@ -91,8 +91,13 @@ def quat_from_R(R: npt.ArrayLike) -> FloatArray:
 
 
 def _rotation_angle(R: FloatArray) -> float:
-    """Rotation angle in radians of a 3x3 rotation (clipped arccos of (trace - 1) / 2)."""
-    return math.acos(max(-1.0, min(1.0, 0.5 * (float(np.trace(R[:3, :3])) - 1.0))))
+    """Rotation angle in radians of a 3x3 rotation: atan2(|vee(R - R^T)| / 2, (trace - 1) / 2).
+
+    Equal to the KITTI devkit's arccos((trace - 1) / 2) for exact rotations, but well conditioned
+    near 0 (arccos loses half the digits there, e.g. for rotations read from 7-digit text files).
+    """
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return math.atan2(0.5 * float(np.linalg.norm(w)), 0.5 * (float(np.trace(R[:3, :3])) - 1.0))
 
 
 def _inv(T: FloatArray) -> FloatArray:

@@ -1,0 +1,544 @@
+"""`mvg-ros eval RESULT_BAG [--gt BAG_OR_FILE]`: trajectory, disparity and timing metrics of a result bag.
+
+Trajectory: the estimate topic (``--topic``; default: the only nav_msgs/Odometry, nav_msgs/Path
+or geometry_msgs/PoseStamped topic outside ``/ground_truth/``) against ``--gt-topic``
+(``/ground_truth/odom``) of the result bag, of ``--gt BAG``, or a TUM / KITTI file (``--gt FILE``;
+a KITTI file has no stamps and pairs by index). Header stamps are associated one-to-one in
+integer ns within ``--tolerance-ms`` (10 ms). Metrics: see :mod:`mvg_ros.core.metrics`.
+Disparity: ``--disparity-topic`` (``/stereo/disparity``) against ``/ground_truth/disparity``
+matched by header stamp, on the mask ``--mask`` (``nonocc`` when ``/ground_truth/mask/nonocc``
+exists, else ``gt-valid`` = pixels with finite ground truth); missing estimates count as bad.
+Timing: per topic of the result bag, count, rate and latency = log time - header stamp; numeric
+``/diagnostics`` key/values (last, mean, max) per status name.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import struct
+from collections import defaultdict
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mvg_ros.bag.io import BagMessage, bag_topics, deserialize, read_messages
+from mvg_ros.core import metrics as M
+from mvg_ros.core.disparity_metrics import bad_pixel_pct, score_disparity
+from mvg_ros.errors import BagError, MvgError
+
+__all__ = ['add_arguments', 'run', 'read_trajectory_topic', 'find_trajectory_topic', 'TRAJECTORY_TYPES']
+
+TRAJECTORY_TYPES = ('nav_msgs/msg/Odometry', 'nav_msgs/msg/Path', 'geometry_msgs/msg/PoseStamped')
+GT_ODOM = '/ground_truth/odom'
+GT_DISPARITY = '/ground_truth/disparity'
+GT_MASK = '/ground_truth/mask/'
+BAG_SUFFIXES = ('.mcap', '.db3', '.bag')
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `mvg-ros eval`."""
+    parser.add_argument('bag', type=Path, metavar='RESULT_BAG')
+    parser.add_argument(
+        '--gt',
+        type=Path,
+        default=None,
+        help='ground truth: a bag (its --gt-topic and /ground_truth/disparity) or a TUM/KITTI '
+        'file (default: the result bag itself)',
+    )
+    parser.add_argument(
+        '--topic', default=None, help='estimated trajectory topic (Odometry, Path or PoseStamped)'
+    )
+    parser.add_argument(
+        '--gt-topic', default=GT_ODOM, help=f'ground-truth trajectory topic (default {GT_ODOM})'
+    )
+    parser.add_argument(
+        '--disparity-topic',
+        default='/stereo/disparity',
+        help='estimated stereo_msgs/DisparityImage topic (default /stereo/disparity)',
+    )
+    parser.add_argument(
+        '--mask',
+        default=None,
+        choices=('gt-valid', 'nonocc', 'all', 'disc'),
+        help='disparity evaluation mask (default: nonocc if the ground truth has it, else gt-valid)',
+    )
+    parser.add_argument(
+        '--tolerance-ms',
+        type=float,
+        default=10.0,
+        help='max stamp difference for associating poses / disparities (default 10 ms)',
+    )
+    parser.add_argument('--sim3', action='store_true', help='Sim(3) alignment (scale too) instead of SE(3)')
+    parser.add_argument(
+        '--rpe-delta',
+        type=float,
+        default=None,
+        help='RPE distance in m (default: the shortest drift segment length)',
+    )
+    parser.add_argument(
+        '--segments',
+        default=None,
+        help='drift segment lengths in m, comma-separated (default: chosen from the GT path length)',
+    )
+    parser.add_argument('--json', action='store_true', help='print one JSON object instead of text lines')
+
+
+# ------------------------------------------------------------------------------------------ reading
+
+
+def _pose_T(pose: Any) -> np.ndarray:
+    p, q = pose.position, pose.orientation
+    return M.T_from_quat((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+
+
+def _stamp(header: Any) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def find_trajectory_topic(bag: Path, topic: str | None) -> tuple[str, str]:
+    """(topic, msgtype) of the estimate in `bag`; BagError naming what is there when none or several fit."""
+    topics = bag_topics(bag)
+    if topic is not None:
+        if topic not in topics:
+            raise BagError(f'{bag}: topic {topic} absent; bag has {", ".join(sorted(topics)) or "no topics"}')
+        if topics[topic][0] not in TRAJECTORY_TYPES:
+            raise BagError(
+                f'{bag}: topic {topic} is {topics[topic][0]}, expected one of {", ".join(TRAJECTORY_TYPES)}'
+            )
+        return topic, topics[topic][0]
+    cands = [
+        t for t, (ty, _) in topics.items() if ty in TRAJECTORY_TYPES and not t.startswith('/ground_truth/')
+    ]
+    if len(cands) != 1:
+        what = f'several ({", ".join(sorted(cands))}): give --topic' if cands else 'none'
+        raise BagError(f'{bag}: trajectory topic (Odometry/Path/PoseStamped outside /ground_truth/): {what}')
+    return cands[0], topics[cands[0]][0]
+
+
+def read_trajectory_topic(
+    bag: Path, topic: str, msgtype: str | None = None
+) -> tuple[np.ndarray, np.ndarray, str, str]:
+    """(stamps_ns (N,), T (N,4,4), frame_id, child_frame_id) of an Odometry / PoseStamped / Path topic.
+
+    A Path topic gives the poses of its last message. BagError if the topic is absent or empty.
+    """
+    if msgtype is None:
+        msgtype = find_trajectory_topic(bag, topic)[1]
+    stamps: list[int] = []
+    poses: list[np.ndarray] = []
+    frame = child = ''
+    for m in read_messages(bag, [topic]):
+        msg = deserialize(m.data, m.msgtype)
+        if m.msgtype == 'nav_msgs/msg/Odometry':
+            stamps.append(_stamp(msg.header))
+            poses.append(_pose_T(msg.pose.pose))
+            frame, child = msg.header.frame_id, msg.child_frame_id
+        elif m.msgtype == 'geometry_msgs/msg/PoseStamped':
+            stamps.append(_stamp(msg.header))
+            poses.append(_pose_T(msg.pose))
+            frame = msg.header.frame_id
+        elif m.msgtype == 'nav_msgs/msg/Path':
+            stamps = [_stamp(ps.header) for ps in msg.poses]
+            poses = [_pose_T(ps.pose) for ps in msg.poses]
+            frame = msg.header.frame_id
+        else:
+            raise BagError(
+                f'{bag}: topic {topic} is {m.msgtype}, expected one of {", ".join(TRAJECTORY_TYPES)}'
+            )
+    if not poses:
+        raise BagError(f'{bag}: topic {topic} has no poses')
+    order = np.argsort(np.array(stamps, dtype=np.int64), kind='stable')
+    return np.array(stamps, dtype=np.int64)[order], np.stack(poses)[order], frame, child
+
+
+def _is_bag(path: Path) -> bool:
+    return path.is_dir() or path.suffix in BAG_SUFFIXES
+
+
+def _header_stamp_ns(data: bytes) -> int | None:
+    """Header stamp of a CDR message whose first field is std_msgs/Header (no deserialisation)."""
+    if len(data) < 12:
+        return None
+    fmt = '<iI' if data[1] == 1 else '>iI'
+    sec, nsec = struct.unpack_from(fmt, data, 4)
+    return sec * 1_000_000_000 + nsec
+
+
+# ----------------------------------------------------------------------------------------- trajectory
+
+
+def _segments(text: str | None) -> tuple[float, ...] | None:
+    if text is None:
+        return None
+    try:
+        vals = tuple(float(v) for v in text.split(',') if v.strip())
+    except ValueError as exc:
+        raise MvgError(f'--segments {text!r}: not comma-separated numbers') from exc
+    if not vals or any(not v > 0 for v in vals):
+        raise MvgError(f'--segments {text!r}: lengths must be > 0 m')
+    return vals
+
+
+def evaluate_trajectory(
+    est: tuple[np.ndarray, np.ndarray],
+    gt: tuple[np.ndarray | None, np.ndarray],
+    tolerance_ns: int,
+    with_scale: bool = False,
+    rpe_delta_m: float | None = None,
+    lengths_m: tuple[float, ...] | None = None,
+) -> dict[str, Any]:
+    """Metrics dict of an estimate (stamps, T) against ground truth (stamps or None = by index, T)."""
+    est_stamps, T_est = est
+    gt_stamps, T_gt = gt
+    if gt_stamps is None:
+        if len(T_gt) != len(T_est):
+            raise MvgError(
+                f'ground truth without stamps (KITTI file) has {len(T_gt)} poses, estimate {len(T_est)}: '
+                'pairing by index needs equal counts'
+            )
+        ie = ig = np.arange(len(T_est))
+    else:
+        ie, ig = M.associate(est_stamps, gt_stamps, tolerance_ns)
+    if len(ie) < 3:
+        raise MvgError(
+            f'only {len(ie)} estimated poses have a ground-truth stamp within {tolerance_ns / 1e6:g} ms '
+            f'(estimate {len(T_est)} poses, ground truth {len(T_gt)}); need >= 3'
+        )
+    ref, cur = T_gt[ig], T_est[ie]
+    ate, scale = M.ate(ref, cur, with_scale=with_scale)
+    cur_scaled = cur.copy()
+    if with_scale:
+        cur_scaled[:, :3, 3] *= scale
+    path_m = M.path_length_m(ref)
+    lengths = lengths_m if lengths_m is not None else M.default_segment_lengths(path_m)
+    out: dict[str, Any] = {
+        'poses_estimate': int(len(T_est)),
+        'poses_ground_truth': int(len(T_gt)),
+        'poses_matched': int(len(ie)),
+        'tolerance_ms': tolerance_ns / 1e6,
+        'alignment': 'Sim(3)' if with_scale else 'SE(3)',
+        'scale': scale,
+        'gt_path_m': path_m,
+        'ate_rmse_m': ate.rmse,
+        'ate_mean_m': ate.mean,
+        'ate_median_m': ate.median,
+        'ate_max_m': ate.max,
+    }
+    delta = rpe_delta_m if rpe_delta_m is not None else (lengths[0] if lengths else None)
+    if delta is not None and path_m > 0:
+        rt, rr = M.rpe(ref, cur_scaled, delta)
+        out.update(
+            {
+                'rpe_delta_m': delta,
+                'rpe_pairs': rt.count,
+                'rpe_trans_rmse_m': rt.rmse,
+                'rpe_rot_rmse_deg': rr.rmse,
+                'rpe_trans_pct': rt.rmse / delta * 100.0,
+                'rpe_rot_deg_per_m': rr.rmse / delta,
+            }
+        )
+    if lengths:
+        d = M.kitti_drift(ref, cur_scaled, lengths)
+        out.update(
+            {
+                'drift_lengths_m': list(d.lengths_m),
+                'drift_segments': d.segments,
+                'drift_trans_pct': d.translation_pct,
+                'drift_rot_deg_per_m': d.rotation_deg_per_m,
+            }
+        )
+    return out
+
+
+# ----------------------------------------------------------------------------------------- disparity
+
+
+def _disparities(bag: Path, topic: str) -> dict[int, np.ndarray]:
+    from mvg_ros.ros.convert import msg_to_disparity
+
+    out = {}
+    for m in read_messages(bag, [topic]):
+        d, meta = msg_to_disparity(deserialize(m.data, m.msgtype), topic)
+        out[meta.stamp_ns] = d
+    return out
+
+
+def _masks(bag: Path, name: str) -> dict[int, np.ndarray]:
+    from mvg_ros.ros.convert import image_to_array
+
+    out = {}
+    topic = GT_MASK + name
+    for m in read_messages(bag, [topic]):
+        msg = deserialize(m.data, m.msgtype)
+        out[_stamp(msg.header)] = image_to_array(msg, topic) > 0
+    return out
+
+
+def evaluate_disparity(
+    result: Path, est_topic: str, gt_bag: Path, mask_name: str | None, tolerance_ns: int
+) -> dict[str, Any]:
+    """Per-frame-mean bad-1/2/3 %, EPE px and density % of `est_topic` against GT disparity in `gt_bag`."""
+    gt_topics = bag_topics(gt_bag)
+    if GT_DISPARITY not in gt_topics:
+        raise BagError(
+            f'{gt_bag}: topic {GT_DISPARITY} absent (needed to score {est_topic}); '
+            f'bag has {", ".join(sorted(gt_topics))}'
+        )
+    if mask_name is None:
+        mask_name = 'nonocc' if GT_MASK + 'nonocc' in gt_topics else 'gt-valid'
+    if mask_name != 'gt-valid' and GT_MASK + mask_name not in gt_topics:
+        raise BagError(f'{gt_bag}: --mask {mask_name} needs topic {GT_MASK + mask_name}, which is absent')
+    est = _disparities(result, est_topic)
+    gt = _disparities(gt_bag, GT_DISPARITY)
+    masks = _masks(gt_bag, mask_name) if mask_name != 'gt-valid' else {}
+    e_st = np.array(sorted(est), dtype=np.int64)
+    g_st = np.array(sorted(gt), dtype=np.int64)
+    ie, ig = M.associate(e_st, g_st, tolerance_ns)
+    if len(ie) == 0:
+        raise MvgError(
+            f'no {est_topic} message has a {GT_DISPARITY} stamp within {tolerance_ns / 1e6:g} ms '
+            f'({len(est)} estimates, {len(gt)} ground truths)'
+        )
+    rows = []
+    for a, b in zip(ie, ig, strict=True):
+        d, g = est[int(e_st[a])], gt[int(g_st[b])]
+        if d.shape != g.shape:
+            raise MvgError(
+                f'{est_topic} at {e_st[a]} ns is {d.shape[1]}x{d.shape[0]}, ground truth is '
+                f'{g.shape[1]}x{g.shape[0]}'
+            )
+        mask = masks.get(int(g_st[b])) if mask_name != 'gt-valid' else None
+        if mask_name != 'gt-valid' and mask is None:
+            raise MvgError(f'{gt_bag}: no {GT_MASK + mask_name} at stamp {g_st[b]} ns')
+        s = score_disparity(d, g, mask)
+        rows.append(
+            (s.bad1_pct, s.bad2_pct, bad_pixel_pct(d, g, 3.0, mask), s.epe_px, s.density_pct, s.n_pixels)
+        )
+    arr = np.array(rows, dtype=np.float64)
+    mean = np.nanmean(arr, axis=0) if np.isfinite(arr).any() else arr[0]
+    return {
+        'disparity_topic': est_topic,
+        'frames': len(rows),
+        'mask': mask_name,
+        'mask_definition': 'pixels with finite ground truth'
+        if mask_name == 'gt-valid'
+        else f'{GT_MASK + mask_name} nonzero and finite ground truth',
+        'bad1_pct': float(mean[0]),
+        'bad2_pct': float(mean[1]),
+        'bad3_pct': float(mean[2]),
+        'epe_px': float(mean[3]),
+        'density_pct': float(mean[4]),
+        'pixels_per_frame': float(mean[5]),
+        'averaging': 'mean over frames; pixels without estimate count as bad, are excluded from EPE',
+    }
+
+
+# -------------------------------------------------------------------------------------------- timing
+
+
+def evaluate_timing(result: Path, input_bag: Path | None) -> dict[str, Any]:
+    """Per-topic count / rate / latency (log time - header stamp) and /diagnostics numeric statistics."""
+    from mvg_ros.bag.io import TYPESTORE
+
+    log_times: dict[str, list[int]] = defaultdict(list)
+    latency: dict[str, list[int]] = defaultdict(list)
+    diag: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    has_header: dict[str, bool] = {}
+    msgs: Iterable[BagMessage] = read_messages(result)
+    for m in msgs:
+        log_times[m.topic].append(m.stamp_ns)
+        if m.msgtype not in has_header:
+            fields = TYPESTORE.fielddefs.get(m.msgtype, (None, []))[1]
+            has_header[m.msgtype] = bool(fields) and fields[0][0] == 'header'
+        if has_header[m.msgtype]:
+            stamp = _header_stamp_ns(m.data)
+            if stamp is not None:
+                latency[m.topic].append(m.stamp_ns - stamp)
+        if m.msgtype == 'diagnostic_msgs/msg/DiagnosticArray':
+            for status in deserialize(m.data, m.msgtype).status:
+                for kv in status.values:
+                    try:
+                        diag[status.name][kv.key].append(float(kv.value))
+                    except ValueError:
+                        continue  # non-numeric diagnostic values (text) are not summarised
+    topics: dict[str, Any] = {}
+    for t, times in sorted(log_times.items()):
+        arr = np.array(times, dtype=np.int64)
+        span_s = (arr.max() - arr.min()) / 1e9 if arr.size > 1 else 0.0
+        row: dict[str, Any] = {
+            'count': int(arr.size),
+            'rate_hz': (arr.size - 1) / span_s if span_s > 0 else None,
+        }
+        if latency.get(t):
+            lat = np.array(latency[t], dtype=np.float64) / 1e6
+            row.update(
+                {
+                    'latency_mean_ms': float(lat.mean()),
+                    'latency_p95_ms': float(np.percentile(lat, 95)),
+                    'latency_max_ms': float(lat.max()),
+                }
+            )
+        topics[t] = row
+    out: dict[str, Any] = {'topics': topics}
+    if diag:
+        out['diagnostics'] = {
+            name: {
+                k: {'last': v[-1], 'mean': float(np.mean(v)), 'max': float(np.max(v)), 'count': len(v)}
+                for k, v in kvs.items()
+            }
+            for name, kvs in sorted(diag.items())
+        }
+    if input_bag is not None and input_bag != result:
+        inp = bag_topics(input_bag)
+        frames_in = next(
+            (
+                inp[t][1]
+                for t in ('/stereo/left/camera_info', '/stereo/left/image_rect', '/stereo/left/image_raw')
+                if t in inp
+            ),
+            None,
+        )
+        out['input_frames'] = frames_in
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- run
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return 'nan' if math.isnan(v) else f'{v:.6g}'
+    if isinstance(v, list):
+        return ','.join(_fmt(x) for x in v)
+    return str(v)
+
+
+def _json_clean(v: Any) -> Any:
+    """NaN / inf -> None (strict JSON), recursively."""
+    if isinstance(v, dict):
+        return {k: _json_clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_clean(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def _line(title: str, d: dict[str, Any], keys: Iterable[str]) -> str:
+    return f'{title}: ' + ' '.join(f'{k}={_fmt(d[k])}' for k in keys if k in d)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate the result bag; print text lines (key=value) or one JSON object."""
+    bag: Path = args.bag
+    topics = bag_topics(bag)
+    gt_path: Path = args.gt if args.gt is not None else bag
+    if args.gt is not None and not args.gt.exists():
+        raise MvgError(f'--gt {args.gt}: no such bag or file')
+    gt_is_bag = _is_bag(gt_path)
+    tol_ns = round(args.tolerance_ms * 1e6)
+    if not tol_ns >= 0:
+        raise MvgError(f'--tolerance-ms {args.tolerance_ms} must be >= 0')
+    report: dict[str, Any] = {'bag': str(bag), 'ground_truth': str(gt_path)}
+    est_cands = [
+        t for t, (ty, _) in topics.items() if ty in TRAJECTORY_TYPES and not t.startswith('/ground_truth/')
+    ]
+    want_traj = args.topic is not None or bool(est_cands)
+    want_disp = args.disparity_topic in topics
+    if not want_traj and not want_disp:
+        raise BagError(
+            f'{bag}: nothing to evaluate: no trajectory topic (Odometry/Path/PoseStamped outside '
+            f'/ground_truth/) and no {args.disparity_topic}; bag has {", ".join(sorted(topics))}'
+        )
+    if want_traj:
+        topic, msgtype = find_trajectory_topic(bag, args.topic)
+        st, T, frame, child = read_trajectory_topic(bag, topic, msgtype)
+        if gt_is_bag:
+            gt_topics = bag_topics(gt_path)
+            if args.gt_topic not in gt_topics:
+                raise BagError(
+                    f'{gt_path}: ground-truth topic {args.gt_topic} absent (give --gt BAG_OR_FILE or '
+                    f'--gt-topic); bag has {", ".join(sorted(gt_topics))}'
+                )
+            gst, gT, _, gchild = read_trajectory_topic(gt_path, args.gt_topic)
+            gt: tuple[np.ndarray | None, np.ndarray] = (gst, gT)
+        else:
+            gt = M.read_trajectory(gt_path)
+            gchild = ''
+        traj = evaluate_trajectory((st, T), gt, tol_ns, args.sim3, args.rpe_delta, _segments(args.segments))
+        traj.update({'topic': topic, 'frame_id': frame, 'child_frame_id': child})
+        if gchild and child and gchild != child:
+            traj['note'] = (
+                f'child frames differ: estimate {child!r}, ground truth {gchild!r}; RPE/drift compare '
+                'them as if equal'
+            )
+        report['trajectory'] = traj
+    if want_disp:
+        gt_disp_bag = bag if GT_DISPARITY in topics else gt_path
+        if not _is_bag(gt_disp_bag):
+            raise BagError(f'{bag}: topic {GT_DISPARITY} absent and --gt {gt_path} is not a bag')
+        report['disparity'] = evaluate_disparity(bag, args.disparity_topic, gt_disp_bag, args.mask, tol_ns)
+    report['timing'] = evaluate_timing(bag, gt_path if gt_is_bag else None)
+    if args.json:
+        print(json.dumps(_json_clean(report), indent=2, allow_nan=False))
+        return 0
+    if 'trajectory' in report:
+        t = report['trajectory']
+        print(
+            _line(
+                f'trajectory {t["topic"]} vs {args.gt_topic if gt_is_bag else gt_path}',
+                t,
+                (
+                    'poses_matched',
+                    'poses_estimate',
+                    'poses_ground_truth',
+                    'tolerance_ms',
+                    'alignment',
+                    'scale',
+                    'gt_path_m',
+                ),
+            )
+        )
+        print(_line('ATE', t, ('ate_rmse_m', 'ate_mean_m', 'ate_median_m', 'ate_max_m')))
+        print(
+            _line(
+                'RPE',
+                t,
+                (
+                    'rpe_delta_m',
+                    'rpe_pairs',
+                    'rpe_trans_rmse_m',
+                    'rpe_rot_rmse_deg',
+                    'rpe_trans_pct',
+                    'rpe_rot_deg_per_m',
+                ),
+            )
+        )
+        print(
+            _line('drift', t, ('drift_lengths_m', 'drift_segments', 'drift_trans_pct', 'drift_rot_deg_per_m'))
+        )
+        if 'note' in t:
+            print(f'note: {t["note"]}')
+    if 'disparity' in report:
+        print(
+            _line(
+                f'disparity {args.disparity_topic}',
+                report['disparity'],
+                ('frames', 'mask', 'bad1_pct', 'bad2_pct', 'bad3_pct', 'epe_px', 'density_pct'),
+            )
+        )
+    for t, row in report['timing']['topics'].items():
+        print(
+            _line(
+                f'timing {t}',
+                row,
+                ('count', 'rate_hz', 'latency_mean_ms', 'latency_p95_ms', 'latency_max_ms'),
+            )
+        )
+    for name, kvs in report['timing'].get('diagnostics', {}).items():
+        print(f'diagnostics {name}: ' + ' '.join(f'{k}={_fmt(v["last"])}' for k, v in kvs.items()))
+    return 0

@@ -1,0 +1,71 @@
+"""`mvg-ros export BAG --format tum|kitti [--topic T] --out FILE`: a trajectory topic as text.
+
+TUM: ``t[s] x y z qx qy qz qw`` of each pose as recorded (frame_id -> child_frame_id), header stamps.
+KITTI: 12 numbers (3x4 row-major) per pose, relative to the first pose (``T_0^-1 T_k``), so that
+the file starts at the identity like KITTI's ground truth; with a child frame that is the left
+camera's optical frame this is KITTI's convention (left camera in the first camera's frame).
+KITTI files carry no stamps: ``--times FILE`` also writes one stamp in seconds per line.
+The output is written to a temporary file and renamed, so an error leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from mvg_ros.bag.eval_cli import find_trajectory_topic, read_trajectory_topic
+from mvg_ros.core.metrics import write_kitti, write_tum
+from mvg_ros.errors import MvgError
+
+__all__ = ['add_arguments', 'run']
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `mvg-ros export`."""
+    parser.add_argument('bag', type=Path, metavar='BAG')
+    parser.add_argument('--format', required=True, choices=('tum', 'kitti'), help='output text format')
+    parser.add_argument(
+        '--topic',
+        default=None,
+        help='Odometry/Path/PoseStamped topic (default: the one not in /ground_truth/)',
+    )
+    parser.add_argument('--out', required=True, type=Path, metavar='FILE', help='output text file')
+    parser.add_argument('--times', type=Path, default=None, help='kitti format: also write stamps (s) here')
+
+
+def _atomic(path: Path, write: object) -> None:
+    """Call write(tmp_path) then rename onto `path`; the temporary file is removed on error."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', dir=path.parent)
+    os.close(fd)
+    try:
+        write(Path(tmp))  # type: ignore[operator]
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Export the trajectory; print one summary line."""
+    if args.times is not None and args.format != 'kitti':
+        raise MvgError('--times is only for --format kitti (TUM files carry their stamps)')
+    topic, msgtype = find_trajectory_topic(args.bag, args.topic)
+    stamps, T, frame, child = read_trajectory_topic(args.bag, topic, msgtype)
+    if args.format == 'tum':
+        _atomic(args.out, lambda p: write_tum(p, stamps, T))
+    else:
+        rel = np.linalg.inv(T[0]) @ T
+        _atomic(args.out, lambda p: write_kitti(p, rel))
+        if args.times is not None:
+            text = ''.join(f'{s / 1e9:.9f}\n' for s in stamps)
+            _atomic(args.times, lambda p: p.write_text(text))
+    print(
+        f'export {topic} ({frame or "?"} -> {child or "?"}): {len(T)} poses as {args.format} -> {args.out} '
+        f'poses={len(T)} format={args.format}'
+    )
+    return 0
