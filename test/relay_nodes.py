@@ -4,8 +4,12 @@ InvertNode subscribes ``left/image_rect`` (mono8) and publishes
 - ``inverted``: 255 - image, same header (stamp and frame_id) as the input;
 - ``seen``: a std_msgs/Header whose stamp is the node clock (sim time under the runner) at the
   moment the image was handled, frame_id = the input's frame_id.
-Parameter ``offset`` (int, default 0) is added (mod 256) to the inverted pixel values.
+Parameters: ``offset`` (int, default 0) is added (mod 256) to the inverted pixel values;
+``delay_s`` (float, default 0) sleeps in each callback and ``announce`` (bool) prints
+``handled N`` after each image, so a test can interrupt a run part-way.
 """
+
+import time
 
 import numpy as np
 from rclpy.node import Node
@@ -20,6 +24,9 @@ class InvertNode(Node):
     def __init__(self, **kwargs):
         super().__init__('invert', **kwargs)
         self.offset = self.declare_parameter('offset', 0).value
+        self.delay_s = self.declare_parameter('delay_s', 0.0).value
+        self.announce = self.declare_parameter('announce', False).value
+        self.handled = 0
         self.pub = self.create_publisher(Image, 'inverted', 10)
         self.seen = self.create_publisher(Header, 'seen', 10)
         self.create_subscription(Image, 'left/image_rect', self.on_image, qos_profile_sensor_data)
@@ -31,6 +38,11 @@ class InvertNode(Node):
         out.data = ((255 - pixels.astype(np.int64) + self.offset) % 256).astype(np.uint8).tobytes()
         self.pub.publish(out)
         self.seen.publish(Header(stamp=self.get_clock().now().to_msg(), frame_id=msg.header.frame_id))
+        self.handled += 1
+        if self.announce:
+            print(f'handled {self.handled}', flush=True)
+        if self.delay_s:
+            time.sleep(self.delay_s)
 
 
 def main(args=None):

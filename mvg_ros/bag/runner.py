@@ -38,7 +38,17 @@ from typing import Any
 from mvg_ros.bag.io import BagWriter, bag_topics, message_class, msgtype_of, read_messages
 from mvg_ros.errors import BagError
 
-__all__ = ['RunSummary', 'LockstepGraph', 'GraphRunner', 'run_bag', 'recorded_topics', 'EXCLUDED_TOPICS']
+__all__ = [
+    'RunSummary',
+    'LockstepGraph',
+    'GraphRunner',
+    'run_bag',
+    'LiveRecorder',
+    'play_live',
+    'recorded_topics',
+    'sigterm_as_interrupt',
+    'EXCLUDED_TOPICS',
+]
 
 CLOCK_TOPIC = '/clock'
 # Topics every rclpy node has; never recorded.
@@ -399,10 +409,8 @@ class GraphRunner:
 
     def feed(self, topic: str, data: bytes, stamp_ns: int) -> None:
         """Publish /clock = stamp_ns, then the raw message; run the graph until idle."""
-        from builtin_interfaces.msg import Time
-
         self.now_ns = stamp_ns
-        self._clock_pub.publish(self._clock_cls(clock=Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)))
+        self._clock_pub.publish(self._clock_cls(clock=_to_time(stamp_ns)))
         self.fed[topic].publish(data)
         assert self.graph is not None
         try:
@@ -491,3 +499,200 @@ def run_bag(
             if summary.interrupted and progress:
                 print(summary.format(), file=sys.stderr)
     return summary
+
+
+class LiveRecorder:
+    """Records, at the current sim time, node outputs and discovered topics (thread-safe)."""
+
+    def __init__(self, node: Any, writer: BagWriter, ignore: Iterable[str]) -> None:
+        self.node = node
+        self.writer = writer
+        self.now_ns = 0
+        self.ignore = set(ignore) | EXCLUDED_TOPICS | {CLOCK_TOPIC}
+        self._lock = threading.Lock()
+        self._subs: dict[str, Any] = {}
+
+    def add(self, topic: str, cls: Any, qos: Any) -> None:
+        """Subscribe (raw) to ``topic`` unless already recorded or ignored."""
+        if topic in self._subs or topic in self.ignore:
+            return
+        msgtype = msgtype_of(cls)
+
+        def record(data: bytes) -> None:
+            with self._lock:
+                self.writer.write_raw(topic, msgtype, data, self.now_ns)
+
+        self._subs[topic] = self.node.create_subscription(cls, topic, record, qos, raw=True)
+
+    def discover(self, only: Iterable[str] | None = None) -> list[str]:
+        """Subscribe to graph topics not yet recorded (``only``: just these, even if ignored).
+
+        The recorder is best effort if any publisher of the topic is. Returns the topics added.
+        """
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        wanted = None if only is None else set(only)
+        added = []
+        for topic, types in self.node.get_topic_names_and_types():
+            if topic in self._subs or len(types) != 1:
+                continue
+            if (wanted is None and topic in self.ignore) or (wanted is not None and topic not in wanted):
+                continue
+            infos = self.node.get_publishers_info_by_topic(topic)
+            if not infos:
+                continue
+            best_effort = any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos)
+            try:
+                cls = message_class(types[0])
+            except BagError:
+                self.ignore.add(topic)
+                continue
+            qos = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST,
+                depth=1000,
+                reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.VOLATILE,
+            )
+            self.ignore.discard(topic)
+            self.add(topic, cls, qos)
+            added.append(topic)
+        return added
+
+    def set_time(self, stamp_ns: int) -> None:
+        """Sim time stamped on recorded messages from now on."""
+        with self._lock:
+            self.now_ns = stamp_ns
+
+    def counts(self) -> dict[str, int]:
+        """Messages recorded per topic so far."""
+        with self._lock:
+            return dict(self.writer.counts)
+
+
+def play_live(
+    bag: str | Path,
+    out_bag: str | Path,
+    nodes: str | Sequence[str] | None = None,
+    rate: float = 1.0,
+    record: Sequence[str] | None = None,
+    params_file: str | Path | None = None,
+    namespace: str = '/stereo',
+    remaps: Sequence[str] = (),
+    progress: bool = True,
+    extra_parameters: Mapping[str, Any] | None = None,
+    overwrite: bool = False,
+    wait_s: float = 1.0,
+    linger_s: float = 1.0,
+) -> RunSummary:
+    """Publish ``bag`` over DDS at ``rate`` x real time with ``/clock`` (no lockstep), and record.
+
+    Nodes named in ``nodes`` run in this process on a MultiThreadedExecutor (sim time) and their
+    outputs are recorded; nodes in other processes are reached over DDS (loopback by default).
+    Recorded: the in-process nodes' topics, the ``record`` topics, and if neither is given
+    every topic that appears on the graph and is not in the bag. ``wait_s``: discovery time
+    before the first message; ``linger_s``: time to keep recording after the last one.
+    Output log times are the sim time at reception. Not deterministic (real DDS timing).
+    """
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from tqdm import tqdm
+
+    from mvg_ros.errors import ParameterError
+    from mvg_ros.ros.dds import default_to_loopback
+    from mvg_ros.ros.up import create_nodes, parse_node_list
+
+    if not rate > 0:
+        raise ParameterError(f'--rate {rate}: must be > 0')
+    names = parse_node_list(nodes) if nodes else []
+    types_counts = bag_topics(bag)
+    classes = {t: message_class(mt) for t, (mt, _) in sorted(types_counts.items()) if t != CLOCK_TOPIC}
+    summary = RunSummary(str(bag), str(out_bag), names or ['(external)'])
+    default_to_loopback()
+    context = rclpy.Context()
+    rclpy.init(args=[], context=context)
+    graph_nodes: list[Any] = []
+    executor: Any = None
+    spinner: threading.Thread | None = None
+    bar = None
+    start = time.monotonic()
+    try:
+        with (
+            sigterm_as_interrupt(),
+            BagWriter(out_bag, keep_partial=True, overwrite=overwrite) as writer,
+        ):
+            try:
+                graph_nodes = create_nodes(
+                    names, context, namespace, params_file, remaps, extra_parameters, True
+                )
+                feeder = rclpy.create_node('mvg_ros_bag_player', context=context)
+                graph_nodes.append(feeder)
+                recorder_node = rclpy.create_node('mvg_ros_bag_recorder', context=context)
+                graph_nodes.append(recorder_node)
+                recorder = LiveRecorder(recorder_node, writer, ignore=classes)
+                for topic, (cls, qos) in sorted(recorded_topics(graph_nodes[:-2]).items()):
+                    recorder.add(topic, cls, qos)
+                wanted = list(record or [])
+                if not names and not wanted:
+                    recorder_node.create_timer(0.2, recorder.discover)
+                qos = QoSProfile(
+                    history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE
+                )
+                pubs = {t: feeder.create_publisher(cls, t, qos) for t, cls in classes.items()}
+                clock_pub = feeder.create_publisher(Clock, CLOCK_TOPIC, qos)
+                executor = MultiThreadedExecutor(context=context)
+                for node in graph_nodes:
+                    executor.add_node(node)
+                spinner = threading.Thread(target=executor.spin, daemon=True)
+                spinner.start()
+                deadline = time.monotonic() + wait_s
+                while wanted and time.monotonic() < deadline:  # explicit topics: wait for publishers
+                    for topic in recorder.discover(only=wanted):
+                        wanted.remove(topic)
+                    time.sleep(0.05)
+                if wanted:
+                    raise BagError(f'--record {", ".join(wanted)}: no publisher seen within {wait_s} s')
+                time.sleep(max(0.0, deadline - time.monotonic()))
+                total = sum(n for t, (_, n) in types_counts.items() if t in classes)
+                bar = tqdm(
+                    total=total, unit='msg', desc='live', file=sys.stderr, disable=not progress, leave=False
+                )
+                wall0 = None
+                for msg in read_messages(bag, topics=sorted(classes)):
+                    if wall0 is None:
+                        wall0, bag0 = time.monotonic(), msg.stamp_ns
+                    delay = wall0 + (msg.stamp_ns - bag0) / 1e9 / rate - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                    recorder.set_time(msg.stamp_ns)
+                    clock_pub.publish(Clock(clock=_to_time(msg.stamp_ns)))
+                    pubs[msg.topic].publish(msg.data)
+                    summary.messages_in[msg.topic] = summary.messages_in.get(msg.topic, 0) + 1
+                    bar.update()
+                time.sleep(linger_s)
+            except KeyboardInterrupt:
+                summary.interrupted = True
+                raise
+            finally:
+                if bar is not None:
+                    bar.close()
+                if executor is not None:
+                    executor.shutdown(timeout_sec=1.0)
+                if spinner is not None:
+                    spinner.join(timeout=2.0)
+                summary.messages_out = dict(writer.counts)
+    finally:
+        for node in graph_nodes:
+            node.destroy_node()
+        context.try_shutdown()
+        summary.wall_s = time.monotonic() - start
+        if summary.interrupted and progress:
+            print(summary.format(), file=sys.stderr)
+    return summary
+
+
+def _to_time(stamp_ns: int) -> Any:
+    from builtin_interfaces.msg import Time
+
+    return Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)

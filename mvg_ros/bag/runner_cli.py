@@ -1,0 +1,74 @@
+"""`mvg-ros run BAG --out OUT_BAG`: replay a bag through nodes (lockstep, sim time) or live over DDS.
+
+Default (lockstep): the nodes run in this process on one private context; the output bag is
+deterministic (same bag -> byte-identical output). ``--live``: the bag is published over DDS at
+``--rate`` x real time with ``/clock`` for nodes in this process (``--nodes``) or in others
+(e.g. ``mvg-ros up``); the output bag holds what was received, stamped with sim time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from mvg_ros.ros.up import DEFAULT_NODES
+
+__all__ = ['add_arguments', 'run']
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `mvg-ros run`."""
+    parser.add_argument('bag', metavar='BAG', help='input bag (rosbag2 dir, .mcap, .db3 or ROS 1 .bag)')
+    parser.add_argument('--out', required=True, metavar='OUT_BAG', help='output rosbag2 directory (MCAP)')
+    parser.add_argument('--params', metavar='FILE.yaml', help='ROS 2 parameter file for the nodes')
+    parser.add_argument(
+        '--nodes',
+        default=None,
+        help=f'comma-separated registry names or module:Class (default {DEFAULT_NODES}; --live: none)',
+    )
+    parser.add_argument('--namespace', default='/stereo', help='namespace of the nodes (default /stereo)')
+    parser.add_argument('--remap', action='append', default=[], metavar='FROM:=TO', help='topic remapping')
+    parser.add_argument('--overwrite', action='store_true', help='replace an existing output bag')
+    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+    live = parser.add_argument_group('live mode')
+    live.add_argument('--live', action='store_true', help='publish over DDS in real time (no lockstep)')
+    live.add_argument('--rate', type=float, default=1.0, help='--live: playback rate factor (default 1.0)')
+    live.add_argument(
+        '--record',
+        action='append',
+        default=[],
+        metavar='TOPIC',
+        help='--live: also record this topic (default without --nodes: every topic not in the bag)',
+    )
+    live.add_argument('--wait', type=float, default=1.0, help='--live: discovery seconds before playing')
+    live.add_argument('--linger', type=float, default=1.0, help='--live: seconds recorded after the end')
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the replay, print the summary; 0 on success."""
+    from mvg_ros.bag.runner import play_live, run_bag
+
+    common = dict(
+        params_file=args.params,
+        namespace=args.namespace,
+        remaps=args.remap,
+        progress=not args.no_progress,
+        overwrite=args.overwrite,
+    )
+    if args.live:
+        summary = play_live(
+            args.bag,
+            args.out,
+            nodes=args.nodes,
+            rate=args.rate,
+            record=args.record,
+            wait_s=args.wait,
+            linger_s=args.linger,
+            **common,
+        )
+    else:
+        if args.record or args.rate != 1.0:
+            print('mvg-ros run: --rate/--record only apply with --live; ignored', file=sys.stderr)
+        summary = run_bag(args.bag, args.out, args.nodes or DEFAULT_NODES, **common)
+    print(summary.format())
+    return 0

@@ -1,0 +1,102 @@
+"""Spawn processes ONLY inside a private network namespace (the only way tests start DDS graphs).
+
+``unshare -n sh -c 'ip link set lo up; exec CMD'`` gives the command its own network stack with
+just a loopback interface: DDS discovery and traffic of everything it starts (it and its
+children share the namespace) can never leave it, nor meet another test run or a robot.
+If the machine does not permit ``unshare -n`` (no root / no user namespaces), the calling test
+is skipped with the reason.
+
+Usage in a test::
+
+    from netns import popen_in_netns, run_in_netns
+    proc = run_in_netns([sys.executable, '-m', 'mvg_ros.cli', 'run', ...], timeout=60)
+
+Children get the test's environment (conftest sets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and
+a random ROS_DOMAIN_ID) plus this folder on PYTHONPATH so ``relay_nodes:InvertNode`` imports.
+"""
+
+import functools
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import pytest
+
+__all__ = [
+    'netns_available',
+    'require_netns',
+    'netns_command',
+    'child_env',
+    'popen_in_netns',
+    'run_in_netns',
+    'python_cmd',
+]
+
+TEST_DIR = Path(__file__).resolve().parent
+_SETUP = 'ip link set lo up && exec "$@"'
+
+
+@functools.cache
+def netns_available() -> tuple[bool, str]:
+    """(True, '') if ``unshare -n`` works here, else (False, why)."""
+    for tool in ('unshare', 'ip'):
+        if shutil.which(tool) is None:
+            return False, f'{tool} not found on PATH'
+    try:
+        proc = subprocess.run(
+            netns_command(['true']), capture_output=True, text=True, timeout=20, check=False
+        )
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return False, f'unshare -n failed: {exc}'
+    if proc.returncode != 0:
+        return False, f'unshare -n not permitted here: {proc.stderr.strip() or proc.returncode}'
+    return True, ''
+
+
+def require_netns() -> None:
+    """Skip the calling test if a private network namespace cannot be created."""
+    ok, why = netns_available()
+    if not ok:
+        pytest.skip(f'multi-process DDS tests need a private network namespace: {why}')
+
+
+def netns_command(cmd: Sequence[str]) -> list[str]:
+    """argv running ``cmd`` in a fresh network namespace with loopback up (exec: same PID)."""
+    return ['unshare', '-n', 'sh', '-c', _SETUP, 'sh', *map(str, cmd)]
+
+
+def child_env(**extra: str) -> dict[str, str]:
+    """The test environment for a child, with test/ prepended to PYTHONPATH."""
+    env = dict(os.environ)
+    env['PYTHONPATH'] = os.pathsep.join(p for p in (str(TEST_DIR), env.get('PYTHONPATH', '')) if p)
+    env['PYTHONUNBUFFERED'] = '1'
+    env.update(extra)
+    return env
+
+
+def popen_in_netns(cmd: Sequence[str], **kwargs) -> subprocess.Popen:
+    """Start ``cmd`` in its own network namespace (skips the test if impossible).
+
+    The returned process *is* the command (``unshare`` and ``sh`` exec it), so
+    ``proc.send_signal(signal.SIGINT)`` reaches it directly.
+    """
+    require_netns()
+    kwargs.setdefault('env', child_env())
+    return subprocess.Popen(netns_command(cmd), **kwargs)
+
+
+def run_in_netns(cmd: Sequence[str], timeout: float = 60, **kwargs) -> subprocess.CompletedProcess:
+    """Run ``cmd`` to completion in its own network namespace; output captured as text."""
+    require_netns()
+    kwargs.setdefault('env', child_env())
+    kwargs.setdefault('capture_output', True)
+    kwargs.setdefault('text', True)
+    return subprocess.run(netns_command(cmd), timeout=timeout, check=False, **kwargs)
+
+
+def python_cmd(*args: str) -> list[str]:
+    """``[python, *args]`` with the interpreter running the tests (the project's venv)."""
+    return [sys.executable, *args]

@@ -1,0 +1,188 @@
+"""The lockstep bag runner over a generated bag, with a trivial node whose outputs are checked."""
+
+import signal
+import subprocess
+
+import numpy as np
+import pytest
+from netns import popen_in_netns, python_cmd
+from sensor_msgs.msg import CameraInfo, Image
+from std_msgs.msg import String
+
+from mvg_ros.bag.io import BagWriter, deserialize, read_messages
+from mvg_ros.bag.runner import run_bag
+from mvg_ros.cli import main as cli_main
+from mvg_ros.errors import BagError, ParameterError
+
+WIDTH, HEIGHT = 7, 5  # odd width on purpose
+T0_NS = 1_700_000_000_000_000_000
+PERIOD_NS = 100_000_000
+HEADER_OFFSET_NS = 1234  # header stamps differ from log times, so the two can be told apart
+NODE = 'relay_nodes:InvertNode'
+
+
+def _pixels(i):
+    return ((np.arange(HEIGHT * WIDTH) * 7 + 31 * i) % 256).astype(np.uint8).reshape(HEIGHT, WIDTH)
+
+
+def _stamp_ns(stamp):
+    return stamp.sec * 10**9 + stamp.nanosec
+
+
+def make_bag(path, n=6, topic='/stereo/left/image_rect'):
+    """n mono8 images on ``topic`` + camera_info + an unrelated String topic."""
+    with BagWriter(path, keep_partial=False) as writer:
+        for i in range(n):
+            log_ns = T0_NS + i * PERIOD_NS
+            img = Image(height=HEIGHT, width=WIDTH, encoding='mono8', step=WIDTH)
+            img.header.stamp.sec, img.header.stamp.nanosec = divmod(log_ns - HEADER_OFFSET_NS, 10**9)
+            img.header.frame_id = 'cam_left'
+            img.data = _pixels(i).tobytes()
+            writer.write(topic, img, log_ns)
+            writer.write(
+                topic.rsplit('/', 1)[0] + '/camera_info', CameraInfo(width=WIDTH, height=HEIGHT), log_ns
+            )
+            writer.write('/other', String(data=f'x{i}'), log_ns + 1)
+    return path
+
+
+@pytest.fixture
+def bag(tmp_path):
+    return make_bag(tmp_path / 'in')
+
+
+def outputs(path):
+    """topic -> list of (log_ns, message)."""
+    out = {}
+    for m in read_messages(path):
+        out.setdefault(m.topic, []).append((m.stamp_ns, deserialize(m.data, m.msgtype)))
+    return out
+
+
+def check_inverted(records, offset=0, n=6):
+    assert len(records) == n
+    for i, (log_ns, img) in enumerate(records):
+        assert log_ns == T0_NS + i * PERIOD_NS  # recorded at the sim time of its input
+        assert _stamp_ns(img.header.stamp) == log_ns - HEADER_OFFSET_NS  # header copied from input
+        assert img.header.frame_id == 'cam_left'
+        assert (img.height, img.width, img.encoding) == (HEIGHT, WIDTH, 'mono8')
+        got = np.frombuffer(img.data, np.uint8).reshape(HEIGHT, WIDTH)
+        want = ((255 - _pixels(i).astype(int) + offset) % 256).astype(np.uint8)
+        np.testing.assert_array_equal(got, want)
+
+
+def test_output_content_stamps_and_sim_time(bag, tmp_path):
+    summary = run_bag(bag, tmp_path / 'out', [NODE], progress=False)
+    out = outputs(tmp_path / 'out')
+    assert set(out) == {'/stereo/inverted', '/stereo/seen'}
+    check_inverted(out['/stereo/inverted'])
+    # The node's clock is driven by /clock = the bag log time published before each message.
+    for i, (log_ns, header) in enumerate(out['/stereo/seen']):
+        assert _stamp_ns(header.stamp) == T0_NS + i * PERIOD_NS == log_ns
+    assert summary.messages_in == {'/stereo/left/image_rect': 6}
+    assert summary.skipped == {'/stereo/left/camera_info': 6, '/other': 6}
+    assert summary.messages_out == {'/stereo/inverted': 6, '/stereo/seen': 6}
+    assert summary.lost == {}
+    assert 'messages_in=6 messages_out=12 lost=0' in summary.format()
+
+
+def test_namespace_and_remaps(tmp_path):
+    bag = make_bag(tmp_path / 'in', topic='/cam/left/image_rect')
+    run_bag(
+        bag,
+        tmp_path / 'out',
+        NODE,
+        namespace='/robot',
+        remaps=['left/image_rect:=/cam/left/image_rect', 'inverted:=/results/inverted'],
+        progress=False,
+    )
+    out = outputs(tmp_path / 'out')
+    assert set(out) == {'/results/inverted', '/robot/seen'}
+    check_inverted(out['/results/inverted'])
+
+
+def test_params_file_and_extra_parameters(bag, tmp_path):
+    params = tmp_path / 'params.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    offset: 3\n')
+    run_bag(bag, tmp_path / 'a', NODE, params_file=params, progress=False)
+    check_inverted(outputs(tmp_path / 'a')['/stereo/inverted'], offset=3)
+    run_bag(bag, tmp_path / 'b', NODE, params_file=params, extra_parameters={'offset': 100}, progress=False)
+    check_inverted(outputs(tmp_path / 'b')['/stereo/inverted'], offset=100)
+
+
+def test_two_runs_give_byte_identical_bags(tmp_path):
+    bag = make_bag(tmp_path / 'in', n=40)
+    run_bag(bag, tmp_path / 'a' / 'out', NODE, progress=False)
+    run_bag(bag, tmp_path / 'b' / 'out', NODE, progress=False)
+    files_a = sorted(p.name for p in (tmp_path / 'a' / 'out').iterdir())
+    assert files_a == sorted(p.name for p in (tmp_path / 'b' / 'out').iterdir())
+    assert 'out.mcap' in files_a
+    for name in files_a:
+        assert (tmp_path / 'a' / 'out' / name).read_bytes() == (tmp_path / 'b' / 'out' / name).read_bytes(), (
+            name
+        )
+
+
+def test_error_paths(bag, tmp_path):
+    with pytest.raises(BagError, match='no such bag'):
+        run_bag(tmp_path / 'missing', tmp_path / 'o1', NODE, progress=False)
+    with pytest.raises(ParameterError, match="unknown node 'nosuch'"):
+        run_bag(bag, tmp_path / 'o2', 'nosuch', progress=False)
+    with pytest.raises(ParameterError, match='cannot load relay_nodes:Nope'):
+        run_bag(bag, tmp_path / 'o3', 'relay_nodes:Nope', progress=False)
+    with pytest.raises(ParameterError, match="--remap 'inverted': expected from:=to"):
+        run_bag(bag, tmp_path / 'o4', NODE, remaps=['inverted'], progress=False)
+    with pytest.raises(ParameterError, match='--params .*nofile.yaml: no such file'):
+        run_bag(bag, tmp_path / 'o5', NODE, params_file=tmp_path / 'nofile.yaml', progress=False)
+    (tmp_path / 'exists').mkdir()
+    with pytest.raises(BagError, match='exists already'):
+        run_bag(bag, tmp_path / 'exists', NODE, progress=False)
+
+
+def test_cli_errors_are_one_line(bag, tmp_path, capsys):
+    assert cli_main(['run', str(tmp_path / 'missing'), '--out', str(tmp_path / 'o')]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count('\n') == 0 and 'no such bag' in err
+    assert cli_main(['run', str(bag), '--out', str(tmp_path / 'o'), '--nodes', 'nosuch']) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count('\n') == 0 and "unknown node 'nosuch'" in err
+
+
+def test_cli_run_prints_summary(bag, tmp_path, capsys):
+    assert cli_main(['run', str(bag), '--out', str(tmp_path / 'o'), '--nodes', NODE, '--no-progress']) == 0
+    assert 'messages_in=6 messages_out=12 lost=0' in capsys.readouterr().out
+    check_inverted(outputs(tmp_path / 'o')['/stereo/inverted'])
+
+
+@pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+def test_signal_leaves_readable_bag(tmp_path, signum):
+    n = 200
+    bag = make_bag(tmp_path / 'in', n=n)
+    params = tmp_path / 'slow.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    delay_s: 0.05\n    announce: true\n')
+    out = tmp_path / 'out'
+    cmd = python_cmd('-m', 'mvg_ros.cli', 'run', str(bag), '--out', str(out), '--nodes', NODE)
+    proc = popen_in_netns(
+        [*cmd, '--params', str(params), '--no-progress'],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        for line in proc.stdout:  # wait until the node has handled a few images
+            if line.startswith('handled 5'):
+                break
+        else:
+            pytest.fail(f'runner ended early: {proc.wait()} {proc.stderr.read()}')
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert 'interrupted' in err
+    records = outputs(out)['/stereo/inverted']
+    assert 4 <= len(records) < n  # the 5th may still be in flight when the signal lands
+    check_inverted(records, n=len(records))  # every message before the signal is there, intact
+    assert not any(p.name.startswith('.') for p in tmp_path.iterdir()), 'partial staging left behind'
