@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from decimal import Decimal
 from pathlib import Path
 
 import numpy as np
@@ -332,16 +333,19 @@ def read_trajectory(path: Path) -> tuple[IntArray | None, FloatArray]:
     if not path.is_file():
         raise DatasetError(f'{path}: trajectory file missing')
     rows = []
+    stamp_text = []
     for lineno, line in enumerate(path.read_text().splitlines(), start=1):
         s = line.strip()
         if not s or s.startswith('#'):
             continue
+        words = s.replace(',', ' ').split()
         try:
-            rows.append([float(v) for v in s.replace(',', ' ').split()])
+            rows.append([float(v) for v in words])
         except ValueError as exc:
             raise DatasetError(f'{path}:{lineno}: non-numeric value: {exc}') from exc
         if len(rows[-1]) not in (8, 12) or len(rows[-1]) != len(rows[0]):
             raise DatasetError(f'{path}:{lineno}: {len(rows[-1])} columns; TUM has 8, KITTI 12 on every line')
+        stamp_text.append(words[0])
     if not rows:
         raise DatasetError(f'{path}: no poses')
     arr = np.array(rows)
@@ -351,7 +355,9 @@ def read_trajectory(path: Path) -> tuple[IntArray | None, FloatArray]:
         T = np.tile(np.eye(4), (len(arr), 1, 1))
         T[:, :3, :] = arr.reshape(-1, 3, 4)
         return None, T
-    stamps = np.array([round(t * 1e9) for t in arr[:, 0]], dtype=np.int64)
+    # exact decimal seconds -> int ns (float64 seconds lose ~100 ns at epoch-sized stamps)
+    ns = [int((Decimal(t) * 1_000_000_000).to_integral_value()) for t in stamp_text]
+    stamps = np.array(ns, dtype=np.int64)
     T = np.stack([T_from_quat(r[1:4], r[4:8]) for r in arr])
     return stamps, T
 
