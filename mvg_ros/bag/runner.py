@@ -510,11 +510,11 @@ class LiveRecorder:
         self.now_ns = 0
         self.ignore = set(ignore) | EXCLUDED_TOPICS | {CLOCK_TOPIC}
         self._lock = threading.Lock()
-        self._subs: dict[str, Any] = {}
+        self.subs: dict[str, Any] = {}
 
     def add(self, topic: str, cls: Any, qos: Any) -> None:
         """Subscribe (raw) to ``topic`` unless already recorded or ignored."""
-        if topic in self._subs or topic in self.ignore:
+        if topic in self.subs or topic in self.ignore:
             return
         msgtype = msgtype_of(cls)
 
@@ -522,7 +522,7 @@ class LiveRecorder:
             with self._lock:
                 self.writer.write_raw(topic, msgtype, data, self.now_ns)
 
-        self._subs[topic] = self.node.create_subscription(cls, topic, record, qos, raw=True)
+        self.subs[topic] = self.node.create_subscription(cls, topic, record, qos, raw=True)
 
     def discover(self, only: Iterable[str] | None = None) -> list[str]:
         """Subscribe to graph topics not yet recorded (``only``: just these, even if ignored).
@@ -534,7 +534,7 @@ class LiveRecorder:
         wanted = None if only is None else set(only)
         added = []
         for topic, types in self.node.get_topic_names_and_types():
-            if topic in self._subs or len(types) != 1:
+            if topic in self.subs or len(types) != 1:
                 continue
             if (wanted is None and topic in self.ignore) or (wanted is not None and topic not in wanted):
                 continue
@@ -590,7 +590,9 @@ def play_live(
     outputs are recorded; nodes in other processes are reached over DDS (loopback by default).
     Recorded: the in-process nodes' topics, the ``record`` topics, and if neither is given
     every topic that appears on the graph and is not in the bag. ``wait_s``: discovery time
-    before the first message; ``linger_s``: time to keep recording after the last one.
+    before the first message (with ``record``: at most that long, playback starts once the
+    recorded topics have publishers and every discovered endpoint is matched; BagError if a
+    recorded topic has no publisher by then); ``linger_s``: recording time after the last one.
     Output log times are the sim time at reception. Not deterministic (real DDS timing).
     """
     import rclpy
@@ -653,7 +655,11 @@ def play_live(
                     time.sleep(0.05)
                 if wanted:
                     raise BagError(f'--record {", ".join(wanted)}: no publisher seen within {wait_s} s')
-                time.sleep(max(0.0, deadline - time.monotonic()))
+                if record:  # everything discovered so far must be matched before playing
+                    while not _all_matched(feeder, pubs, recorder) and time.monotonic() < deadline:
+                        time.sleep(0.05)
+                else:  # nobody to wait for in particular: give discovery the full time
+                    time.sleep(max(0.0, deadline - time.monotonic()))
                 total = sum(n for t, (_, n) in types_counts.items() if t in classes)
                 bar = tqdm(
                     total=total, unit='msg', desc='live', file=sys.stderr, disable=not progress, leave=False
@@ -690,6 +696,15 @@ def play_live(
         if summary.interrupted and progress:
             print(summary.format(), file=sys.stderr)
     return summary
+
+
+def _all_matched(feeder: Any, pubs: Mapping[str, Any], recorder: LiveRecorder) -> bool:
+    """Every subscriber of a played topic and every publisher of a recorded one is matched."""
+    if any(pub.get_subscription_count() < feeder.count_subscribers(topic) for topic, pub in pubs.items()):
+        return False
+    return all(
+        sub.get_publisher_count() >= recorder.node.count_publishers(t) for t, sub in recorder.subs.items()
+    )
 
 
 def _to_time(stamp_ns: int) -> Any:

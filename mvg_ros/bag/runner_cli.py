@@ -40,7 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar='TOPIC',
         help='--live: also record this topic (default without --nodes: every topic not in the bag)',
     )
-    live.add_argument('--wait', type=float, default=1.0, help='--live: discovery seconds before playing')
+    live.add_argument(
+        '--wait',
+        type=float,
+        default=1.0,
+        help='--live: discovery seconds before playing (with --record: at most, until those are matched)',
+    )
     live.add_argument('--linger', type=float, default=1.0, help='--live: seconds recorded after the end')
 
 

@@ -1,0 +1,89 @@
+"""Multi-process graph in a private network namespace: `mvg-ros up` relays what `run --live` plays.
+
+One netns holds a driver that starts ``mvg-ros up --nodes relay_nodes:InvertNode --use-sim-time``
+(process 1), then ``mvg-ros run BAG --live --record ...`` (process 2, plays the bag with /clock
+and records the relayed topics), then stops process 1 with SIGTERM.
+"""
+
+import json
+import textwrap
+
+import numpy as np
+from netns import python_cmd, run_in_netns
+from test_runner import HEADER_OFFSET_NS, NODE, PERIOD_NS, T0_NS, _pixels, _stamp_ns, make_bag, outputs
+
+from mvg_ros.bag.io import read_messages
+from mvg_ros.bag.runner import play_live
+
+N = 8
+
+DRIVER = textwrap.dedent(
+    """
+    import json, signal, subprocess, sys
+    py, bag, out, node = sys.argv[1:5]
+    cli = [py, '-m', 'mvg_ros.cli']
+    up = subprocess.Popen(cli + ['up', '--nodes', node, '--use-sim-time'], stderr=subprocess.PIPE, text=True)
+    ready = False
+    for line in up.stderr:  # wait until the node exists
+        if 'running /stereo/invert' in line:
+            ready = True
+            break
+    live = subprocess.run(
+        cli + ['run', bag, '--live', '--out', out, '--record', '/stereo/inverted', '--record',
+               '/stereo/seen', '--wait', '20', '--linger', '1', '--rate', '2', '--no-progress'],
+        capture_output=True, text=True, timeout=60)
+    up.send_signal(signal.SIGTERM)
+    up_rc = up.wait(timeout=20)
+    print(json.dumps({'ready': ready, 'live_rc': live.returncode, 'live_out': live.stdout,
+                      'live_err': live.stderr, 'up_rc': up_rc, 'up_err': up.stderr.read()}))
+    """
+)
+
+
+def test_node_in_other_process_receives_and_republishes(tmp_path):
+    bag = make_bag(tmp_path / 'in', n=N)
+    driver = tmp_path / 'driver.py'
+    driver.write_text(DRIVER)
+    out = tmp_path / 'out'
+    proc = run_in_netns(python_cmd(str(driver), python_cmd()[0], str(bag), str(out), NODE), timeout=90)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result['ready'], result['up_err']
+    assert result['live_rc'] == 0, result['live_err']
+    assert result['up_rc'] == 0 and 'stopped' in result['up_err'], result['up_err']
+
+    records = outputs(out)
+    inverted = records['/stereo/inverted']
+    assert len(inverted) == N, result['live_out']
+    sent_log_ns = [T0_NS + i * PERIOD_NS for i in range(N)]
+    bag_log_ns = {m.stamp_ns for m in read_messages(bag)}
+    for log_ns, img in inverted:
+        i = (_stamp_ns(img.header.stamp) + HEADER_OFFSET_NS - T0_NS) // PERIOD_NS  # which input
+        assert _stamp_ns(img.header.stamp) == sent_log_ns[i] - HEADER_OFFSET_NS
+        got = np.frombuffer(img.data, np.uint8).reshape(img.height, img.width)
+        np.testing.assert_array_equal(got, 255 - _pixels(i))
+        assert log_ns in bag_log_ns and log_ns >= sent_log_ns[i]  # recorded at a sim time of the bag
+    assert sorted(_stamp_ns(img.header.stamp) for _, img in inverted) == [
+        t - HEADER_OFFSET_NS for t in sent_log_ns
+    ]
+    # The other process's clock followed /clock: its stamps are bag log times, not wall time.
+    seen = [_stamp_ns(h.stamp) for _, h in records['/stereo/seen']]
+    assert len(seen) == N and set(seen) <= bag_log_ns, seen
+
+
+def test_live_with_in_process_nodes(tmp_path):
+    # One process, DDS on loopback (conftest): the nodes run on a MultiThreadedExecutor.
+    bag = make_bag(tmp_path / 'in', n=N)
+    summary = play_live(
+        bag, tmp_path / 'out', nodes=[NODE], rate=4.0, wait_s=0.5, linger_s=0.5, progress=False
+    )
+    assert summary.messages_in['/stereo/left/image_rect'] == N
+    inverted = outputs(tmp_path / 'out')['/stereo/inverted']
+    assert len(inverted) == N
+    stamps = [_stamp_ns(img.header.stamp) for _, img in inverted]
+    assert sorted(stamps) == [T0_NS + i * PERIOD_NS - HEADER_OFFSET_NS for i in range(N)]
+    for log_ns, img in inverted:
+        i = (_stamp_ns(img.header.stamp) + HEADER_OFFSET_NS - T0_NS) // PERIOD_NS
+        got = np.frombuffer(img.data, np.uint8).reshape(img.height, img.width)
+        np.testing.assert_array_equal(got, 255 - _pixels(i))
+        assert log_ns >= T0_NS + i * PERIOD_NS  # recorded at (or after) the sim time of its input
