@@ -584,8 +584,16 @@ _CSS = (
 )
 
 
-def write_html(report: Report, out: Path, ascii_ply: bool = False) -> list[str]:
+def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: bool = False) -> list[str]:
     """Write index.html, the PNGs and the PLY files of report into out; return the file names."""
+    n_figures = (
+        bool(report.strip)
+        + bool(report.trajectories)
+        + bool(report.errors)
+        + len(report.clouds)
+        + (0 if 'diagnostics' in report.missing else len(report.diagnostics))
+    )
+    bar = tqdm(total=n_figures, desc='inspect: figures', unit='fig', disable=not progress, file=sys.stderr)
     t0 = report.t0_ns
     files: list[str] = []
     parts = [
@@ -643,6 +651,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False) -> list[str]:
         titles = [f't = {(s - t0) * 1e-9:.2f} s' for s in report.strip_stamps_ns]
         size = plots.plot_image_strip(report.strip, titles, out / 'frames.png')
         files.append('frames.png')
+        bar.update(1)
         parts.append(
             f'<p>Columns: messages of {html.escape(report.strip_ref)} at the chosen frames; other rows '
             'show the message with the nearest header stamp (within half a frame period).</p>'
@@ -656,6 +665,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False) -> list[str]:
         traj = {t: ((ts - t0) * 1e-9, xyz) for t, (ts, xyz) in report.trajectories.items()}
         size = plots.plot_trajectories(traj, out / 'trajectory.png')
         files.append('trajectory.png')
+        bar.update(1)
         parts.append(_img('trajectory.png', size, 'trajectory from above and height over time'))
     else:
         parts.append(_missing(report.missing['trajectory']))
@@ -665,6 +675,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False) -> list[str]:
         errs = {t: ((ts - t0) * 1e-9, e) for t, (ts, e) in report.errors.items()}
         size = plots.plot_errors(errs, out / 'error.png', title=f'Position error against {report.gt_label}')
         files.append('error.png')
+        bar.update(1)
         parts.append(f'<p>{html.escape(report.error_note)}.</p>')
         parts.append(
             _table(
@@ -696,6 +707,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False) -> list[str]:
                     c.xyz, c.rgb, out / f'{base}.png', title, optical=c.optical, frame=c.frame_id
                 )
                 files.append(f'{base}.png')
+                bar.update(1)
                 parts.append(_img(f'{base}.png', size, title))
     else:
         parts.append(_missing(report.missing['clouds']))
@@ -711,6 +723,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False) -> list[str]:
             fname = f'diagnostics_{k}.png'
             size = plots.plot_diagnostics(name, series, levels, out / fname)
             files.append(fname)
+            bar.update(1)
             parts.append(f'<h3>{html.escape(name)}</h3>' + _img(fname, size, f'diagnostics {name}'))
     else:
         parts.append(_missing(report.missing['diagnostics']))
@@ -718,6 +731,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False) -> list[str]:
         f'<p><small>Written by mvg-ros inspect at {time.strftime("%Y-%m-%d %H:%M:%S %Z")}; times are '
         'seconds since the first stamp of the bag.</small></p></body></html>'
     )
+    bar.close()
     (out / 'index.html').write_text('\n'.join(parts), encoding='utf-8')
     return ['index.html', *files]
 
@@ -732,7 +746,11 @@ def _install(tmp: Path, out: Path) -> None:
 
 
 def write_report(
-    report: Report, out: str | Path, rerun: str | Path | None = None, ascii_ply: bool = False
+    report: Report,
+    out: str | Path,
+    rerun: str | Path | None = None,
+    ascii_ply: bool = False,
+    progress: bool = False,
 ) -> list[str]:
     """Write the report to out (and a Rerun recording); all or nothing."""
     out = Path(out)
@@ -745,7 +763,7 @@ def write_report(
     tmp.chmod(0o777 & ~umask)
     rrd_tmp = None
     try:
-        files = write_html(report, tmp, ascii_ply=ascii_ply)
+        files = write_html(report, tmp, ascii_ply=ascii_ply, progress=progress)
         if rerun is not None:
             from mvg_ros.report.rerun_export import write_rrd
 
@@ -904,7 +922,7 @@ def run(args: argparse.Namespace) -> int:
         if args.live:
             record_live(bag, args.duration, args.topics, progress=progress)
         report = build_report(bag, frames=args.frames, max_dt_ms=args.max_dt_ms, progress=progress)
-        files = write_report(report, args.out, rerun=args.rerun, ascii_ply=args.ascii_ply)
+        files = write_report(report, args.out, rerun=args.rerun, ascii_ply=args.ascii_ply, progress=progress)
     shown = [
         s
         for s in ('offsets', 'frames', 'trajectory', 'error', 'clouds', 'diagnostics')

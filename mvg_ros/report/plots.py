@@ -116,7 +116,7 @@ def plot_image_strip(
         top=0.93,
         bottom=0.03,
         wspace=0.05,
-        hspace=0.3,
+        hspace=0.15,
     )
     units = {'disparity': 'disparity [px]', 'depth': 'depth [m]', 'gray': 'intensity'}
     for i, row in enumerate(rows):
@@ -167,9 +167,7 @@ def colorize(values: np.ndarray, lo: float, hi: float, cmap: str = 'turbo') -> n
 
 
 def _cmap(name: str) -> Colormap:
-    cmap = colormaps[name].copy()
-    cmap.set_bad('0.6')
-    return cmap
+    return colormaps[name].with_extremes(bad='0.6')
 
 
 def plot_trajectories(
@@ -212,7 +210,7 @@ def plot_errors(
     ax = fig.add_subplot(1, 1, 1)
     for label, (t_s, err_m) in errors.items():
         rmse = float(np.sqrt(np.mean(np.square(err_m)))) if err_m.size else float('nan')
-        ax.plot(t_s, err_m, '-', linewidth=1.5, label=f'{label} (RMSE {rmse:.3f} m)')
+        ax.plot(t_s, err_m, '-', linewidth=1.5, label=f'{label} (RMSE {rmse:.3g} m)')
     ax.set_xlabel('time since first stamp [s]')
     ax.set_ylabel('position error [m]')
     ax.set_ylim(bottom=0.0)
@@ -223,20 +221,14 @@ def plot_errors(
     return _save(fig, path)
 
 
-def _scatter(
-    ax: Axes,
-    a: np.ndarray,
-    b: np.ndarray,
-    colours: np.ndarray | None,
-    depth: np.ndarray,
-    fig: Figure,
-    depth_label: str,
-) -> None:
-    if colours is not None:
-        ax.scatter(a, b, c=colours / 255.0, s=1.0, marker='.', linewidths=0)
+def _scatter(ax: Axes, a: np.ndarray, b: np.ndarray, colour: np.ndarray, fig: Figure, label: str) -> None:
+    """Scatter a, b coloured by RGB uint8 (N,3) or by a value (N,) with a colour bar labelled label."""
+    size = float(np.clip(120000.0 / max(a.size, 1), 0.5, 12.0))  # marker area [pt^2] ~ axes area / points
+    if colour.ndim == 2:
+        ax.scatter(a, b, c=colour / 255.0, s=size, marker='o', linewidths=0)
     else:
-        sc = ax.scatter(a, b, c=depth, cmap='viridis_r', s=1.0, marker='.', linewidths=0)
-        fig.colorbar(sc, ax=ax, label=depth_label)
+        sc = ax.scatter(a, b, c=colour, cmap='viridis_r', s=size, marker='o', linewidths=0)
+        fig.colorbar(sc, ax=ax, label=label)
 
 
 def plot_cloud_views(
@@ -247,10 +239,12 @@ def plot_cloud_views(
     optical: bool = True,
     frame: str = '',
 ) -> tuple[int, int]:
-    """A point cloud (metres) from above and from the camera, points coloured by rgb or by range.
+    """A point cloud (metres) from above (orthographic, equal axes) and from the camera (pinhole).
 
-    optical=True: camera optical frame (x right, y down, z forward): above = (x, z), camera = (x, -y).
-    optical=False: REP-103 body frame (x forward, y left, z up): above = (-y, x), camera = (-y, z).
+    optical=True: camera optical frame (x right, y down, z forward); optical=False: REP-103 body
+    frame (x forward, y left, z up). From above: right vs forward, coloured by rgb if given, else
+    by height. From the camera: right/forward vs up/forward (tangent of the viewing angle) for the
+    points in front, coloured by forward distance, so the view reads like a depth image.
     """
     pts = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
     keep = np.isfinite(pts).all(axis=1)
@@ -264,24 +258,29 @@ def plot_cloud_views(
         colours = None if colours is None else colours[pick]
     if optical:
         right, up, fwd = pts[:, 0], -pts[:, 1], pts[:, 2]
+        names = ('x', '-y', 'z')
     else:
         right, up, fwd = -pts[:, 1], pts[:, 2], pts[:, 0]
+        names = ('-y', 'z', 'x')
     fig = Figure(figsize=(12.0, 5.0))
     ax_top, ax_cam = fig.subplots(1, 2)
     fr = f' ({frame})' if frame else ''
-    _scatter(ax_top, right, fwd, colours, fwd, fig, 'forward distance [m]')
+    _scatter(ax_top, right, fwd, colours if colours is not None else up, fig, f'{names[1]} up [m]')
     ax_top.set_aspect('equal', adjustable='datalim')
-    ax_top.set_xlabel(('x' if optical else '-y') + f' right [m]{fr}')
-    ax_top.set_ylabel(('z' if optical else 'x') + f' forward [m]{fr}')
-    ax_top.set_title('From above')
+    ax_top.set_xlabel(f'{names[0]} right [m]{fr}')
+    ax_top.set_ylabel(f'{names[2]} forward [m]{fr}')
+    ax_top.set_title('From above' + (' (point colours)' if colours is not None else ''))
     ax_top.plot([0.0], [0.0], 'r^', markersize=8, label='camera')
     ax_top.legend(fontsize=8, loc='upper right')
     ax_top.grid(True, alpha=0.3)
-    _scatter(ax_cam, right, up, colours, fwd, fig, 'forward distance [m]')
+    front = fwd > 1e-3
+    _scatter(
+        ax_cam, right[front] / fwd[front], up[front] / fwd[front], fwd[front], fig, 'forward distance [m]'
+    )
     ax_cam.set_aspect('equal', adjustable='datalim')
-    ax_cam.set_xlabel(('x' if optical else '-y') + f' right [m]{fr}')
-    ax_cam.set_ylabel(('-y' if optical else 'z') + f' up [m]{fr}')
-    ax_cam.set_title('From the camera (looking forward)')
+    ax_cam.set_xlabel(f'{names[0]} / {names[2]}  (right, tangent of the angle)')
+    ax_cam.set_ylabel(f'{names[1]} / {names[2]}  (up, tangent of the angle)')
+    ax_cam.set_title(f'From the camera (pinhole view, {int(front.sum())} points in front)')
     ax_cam.grid(True, alpha=0.3)
     fig.suptitle(f'{title}: {pts.shape[0]} points shown', fontsize=10)
     fig.tight_layout()

@@ -28,7 +28,9 @@ def check_available() -> Any:
     try:
         import rerun
     except ImportError as exc:
-        raise MvgError(f'--rerun needs the rerun-sdk package (pip install -r requirements.txt): {exc}') from exc
+        raise MvgError(
+            f'--rerun needs the rerun-sdk package (pip install -r requirements.txt): {exc}'
+        ) from exc
     return rerun
 
 
@@ -54,12 +56,24 @@ def write_rrd(report: Report, path: str | Path) -> None:
 
     topics = _markdown_table(
         ['topic', 'type', 'count', 'rate [Hz]', 'median gap [ms]', 'max gap [ms]'],
-        [[r.topic, r.msgtype, str(r.count), f'{r.rate_hz:.2f}', f'{r.gap_median_ms:.2f}', f'{r.gap_max_ms:.2f}']
-         for r in report.topics],
+        [
+            [
+                r.topic,
+                r.msgtype,
+                str(r.count),
+                f'{r.rate_hz:.2f}',
+                f'{r.gap_median_ms:.2f}',
+                f'{r.gap_max_ms:.2f}',
+            ]
+            for r in report.topics
+        ],
     )
     offsets = _markdown_table(
         ['A', 'B', 'messages', 'exact', 'median |offset| [ms]', 'max |offset| [ms]'],
-        [[o.a, o.b, str(o.pairs), str(o.exact), f'{o.median_ms:.3f}', f'{o.max_ms:.3f}'] for o in report.offsets],
+        [
+            [o.a, o.b, str(o.pairs), str(o.exact), f'{o.median_ms:.3f}', f'{o.max_ms:.3f}']
+            for o in report.offsets
+        ],
     )
     missing = '\n'.join(f'- {k}: not in this bag ({v})' for k, v in report.missing.items())
     text = f'# {report.bag}\n\n## Topics\n\n{topics}\n\n## Stereo input offsets\n\n{offsets}\n\n{missing}\n'

@@ -1,0 +1,317 @@
+"""mvg-ros inspect: report files, PNG sizes, PLY content, trajectory error, Rerun file, bad input, live."""
+
+from __future__ import annotations
+
+import re
+import struct
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mvg_ros.bag.io import BagWriter, deserialize, read_messages
+from mvg_ros.cli import main
+from mvg_ros.core.synth import make_sequence
+from mvg_ros.report.inspect import build_report, record_live
+from mvg_ros.report.ply import read_ply, write_ply
+from mvg_ros.ros.convert import (
+    array_to_image,
+    disparity_to_msg,
+    make_header,
+    model_to_camera_infos,
+    odometry_to_pose,
+    points_to_cloud,
+    pose_to_odometry,
+)
+
+FRAMES = 8
+N_CLOUD = 50  # points per cloud message, 5 of them NaN
+# estimate = A @ ground truth: a rigid offset (yaw 10 deg, translation 0.5, -0.2, 0.1 m) that the
+# SE(3) alignment removes exactly
+YAW = np.deg2rad(10.0)
+A = np.array(
+    [
+        [np.cos(YAW), -np.sin(YAW), 0.0, 0.5],
+        [np.sin(YAW), np.cos(YAW), 0.0, -0.2],
+        [0.0, 0.0, 1.0, 0.1],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
+
+
+def cloud_points(index: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(index)
+    xyz = rng.uniform(-2.0, 2.0, (N_CLOUD, 3)).astype(np.float32)
+    xyz[:, 2] += 5.0
+    xyz[::10] = np.nan
+    rgb = rng.integers(0, 256, (N_CLOUD, 3), dtype=np.uint8)
+    return xyz, rgb
+
+
+def write_bag(path: Path, cloud: bool = True, diagnostics: bool = True) -> dict:
+    """Small synthetic stereo bag: images, camera_info, GT disparity/depth/odom, estimate, cloud, diag."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    seq = make_sequence(
+        scene='street', trajectory='turn', frames=FRAMES, width=96, height=72, noise_sigma=0.0
+    )
+    model = seq.model
+    truth = {'stamps': [], 'disparity': [], 'xyz': []}
+    with BagWriter(path, keep_partial=False) as bag:
+        for frame in seq:
+            s = frame.stamp_ns
+            truth['stamps'].append(s)
+            truth['disparity'].append(frame.disparity_px)
+            bag.write(
+                '/stereo/left/image_rect', array_to_image(frame.left, 'mono8', s, 'stereo_left_optical'), s
+            )
+            bag.write(
+                '/stereo/right/image_rect', array_to_image(frame.right, 'mono8', s, 'stereo_right_optical'), s
+            )
+            left_info, right_info = model_to_camera_infos(model, s)
+            bag.write('/stereo/left/camera_info', left_info, s)
+            bag.write('/stereo/right/camera_info', right_info, s)
+            bag.write(
+                '/ground_truth/disparity',
+                disparity_to_msg(
+                    frame.disparity_px, s, 'stereo_left_optical', model.fx, model.baseline_m, 0.0, 63.0
+                ),
+                s,
+            )
+            bag.write(
+                '/ground_truth/depth', array_to_image(frame.depth_m, '32FC1', s, 'stereo_left_optical'), s
+            )
+            bag.write('/ground_truth/odom', pose_to_odometry(frame.T_world_cam, s), s)
+            bag.write('/stereo/odom', pose_to_odometry(A @ frame.T_world_cam, s), s)
+            truth['xyz'].append(frame.T_world_cam[:3, 3])
+            if cloud:
+                xyz, rgb = cloud_points(frame.index)
+                bag.write('/stereo/points2', points_to_cloud(xyz, s, 'stereo_left_optical', rgb=rgb), s)
+            if diagnostics:
+                msg = DiagnosticArray(header=make_header(s, ''))
+                msg.status = [
+                    DiagnosticStatus(
+                        level=DiagnosticStatus.OK,
+                        name='disparity: node',
+                        values=[
+                            KeyValue(key='latency_ms', value=str(2.0 + frame.index)),
+                            KeyValue(key='mode', value='SGBM'),  # not numeric: not plotted
+                        ],
+                    )
+                ]
+                bag.write('/diagnostics', msg, s)
+    truth['model'] = model
+    return truth
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    head = path.read_bytes()[:24]
+    assert head[:8] == b'\x89PNG\r\n\x1a\n' and head[12:16] == b'IHDR', f'{path} is not a PNG'
+    return struct.unpack('>II', head[16:24])
+
+
+def check_links(out: Path) -> tuple[list[str], list[str]]:
+    """Every image and link of index.html exists; every image is a PNG of the stated size."""
+    text = (out / 'index.html').read_text()
+    images = re.findall(r'<img src="([^"]+)" width="(\d+)" height="(\d+)"', text)
+    assert len(images) == text.count('<img ')
+    for name, width, height in images:
+        assert (out / name).is_file(), name
+        assert png_size(out / name) == (int(width), int(height)), name
+    links = re.findall(r'<a href="([^"]+)"', text)
+    for name in links:
+        assert (out / name).is_file(), name
+    pngs = {p.name for p in out.glob('*.png')}
+    assert pngs == {n for n, _, _ in images}, 'a PNG in the report folder is not linked'
+    return [n for n, _, _ in images], links
+
+
+@pytest.fixture(scope='module')
+def full_bag(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    path = tmp_path_factory.mktemp('bags') / 'full'
+    return path, write_bag(path)
+
+
+def test_report_files_clouds_and_error(full_bag: tuple[Path, dict], tmp_path: Path, capsys) -> None:
+    bag, truth = full_bag
+    out = tmp_path / 'report'
+    rrd = tmp_path / 'rec.rrd'
+    assert main(['inspect', str(bag), '--out', str(out), '--rerun', str(rrd), '--no-progress']) == 0
+    summary = capsys.readouterr().out.strip().splitlines()
+    assert len(summary) == 1 and 'files=' in summary[0]
+    images, links = check_links(out)
+    assert {'frames.png', 'trajectory.png', 'error.png', 'diagnostics_0.png'} <= set(images)
+    text = (out / 'index.html').read_text()
+    assert 'Not in this bag' not in text
+    # topic table: 8 messages at 10 Hz (100 ms gaps) on each stereo topic; left vs right offsets exact
+    assert re.search(
+        r'<td>/stereo/left/image_rect</td><td>sensor_msgs/msg/Image</td><td>8</td><td>header</td>'
+        r'<td>0.70</td><td>10.00</td><td>100.00</td><td>100.00</td>',
+        text,
+    )
+    assert re.search(
+        r'<td>/stereo/left/image_rect</td><td>/stereo/right/image_rect</td><td>8</td><td>8</td>', text
+    )
+    # default frames: 4 evenly spaced of 8 -> indices 0, 2, 5, 7; one PLY per chosen cloud, in that order
+    plys = sorted(n for n in links if n.endswith('.ply'))
+    assert len(plys) == 4
+    for name, index in zip(plys, (0, 2, 5, 7), strict=True):
+        xyz, rgb = read_ply(out / name)
+        want_xyz, want_rgb = cloud_points(index)
+        keep = np.isfinite(want_xyz).all(axis=1)
+        assert xyz.shape == (N_CLOUD - 5, 3)
+        np.testing.assert_array_equal(xyz, want_xyz[keep])
+        np.testing.assert_array_equal(rgb, want_rgb[keep])
+    try:
+        import rerun  # noqa: F401
+    except ImportError:
+        assert not rrd.exists()
+    else:
+        assert rrd.is_file() and rrd.stat().st_size > 1000
+    assert not list(tmp_path.glob('.*partial*')), 'temporary output left behind'
+
+
+def test_report_content(full_bag: tuple[Path, dict]) -> None:
+    bag, truth = full_bag
+    report = build_report(bag, progress=False)
+    # the estimate differs from ground truth by > 0.3 m before alignment and ~0 after
+    gt_t, gt_xyz = report.trajectories['/ground_truth/odom']
+    est_t, est_xyz = report.trajectories['/stereo/odom']
+    assert list(gt_t) == truth['stamps'] and list(est_t) == truth['stamps']
+    np.testing.assert_allclose(gt_xyz, np.asarray(truth['xyz']), atol=1e-9)
+    assert np.linalg.norm(est_xyz - gt_xyz, axis=1).min() > 0.3
+    t_err, err = report.errors['/stereo/odom']
+    assert list(t_err) == truth['stamps']
+    assert err.max() < 1e-6
+    # strip rows: left image, GT disparity, GT depth, each with the frames 0, 2, 5, 7
+    kinds = {row.label: row.kind for row in report.strip}
+    assert kinds == {
+        '/stereo/left/image_rect': 'gray',
+        '/ground_truth/disparity': 'disparity',
+        '/ground_truth/depth': 'depth',
+    }
+    disp = next(r for r in report.strip if r.kind == 'disparity')
+    for frame, index in zip(disp.frames, (0, 2, 5, 7), strict=True):
+        np.testing.assert_array_equal(frame, truth['disparity'][index])
+    # diagnostics: numeric key plotted with its values, the text key skipped
+    series = report.diagnostics['disparity: node']
+    assert list(series.values) == ['latency_ms']
+    assert series.values['latency_ms'][1] == [2.0 + i for i in range(FRAMES)]
+
+
+def test_cloud_from_disparity_and_missing_sections(tmp_path: Path) -> None:
+    bag = tmp_path / 'nocloud'
+    truth = write_bag(bag, cloud=False, diagnostics=False)
+    out = tmp_path / 'report'
+    assert (
+        main(['inspect', str(bag), '--out', str(out), '--frames', '3', '--ascii-ply', '--no-progress']) == 0
+    )
+    _, links = check_links(out)
+    text = (out / 'index.html').read_text()
+    assert 'Not in this bag: no diagnostic_msgs/msg/DiagnosticArray topic.' in text
+    assert 'from disparity' in text
+    (ply,) = [n for n in links if n.endswith('.ply')]
+    xyz, rgb = read_ply(out / ply)
+    model = truth['model']
+    d = truth['disparity'][3]
+    valid = np.isfinite(d) & (d > 0)
+    assert xyz.shape == (int(valid.sum()), 3) and rgb is not None
+    np.testing.assert_allclose(xyz[:, 2], model.fx * model.baseline_m / d[valid], rtol=1e-5)
+
+
+def test_ply_round_trip(tmp_path: Path) -> None:
+    xyz, rgb = cloud_points(3)
+    for binary in (True, False):
+        path = tmp_path / f'c_{binary}.ply'
+        assert write_ply(path, xyz, rgb, binary=binary) == N_CLOUD - 5
+        back, back_rgb = read_ply(path)
+        keep = np.isfinite(xyz).all(axis=1)
+        np.testing.assert_allclose(back, xyz[keep], rtol=1e-6)
+        np.testing.assert_array_equal(back_rgb, rgb[keep])
+    path = tmp_path / 'plain.ply'
+    assert write_ply(path, xyz) == N_CLOUD - 5
+    assert read_ply(path)[1] is None
+
+
+def run_error(argv: list[str], capsys) -> str:
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+def test_bad_input(tmp_path: Path, capsys) -> None:
+    out = tmp_path / 'report'
+    err = run_error(['inspect', str(tmp_path / 'nope'), '--out', str(out), '--no-progress'], capsys)
+    assert re.search(r'nope: no such bag', err)
+    from std_msgs.msg import String
+
+    bag = tmp_path / 'strings'
+    with BagWriter(bag) as w:
+        w.write('/chatter', String(data='hi'), 1)
+    err = run_error(['inspect', str(bag), '--out', str(out), '--no-progress'], capsys)
+    assert 'nothing to inspect' in err and '/chatter (std_msgs/msg/String, 1)' in err
+    assert not out.exists()
+    assert [p.name for p in tmp_path.iterdir()] == ['strings']
+
+
+def test_bad_frames_and_no_overwrite(full_bag: tuple[Path, dict], tmp_path: Path, capsys) -> None:
+    bag, _ = full_bag
+    out = tmp_path / 'report'
+    err = run_error(['inspect', str(bag), '--out', str(out), '--frames', '8', '--no-progress'], capsys)
+    assert '--frames 8: out of range, /ground_truth/disparity has 8 messages' in err
+    assert not out.exists() and not list(tmp_path.iterdir())
+    keep = tmp_path / 'precious'
+    keep.mkdir()
+    (keep / 'notes.txt').write_text('mine')
+    err = run_error(['inspect', str(bag), '--out', str(keep), '--frames', '0', '--no-progress'], capsys)
+    assert 'not an earlier report' in err
+    assert [p.name for p in keep.iterdir()] == ['notes.txt']
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['precious']
+
+
+def test_live_records_and_reports(tmp_path: Path) -> None:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('inspect_test_publisher', context=context)
+    pub = node.create_publisher(type(pose_to_odometry(np.eye(4), 0)), '/live/odom', 10)
+    sent: dict[int, float] = {}
+    stop = threading.Event()
+
+    def publish() -> None:
+        i = 0
+        while not stop.is_set():
+            T = np.eye(4)
+            T[0, 3] = 0.1 * i
+            stamp_ns = 1_000_000_000 + i * 50_000_000
+            sent[stamp_ns] = T[0, 3]
+            pub.publish(pose_to_odometry(T, stamp_ns))
+            i += 1
+            time.sleep(0.05)
+
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    thread = threading.Thread(target=publish, daemon=True)
+    thread.start()
+    try:
+        bag = tmp_path / 'live'
+        counts = record_live(bag, 2.5, topics=['/live/odom'], progress=False)
+    finally:
+        stop.set()
+        thread.join()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    assert counts['/live/odom'] > 0
+    got = [odometry_to_pose(deserialize(m.data, m.msgtype)) for m in read_messages(bag)]
+    assert len(got) == counts['/live/odom']
+    for stamp_ns, T in got:  # each recorded message is one that was sent, with its value
+        assert T[0, 3] == pytest.approx(sent[stamp_ns], abs=1e-12)
+    report = build_report(bag, progress=False)
+    assert list(report.trajectories) == ['/live/odom']
+    assert 'error' in report.missing and 'frames' in report.missing
