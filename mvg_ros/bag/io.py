@@ -31,9 +31,9 @@ from rosbags.convert.converter import STATIC_MSGTYPE_RENAMES, generate_message_c
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.interfaces import Connection
 from rosbags.rosbag1 import ReaderError as Reader1Error
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer, WriterError
 from rosbags.rosbag2 import Reader as Reader2
 from rosbags.rosbag2 import ReaderError as Reader2Error
-from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, TypesysError, get_types_from_msg, get_typestore
 
@@ -115,7 +115,8 @@ class BagWriter:
     written so far. ``keep_partial=False`` (generated outputs): the bag is written to a temporary
     sibling directory and moved to ``path`` only on a clean close; on error nothing is left.
     ``overwrite=True`` replaces an existing rosbag2 directory at ``path`` (one holding
-    ``metadata.yaml``); otherwise an existing path is an error.
+    ``metadata.yaml``); otherwise an existing path is an error. ``compress=True`` turns on zstd
+    chunk compression (MCAP storage; rosbag2's storage-level compression, deterministic).
     """
 
     def __init__(
@@ -124,6 +125,7 @@ class BagWriter:
         storage: str = 'mcap',
         keep_partial: bool = True,
         overwrite: bool = False,
+        compress: bool = False,
     ) -> None:
         if storage not in _STORAGES:
             raise BagError(f'{path}: storage {storage!r} not supported; accepted: {", ".join(_STORAGES)}')
@@ -131,6 +133,7 @@ class BagWriter:
         self.storage = storage
         self.keep_partial = keep_partial
         self.overwrite = overwrite
+        self.compress = compress
         self.counts: dict[str, int] = {}
         self._writer: Writer | None = None
         self._tmpdir: Path | None = None
@@ -164,6 +167,8 @@ class BagWriter:
             self._tmpdir = Path(tempfile.mkdtemp(prefix=f'.{self.path.name}.partial-', dir=self.path.parent))
             target = self._tmpdir / self.path.name
         self._writer = Writer(target, version=Writer.VERSION_LATEST, storage_plugin=_STORAGES[self.storage])
+        if self.compress:
+            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         try:
             self._writer.open()
         except (WriterError, OSError) as exc:
