@@ -12,8 +12,12 @@ defaults, ranges and steps) plus our accuracy-mode fields and ``preset``. The ma
 honours every field as given; ``preset`` only names the base set the fields came from.
 ``StereoParams.for_preset(name, **overrides)`` builds the named set (preset values first, then the
 overrides). ``compatible`` is stereo_image_proc's defaults with every extra off (its output equals
-OpenCV's with the same parameters). ``accuracy`` is the tuned set of :data:`PRESETS`
-(SGBM + left-right check + hole filling + edge-aware filter), one parameter set for every scene.
+OpenCV's with the same parameters). ``accuracy`` is the tuned set of :data:`PRESETS`, one set for
+every scene: SGBM_3WAY with a 5 px window, the full image width matched, SGBM's own left-right
+check (``disp12_max_diff`` 1 px, one matching pass; ``lr_check`` adds an explicit two-pass check,
+~2x the time, for BM too), hole filling from the background, and a guided weighted-median
+edge-aware filter. Sub-pixel: OpenCV's matchers already interpolate to 1/16 px, which every stage
+keeps; an extra local parabola refinement was measured to make bad-1.0 worse and is not offered.
 """
 
 from __future__ import annotations
@@ -53,16 +57,17 @@ PRESETS: dict[str, dict[str, Any]] = {
     'compatible': {},
     'accuracy': {
         'stereo_algorithm': SGBM,
-        'sgbm_mode': 0,
-        'prefilter_cap': 63,
+        'sgbm_mode': 2,
+        'prefilter_cap': 31,
         'correlation_window_size': 5,
         'uniqueness_ratio': 10.0,
         'speckle_size': 100,
         'speckle_range': 2,
         'P1': 200.0,
-        'P2': 800.0,
-        'disp12_max_diff': 0,
-        'lr_check': True,
+        'P2': 400.0,
+        'disp12_max_diff': 1,
+        'full_width': True,
+        'lr_check': False,
         'lr_max_diff_px': 1.0,
         'fill_holes': True,
         'edge_filter': True,
@@ -104,14 +109,16 @@ class StereoParams:
     # --- beyond stereo_image_proc ---
     preset: str = spec('compatible', "Name of the base parameter set: 'compatible' (stereo_image_proc) or "
                        "'accuracy'; setting it applies that preset's values to every matcher field")
+    full_width: bool = spec(False, 'Also match the leftmost columns, which OpenCV leaves invalid '
+                            '(pads the pair on the left by min_disparity + disparity_range pixels)')
     lr_check: bool = spec(False, 'Left-right consistency check: also match right->left and drop pixels '
                           'whose two disparities differ by more than lr_max_diff_px')
     lr_max_diff_px: float = spec(1.0, 'Largest left-right disagreement kept by lr_check, pixels',
                                  low=0.0, high=16.0)
     fill_holes: bool = spec(False, 'Fill pixels without an estimate along the row with the farther '
                             '(smaller) of the nearest valid disparities left and right')
-    edge_filter: bool = spec(False, 'Edge-aware smoothing of the disparity guided by the left image '
-                             '(joint bilateral weighted median)')
+    edge_filter: bool = spec(False, 'Edge-aware filter: weighted median of the disparity near its edges, '
+                             'weights from the left image grey levels (snaps boundaries to image edges)')
     edge_filter_radius: int = spec(4, 'Edge-aware filter radius in pixels', low=1, high=15, step=1)
     edge_filter_sigma_color: float = spec(10.0, 'Edge-aware filter grey-level sigma (0-255 scale)',
                                           low=0.5, high=255.0)
@@ -132,7 +139,7 @@ class StereoParams:
             if not np.isfinite(value):
                 raise ParameterError(f'{name} = {value!r} must be finite')
             object.__setattr__(self, name, float(value))
-        for name in ('lr_check', 'fill_holes', 'edge_filter'):
+        for name in ('full_width', 'lr_check', 'fill_holes', 'edge_filter'):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ParameterError(f'{name} = {getattr(self, name)!r} must be true or false')
         for name, (_, ps) in _SPECS.items():
@@ -237,7 +244,15 @@ class StereoMatcher:
     def compute_raw(self, left_gray8: Gray8, right_gray8: Gray8) -> npt.NDArray[np.int16]:
         """OpenCV's fixed-point disparity (x16, int16; (min_disparity - 1) * 16 = invalid)."""
         _check_pair(left_gray8, right_gray8)
-        return np.asarray(self._left.compute(left_gray8, right_gray8), dtype=np.int16)
+        return self._match(self._left, left_gray8, right_gray8)
+
+    def _match(self, matcher: cv2.StereoMatcher, left: Gray8, right: Gray8) -> npt.NDArray[np.int16]:
+        pad = self.params.min_disparity + self.params.disparity_range if self.params.full_width else 0
+        if pad > 0:
+            left_padded = cv2.copyMakeBorder(left, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+            right_padded = cv2.copyMakeBorder(right, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+            return np.asarray(matcher.compute(left_padded, right_padded)[:, pad:], dtype=np.int16)
+        return np.asarray(matcher.compute(left, right), dtype=np.int16)
 
     def compute(self, left_gray8: Gray8, right_gray8: Gray8) -> Float32:
         """Disparity x_left - x_right in pixels, float32 (H,W), NaN where there is no estimate."""
@@ -246,8 +261,8 @@ class StereoMatcher:
         disparity = _fixed_to_px(raw, p.min_disparity)
         if self._right is not None:
             # right-view disparity from the mirrored pair: mirror(R) as left, mirror(L) as right
-            raw_r = self._right.compute(np.ascontiguousarray(right_gray8[:, ::-1]),
-                                        np.ascontiguousarray(left_gray8[:, ::-1]))[:, ::-1]
+            raw_r = self._match(self._right, np.ascontiguousarray(right_gray8[:, ::-1]),
+                                np.ascontiguousarray(left_gray8[:, ::-1]))[:, ::-1]
             _lr_check(disparity, _fixed_to_px(raw_r, p.min_disparity), p.lr_max_diff_px)
         if p.fill_holes:
             disparity = fill_holes(disparity)
@@ -287,50 +302,88 @@ def fill_holes(disparity_px: Float32) -> Float32:
     """
     h, w = disparity_px.shape
     valid = np.isfinite(disparity_px)
-    cols = np.arange(w)[None, :]
-    left_idx = np.maximum.accumulate(np.where(valid, cols, -1), axis=1)
-    right_idx = np.minimum.accumulate(np.where(valid, cols, w)[:, ::-1], axis=1)[:, ::-1]
-    rows = np.arange(h)[:, None]
-    padded = np.concatenate([disparity_px, np.full((h, 1), np.nan, np.float32)], axis=1)
-    from_left = padded[rows, np.where(left_idx < 0, w, left_idx)]
-    from_right = padded[rows, np.where(right_idx >= w, w, right_idx)]
-    filled = np.fmin(from_left, from_right)
-    return np.where(valid, disparity_px, filled).astype(np.float32)
+    out = np.array(disparity_px, dtype=np.float32, copy=True)
+    ys, xs = np.nonzero(~valid)
+    if len(ys) == 0:
+        return out
+    cols = np.arange(w, dtype=np.int32)[None, :]
+    left_idx = np.maximum.accumulate(np.where(valid, cols, np.int32(-1)), axis=1)
+    right_idx = np.minimum.accumulate(np.where(valid, cols, np.int32(w))[:, ::-1], axis=1)[:, ::-1]
+    padded = np.full((h, w + 2), np.nan, np.float32)  # columns -1 and w are NaN
+    padded[:, 1:w + 1] = disparity_px
+    flat = padded.ravel()
+    base = ys * (w + 2) + 1
+    out[ys, xs] = np.fmin(flat[base + left_idx[ys, xs]], flat[base + right_idx[ys, xs]])
+    return out
+
+
+def edge_band(disparity_px: Float32, radius: int, jump_px: float = 1.0) -> npt.NDArray[np.bool_]:
+    """Pixels within `radius` (square) of a jump > jump_px between 4-neighbours, or without an estimate."""
+    d = np.nan_to_num(disparity_px, nan=-1e6)
+    jump = np.zeros(d.shape, np.uint8)
+    jump[:, 1:] |= np.abs(d[:, 1:] - d[:, :-1]) > jump_px
+    jump[1:, :] |= np.abs(d[1:, :] - d[:-1, :]) > jump_px
+    k = 2 * radius + 1
+    band: npt.NDArray[np.bool_] = cv2.dilate(jump, np.ones((k, k), np.uint8)) > 0
+    return band | ~np.isfinite(disparity_px)
+
+
+_WEIGHT_BITS = 14  # weights quantised to 0..2^14-1, packed under a 17-bit disparity code in int32
+
+
+def _weighted_median_pass(
+    code: npt.NDArray[np.int32], guide: npt.NDArray[np.int32], centre: npt.NDArray[np.intp],
+    stride: int, radius: int, weight_lut: npt.NDArray[np.int32],
+) -> None:
+    """One 1-D pass in place on flat padded arrays: code[centre] = weighted median of 2r+1 taps.
+
+    code = 0 means no estimate (weight 0); otherwise (disparity - offset) * 16 + 1. Keys pack
+    code << 14 | weight so one integer sort orders codes and carries their weights.
+    """
+    idx = centre[:, None] + (np.arange(-radius, radius + 1) * stride)[None, :]
+    taps = code[idx]
+    weights = weight_lut[np.abs(guide[idx] - guide[centre][:, None])]
+    weights[taps == 0] = 0
+    keys = np.sort((taps << _WEIGHT_BITS) | weights, axis=1)
+    csum = np.cumsum(keys & ((1 << _WEIGHT_BITS) - 1), axis=1, dtype=np.int32)
+    total = csum[:, -1]
+    k = np.count_nonzero(2 * csum < total[:, None], axis=1)
+    median = keys[np.arange(len(k)), k] >> _WEIGHT_BITS
+    code[centre] = np.where(total > 0, median, code[centre])
 
 
 def edge_aware_filter(disparity_px: Float32, guide_gray8: Gray8, radius: int, sigma_color: float) -> Float32:
-    """Joint-bilateral weighted median of the disparity, weights from the guide's grey-level differences.
+    """Joint weighted median guided by the left image, on pixels near disparity edges (and holes).
 
-    For each pixel, the (2r+1)^2 neighbours vote with weight exp(-(I_p - I_q)^2 / (2 sigma^2)); the
-    output is the weighted median of their disparities (NaN neighbours do not vote). Edges of the
-    guide are kept because neighbours across an edge barely vote.
+    Each tap q votes for its disparity with weight exp(-(I_p - I_q)^2 / (2 sigma_color^2)) of the
+    guide's grey levels, so a disparity boundary snaps to the image edge (undoing the foreground
+    fattening of window matching). Separable: a row pass then a column pass of 2*radius+1 taps,
+    only on :func:`edge_band` pixels (elsewhere the map is smooth and the median keeps it).
+    Disparities are handled in OpenCV's 1/16 px steps. NaN taps do not vote.
     """
-    h, w = disparity_px.shape
+    out = np.array(disparity_px, dtype=np.float32, copy=True)
+    finite = np.isfinite(out)
+    band = edge_band(out, radius)
+    ys, xs = np.nonzero(band)
+    if len(ys) == 0 or not finite.any():
+        return out
+    h, w = out.shape
     r = radius
-    guide = guide_gray8.astype(np.float32)
-    pad_d = cv2.copyMakeBorder(disparity_px, r, r, r, r, cv2.BORDER_CONSTANT, value=float('nan'))
-    pad_g = cv2.copyMakeBorder(guide, r, r, r, r, cv2.BORDER_REPLICATE)
-    inv = -1.0 / (2.0 * sigma_color * sigma_color)
-    values = []
-    weights = []
-    for dy in range(-r, r + 1, max(1, r // 2)):
-        for dx in range(-r, r + 1, max(1, r // 2)):
-            d = pad_d[r + dy:r + dy + h, r + dx:r + dx + w]
-            g = pad_g[r + dy:r + dy + h, r + dx:r + dx + w]
-            wgt = np.exp((g - guide) ** 2 * inv)
-            wgt[~np.isfinite(d)] = 0.0
-            values.append(np.nan_to_num(d))
-            weights.append(wgt)
-    vals = np.stack(values)
-    wts = np.stack(weights)
-    order = np.argsort(vals, axis=0)
-    vals = np.take_along_axis(vals, order, axis=0)
-    wts = np.take_along_axis(wts, order, axis=0)
-    csum = np.cumsum(wts, axis=0)
-    total = csum[-1]
-    k = np.argmax(csum >= 0.5 * total[None], axis=0)
-    out = np.take_along_axis(vals, k[None], axis=0)[0].astype(np.float32)
-    out[total <= 0] = np.nan
+    lut = np.exp(-np.arange(256, dtype=np.float64) ** 2 / (2.0 * sigma_color ** 2))
+    weight_lut = np.rint(lut * ((1 << _WEIGHT_BITS) - 1)).astype(np.int32)
+    offset = np.float32(out[finite].min())
+    if (float(out[finite].max()) - offset) * 16 + 1 >= 1 << (31 - _WEIGHT_BITS):
+        raise ParameterError('edge_aware_filter: disparity span exceeds 8191 px')
+    code = np.zeros((h + 2 * r, w + 2 * r), np.int32)  # padding = no estimate
+    code[r:r + h, r:r + w] = np.rint((np.where(finite, out, offset) - offset) * 16 + 1) * finite
+    guide = np.zeros((h + 2 * r, w + 2 * r), np.int32)
+    guide[r:r + h, r:r + w] = guide_gray8
+    code_flat, guide_flat = code.ravel(), guide.ravel()
+    centre = ((ys + r) * (w + 2 * r) + (xs + r)).astype(np.intp)
+    _weighted_median_pass(code_flat, guide_flat, centre, 1, r, weight_lut)
+    _weighted_median_pass(code_flat, guide_flat, centre, w + 2 * r, r, weight_lut)
+    c = code_flat[centre]
+    out[ys, xs] = np.where(c > 0, (c - 1).astype(np.float32) / 16 + offset, np.nan)
     return out
 
 
@@ -374,11 +427,13 @@ def disparity_to_points(
     cy: float | None = None,
     baseline_m: float | None = None,
     delta_cx: float = 0.0,
+    out: Float32 | None = None,
 ) -> Float32:
     """Points xyz float32 (H,W,3) in metres in the left optical frame; NaN where the disparity gives no depth.
 
     Give a StereoCameraModel (mvg_ros.core.camera) or fx, fy, cx, cy, baseline_m (and delta_cx).
     x = (u - cx) z / fx, y = (v - cy) z / fy, z = depth (image_geometry's reprojection).
+    ``out``: an (H,W,3) float32 array (may be a strided view, e.g. into a PointCloud2 buffer) to write into.
     """
     if model is not None:
         fx, fy, cx, cy = model.fx, model.fy, model.cx, model.cy
@@ -397,7 +452,7 @@ def disparity_to_points(
                  np.ascontiguousarray(np.broadcast_to(yn, (h, w))))
         _GRID_CACHE[key] = grids
     z = disparity_to_depth(disparity_px, fx, baseline_m, delta_cx)
-    xyz = np.empty((h, w, 3), dtype=np.float32)
+    xyz = np.empty((h, w, 3), dtype=np.float32) if out is None else out
     np.multiply(grids[0], z, out=xyz[..., 0])
     np.multiply(grids[1], z, out=xyz[..., 1])
     xyz[..., 2] = z
