@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import yaml
 from nav_msgs.msg import Odometry
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
@@ -92,6 +93,10 @@ def test_round_trip(tmp_path, storage):
     assert (path / 'metadata.yaml').exists()
     suffix = '.mcap' if storage == 'mcap' else '.db3'
     assert (path / f'bag{suffix}').exists()
+    meta = yaml.safe_load((path / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert (meta['version'], meta['storage_identifier']) == (9, storage)
+    assert meta['relative_file_paths'] == [f'bag{suffix}']
+    assert meta['message_count'] == 9
 
     got = list(read_messages(path))
     assert [(m.topic, m.stamp_ns) for m in got] == [(t, s) for t, _, s in written]
@@ -257,3 +262,16 @@ def test_keep_partial_false_removes_output(tmp_path, exc_type):
         writer.write('/odom', make_odom(0), 0)
     assert [p.name for p in tmp_path.iterdir()] == ['synth']
     assert sorted(p.name for p in path.iterdir()) == ['metadata.yaml', 'synth.mcap']
+
+
+def test_compressed_mcap_round_trip(tmp_path):
+    path = tmp_path / 'small'
+    with BagWriter(path, compress=True) as writer:
+        for i in range(5):
+            writer.write('/left/image', make_image(i), i)
+    got = list(read_messages(path))
+    assert [m.stamp_ns for m in got] == list(range(5))
+    fields_equal(deserialize(got[4].data, got[4].msgtype), make_image(4))
+    with pytest.raises(BagError, match='cannot create bag: .*does not support storage-side compression'):
+        BagWriter(tmp_path / 'db', storage='sqlite3', compress=True).open()
+    assert not (tmp_path / 'db').exists()

@@ -169,10 +169,13 @@ class BagWriter:
         self._writer = Writer(target, version=Writer.VERSION_LATEST, storage_plugin=_STORAGES[self.storage])
         if self.compress:
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        existed = target.exists()
         try:
             self._writer.open()
         except (WriterError, OSError) as exc:
             self._writer = None
+            if not existed:  # remove the half-made directory
+                shutil.rmtree(target, ignore_errors=True)
             self._remove_tmp()
             raise BagError(f'{self.path}: cannot create bag: {exc}') from exc
 
