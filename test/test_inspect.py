@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import re
 import struct
 import threading
@@ -272,9 +273,10 @@ def test_bad_frames_and_no_overwrite(full_bag: tuple[Path, dict], tmp_path: Path
     assert sorted(p.name for p in tmp_path.iterdir()) == ['precious']
 
 
-def test_live_records_and_reports(tmp_path: Path) -> None:
+@contextlib.contextmanager
+def odom_publisher():
+    """Publish /live/odom at 20 Hz from another rclpy context of this process; yield stamp_ns -> x [m]."""
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
 
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -294,19 +296,25 @@ def test_live_records_and_reports(tmp_path: Path) -> None:
             i += 1
             time.sleep(0.05)
 
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
     thread = threading.Thread(target=publish, daemon=True)
     thread.start()
     try:
-        bag = tmp_path / 'live'
-        counts = record_live(bag, 2.5, topics=['/live/odom'], progress=False)
+        yield sent
     finally:
         stop.set()
         thread.join()
-        executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def test_live_records_and_reports(tmp_path: Path, capsys) -> None:
+    bag = tmp_path / 'live'
+    with odom_publisher() as sent:
+        counts = record_live(bag, 2.0, topics=['/live/odom'], progress=False)
+        out = tmp_path / 'report'
+        argv = ['inspect', '--live', '--duration', '2', '--topics', '/live/odom', '--out', str(out)]
+        argv.append('--no-progress')
+        assert main(argv) == 0
     assert counts['/live/odom'] > 0
     got = [odometry_to_pose(deserialize(m.data, m.msgtype)) for m in read_messages(bag)]
     assert len(got) == counts['/live/odom']
@@ -315,3 +323,8 @@ def test_live_records_and_reports(tmp_path: Path) -> None:
     report = build_report(bag, progress=False)
     assert list(report.trajectories) == ['/live/odom']
     assert 'error' in report.missing and 'frames' in report.missing
+    images, _ = check_links(out)
+    assert images == ['trajectory.png']
+    assert '/live/odom' in (out / 'index.html').read_text()
+    err = run_error(['inspect', str(bag), '--live', '--out', str(out)], capsys)
+    assert 'give either a BAG or --live' in err

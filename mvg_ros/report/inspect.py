@@ -783,26 +783,14 @@ def write_report(
 # Live recording
 
 
-def _qos_for(node: Any, topic: str) -> Any:
-    """A subscription QoS that matches every publisher of topic (best effort / transient local if needed)."""
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-
-    infos = node.get_publishers_info_by_topic(topic)
-    qos = QoSProfile(depth=100)
-    if any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos):
-        qos.reliability = ReliabilityPolicy.BEST_EFFORT
-    if infos and all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos):
-        qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
-    return qos
-
-
 def record_live(
     bag: str | Path, duration_s: float, topics: Sequence[str] | None = None, progress: bool = True
 ) -> dict[str, int]:
     """Record live topics (all discovered, or the named ones) for duration_s seconds into bag.
 
-    Log time is the receive time (system clock, ns). Returns topic -> message count. Its own
-    rclpy context, on loopback unless ROS_AUTOMATIC_DISCOVERY_RANGE says otherwise.
+    Uses the runner's LiveRecorder (raw subscriptions, best effort where a publisher is); log time
+    is the receive time (system clock, ns, to within one 20 ms spin). Returns topic -> count.
+    Runs its own rclpy context, on loopback unless ROS_AUTOMATIC_DISCOVERY_RANGE says otherwise.
     """
     from mvg_ros.ros.dds import default_to_loopback
 
@@ -810,63 +798,45 @@ def record_live(
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
-    from mvg_ros.bag.io import BagWriter, message_class
+    from mvg_ros.bag.io import BagWriter
+    from mvg_ros.bag.runner import LiveRecorder
 
     context = rclpy.Context()
     rclpy.init(context=context)
     node = rclpy.create_node('mvg_ros_inspect_live', context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
-    subs: dict[str, Any] = {}
-    skipped: dict[str, str] = {}
     try:
         with BagWriter(bag, keep_partial=True) as writer:
-
-            def make_cb(topic: str, msgtype: str) -> Any:
-                return lambda data: writer.write_raw(topic, msgtype, data, time.time_ns())
-
-            def subscribe_new() -> None:
-                for name, types in node.get_topic_names_and_types():
-                    if name in subs or name in skipped or (topics and name not in topics):
-                        continue
-                    if not topics and name in LIVE_SKIP:
-                        continue
-                    try:
-                        cls = message_class(types[0])
-                    except BagError as exc:
-                        skipped[name] = str(exc)
-                        print(f'mvg-ros inspect: skipping {name}: {exc}', file=sys.stderr)
-                        continue
-                    subs[name] = node.create_subscription(
-                        cls, name, make_cb(name, types[0]), _qos_for(node, name), raw=True
-                    )
-
+            recorder = LiveRecorder(node, writer, ignore=())
             start = time.monotonic()
             next_scan = start
+            bar_format = '{l_bar}{bar}| {n:.1f}/{total:.1f} s'
             with tqdm(
                 total=round(duration_s, 1),
                 desc='inspect: live',
-                unit='s',
                 disable=not progress,
                 file=sys.stderr,
-                bar_format='{l_bar}{bar}| {n:.1f}/{total:.1f} s',
+                bar_format=bar_format,
             ) as bar:
                 while (now := time.monotonic()) < start + duration_s:
                     if now >= next_scan:
-                        subscribe_new()
+                        recorder.discover(only=topics)
                         next_scan = now + 0.5
-                    executor.spin_once(timeout_sec=0.05)
+                    recorder.set_time(time.time_ns())
+                    executor.spin_once(timeout_sec=0.02)
                     bar.n = round(min(now - start, duration_s), 1)
                     bar.refresh()
             counts = dict(writer.counts)
+            subscribed = sorted(recorder.subs)
     finally:
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
-    if topics and (absent := [t for t in topics if t not in subs]):
+    if topics and (absent := [t for t in topics if t not in subscribed]):
         print(f'mvg-ros inspect: never saw {", ".join(absent)} in the graph', file=sys.stderr)
     if not any(counts.values()):
-        seen = ', '.join(sorted(subs)) or 'none'
+        seen = ', '.join(subscribed) or 'none'
         raise BagError(f'live: no message received in {duration_s:g} s (subscribed topics: {seen})')
     return counts
 
