@@ -366,6 +366,16 @@ def test_cloud_field_layout(with_rgb, pad, offsets, point_step):
         np.testing.assert_array_equal(as_float.view('<u4'), packed)
 
 
+@pytest.mark.parametrize('with_rgb', [True, False])
+def test_empty_cloud(with_rgb):
+    xyz = np.zeros((0, 3), np.float32)
+    msg = convert.points_to_cloud(xyz, 0, '', rgb=np.zeros((0, 3), np.uint8) if with_rgb else None)
+    assert (msg.height, msg.width, len(msg.data)) == (1, 0, 0)
+    back_xyz, back_rgb = convert.cloud_to_points(msg)
+    assert back_xyz.shape == (0, 3)
+    assert (back_rgb.shape == (0, 3)) if with_rgb else back_rgb is None
+
+
 def test_cloud_dense_flag_and_broadcast_colour():
     xyz = np.ones((4, 5, 3), np.float32)
     white = np.broadcast_to(np.array([255, 255, 255], np.uint8), xyz.shape)

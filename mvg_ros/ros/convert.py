@@ -16,6 +16,7 @@ import math
 import sys
 from typing import Any, NamedTuple
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 from builtin_interfaces.msg import Time
@@ -179,8 +180,6 @@ def to_gray8(arr: np.ndarray, encoding: str, mono16_shift: int = 8) -> np.ndarra
 
     The mono16 default /256 is cv_bridge's. Raises ConversionError for encodings without grey (32FC1).
     """
-    import cv2
-
     if encoding in ('mono8', '8UC1'):
         return arr
     if encoding in ('mono16', '16UC1'):
@@ -311,7 +310,7 @@ def points_to_cloud(
     rgb: npt.ArrayLike | None = None,
     pad: bool = True,
 ) -> PointCloud2:
-    """Points -> sensor_msgs/PointCloud2 (little-endian, one bulk copy).
+    """Points -> sensor_msgs/PointCloud2 (host byte order, written in place into msg.data).
 
     `xyz` float32 metres, (H,W,3) gives an organized HxW cloud, (N,3) an unorganized 1xN one; NaN
     marks invalid points. `rgb` uint8 with the same leading shape and 3 channels (R,G,B) is packed
@@ -331,23 +330,37 @@ def points_to_cloud(
                 f'points_to_cloud: rgb {colours.dtype} {colours.shape} must be uint8 of the xyz shape '
                 f'{pts.shape}'
             )
+    img = np.ascontiguousarray(pts, dtype=np.float32).reshape(height, width, 3)
     fields, point_step = cloud_fields(colours is not None, pad)
-    buf = np.zeros((n, point_step), np.uint8)
-    buf[:, :12].view('<f4')[:] = pts.reshape(n, 3)
-    if colours is not None:
-        off = fields[3].offset  # bytes b, g, r, 0 of the little-endian uint32 0x00RRGGBB
-        buf[:, off:off + 3] = colours.reshape(n, 3)[:, ::-1]
     msg = PointCloud2(
         header=make_header(stamp_ns, frame_id),
         height=height,
         width=width,
         fields=fields,
-        is_bigendian=False,
+        is_bigendian=_HOST_BIG,
         point_step=point_step,
         row_step=point_step * width,
-        is_dense=bool(np.isfinite(pts).all()),
+        is_dense=bool(np.isfinite(img).all()),
     )
-    _fill(msg.data, buf)
+    data = msg.data
+    if n == 0:
+        return msg  # an empty unorganized cloud
+    if colours is None and not pad:
+        data.frombytes(img.data.cast('B'))  # x, y, z packed: exactly the array's bytes
+        return msg
+    data.append(0)
+    data *= n * point_step  # zero-filled in place (padding stays 0), no setter copy
+    out = np.frombuffer(data, np.float32).reshape(height, width, point_step // 4)
+    sources, pairs = [img], [0, 0, 1, 1, 2, 2]
+    if colours is not None:
+        # r, g, b -> the bytes of a host-order uint32 0x00RRGGBB (little-endian: b, g, r, 0)
+        packed = np.zeros((height, width, 4), np.uint8)
+        order = [0, 1, 1, 2, 2, 3] if _HOST_BIG else [0, 2, 1, 1, 2, 0]
+        cv2.mixChannels([np.ascontiguousarray(colours).reshape(height, width, 3)], [packed], order)
+        sources.append(packed.view(np.float32))
+        pairs += [3, fields[3].offset // 4]
+    cv2.mixChannels(sources, [out], pairs)  # writes into msg.data in place
+    del out  # release the buffer export so the message's array stays resizable
     return msg
 
 
@@ -360,8 +373,9 @@ def cloud_to_points(msg: PointCloud2, topic: str = '') -> tuple[np.ndarray, np.n
     """
     height, width = int(msg.height), int(msg.width)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
-    if height == 0 or width == 0:
-        raise ConversionError(f'{_where(topic)}empty cloud: height = {height}, width = {width}')
+    if height == 0 or width == 0:  # no points (an empty unorganized cloud)
+        has_rgb = any(f.name in ('rgb', 'rgba') for f in msg.fields)
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8) if has_rgb else None
     if row_step < width * point_step:
         raise ConversionError(
             f'{_where(topic)}field row_step = {row_step} < width * point_step = {width} * {point_step}'
