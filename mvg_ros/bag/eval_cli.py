@@ -362,9 +362,10 @@ def evaluate_timing(result: Path, input_bag: Path | None) -> dict[str, Any]:
             for status in deserialize(m.data, m.msgtype).status:
                 for kv in status.values:
                     try:
-                        diag[status.name][kv.key].append(float(kv.value))
+                        value = float(kv.value)
                     except ValueError:
                         continue  # non-numeric diagnostic values (text) are not summarised
+                    diag[status.name][kv.key].append(value)
     topics: dict[str, Any] = {}
     for t, times in sorted(log_times.items()):
         arr = np.array(times, dtype=np.int64)

@@ -1,0 +1,235 @@
+"""`mvg-ros eval` / `mvg-ros export` on bags with known trajectory offset, scale, noise, disparity errors."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from test_metrics import apply_sim3, curve, evo_traj, noisy, rigid
+
+from mvg_ros.bag.io import BagWriter
+from mvg_ros.cli import main
+from mvg_ros.core import metrics as M
+from mvg_ros.core.metrics import read_trajectory
+
+T0_NS = 1_700_000_000_000_000_000
+DT_NS = 100_000_000
+
+
+def _rz(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def write_odom(writer, topic, T, stamps, log_offset_ns=0, frame='odom', child='stereo_left_optical'):
+    from mvg_ros.ros.convert import pose_to_odometry
+
+    for pose, s in zip(T, stamps, strict=True):
+        writer.write(topic, pose_to_odometry(pose, int(s), frame, child), int(s) + log_offset_ns)
+
+
+def stamps(n, jitter_ns=0):
+    return T0_NS + np.arange(n, dtype=np.int64) * DT_NS + jitter_ns
+
+
+@pytest.fixture(scope='module')
+def traj():
+    gt = curve(120)
+    est = noisy(apply_sim3(rigid(_rz(0.8), [4.0, -2.0, 0.3]), gt), 0.05, 0.004)
+    return gt, est
+
+
+def eval_json(capsys, *argv):
+    capsys.readouterr()
+    assert main(['eval', *[str(a) for a in argv], '--json']) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def evo_ape(gt, est, with_scale=False):
+    from evo.core import metrics as em
+
+    ref, cur = evo_traj(gt), evo_traj(est)
+    cur.align(ref, correct_scale=with_scale)
+    ape = em.APE(em.PoseRelation.translation_part)
+    ape.process_data((ref, cur))
+    return ape.get_statistic(em.StatisticsType.rmse)
+
+
+def test_eval_same_bag_offset_and_noise_agrees_with_evo(tmp_path, capsys, traj):
+    gt, est = traj
+    bag = tmp_path / 'result'
+    with BagWriter(bag) as w:
+        write_odom(w, '/ground_truth/odom', gt, stamps(len(gt)))
+        write_odom(
+            w, '/vo/odom', est, stamps(len(gt), 3_000_000), log_offset_ns=20_000_000
+        )  # 3 ms late stamps
+    r = eval_json(capsys, bag)
+    t = r['trajectory']
+    assert t['topic'] == '/vo/odom' and t['poses_matched'] == 120 and t['alignment'] == 'SE(3)'
+    assert t['ate_rmse_m'] == pytest.approx(evo_ape(gt, est), rel=1e-6)
+    assert t['ate_rmse_m'] == pytest.approx(0.05 * math.sqrt(3), rel=0.15)  # the offset is aligned away
+    from evo.core import metrics as em
+
+    rpe = em.RPE(em.PoseRelation.translation_part, delta=t['rpe_delta_m'], delta_unit=em.Unit.meters,
+                 pairs_from_reference=True)  # fmt: skip
+    rpe.process_data((evo_traj(gt), evo_traj(est)))
+    assert t['rpe_trans_rmse_m'] == pytest.approx(rpe.get_statistic(em.StatisticsType.rmse), rel=1e-6)
+    assert t['gt_path_m'] == pytest.approx(M.path_length_m(gt))
+    step = {True: 2.0, False: 5.0}[t['gt_path_m'] < 50]  # 1-2-5 step <= path / 10
+    assert t['drift_lengths_m'] == [step * k for k in range(1, 9)] and t['rpe_delta_m'] == step
+    assert r['timing']['topics']['/vo/odom']['latency_mean_ms'] == pytest.approx(20.0)
+    assert r['timing']['topics']['/vo/odom']['rate_hz'] == pytest.approx(10.0)
+    # 1 ms tolerance: the 3 ms late stamps no longer associate
+    capsys.readouterr()
+    assert main(['eval', str(bag), '--tolerance-ms', '1']) == 1
+    assert 'only 0 estimated poses have a ground-truth stamp within 1 ms' in capsys.readouterr().err
+
+
+def test_eval_scale_sim3_and_gt_sources(tmp_path, capsys, traj):
+    gt, _ = traj
+    est = apply_sim3(rigid(_rz(-0.3), [1, 2, 3], s=0.5), gt)  # half scale, e.g. monocular
+    gt_bag, res = tmp_path / 'input', tmp_path / 'result'
+    with BagWriter(gt_bag) as w:
+        write_odom(w, '/ground_truth/odom', gt, stamps(len(gt)))
+    with BagWriter(res) as w:
+        write_odom(w, '/odom', est, stamps(len(gt)))
+    se3 = eval_json(capsys, res, '--gt', gt_bag)['trajectory']
+    sim3 = eval_json(capsys, res, '--gt', gt_bag, '--sim3')['trajectory']
+    assert se3['ate_rmse_m'] == pytest.approx(evo_ape(gt, est), rel=1e-6) and se3['ate_rmse_m'] > 1.0
+    assert sim3['ate_rmse_m'] < 1e-6 and sim3['scale'] == pytest.approx(2.0, rel=1e-6)
+    assert sim3['drift_trans_pct'] < 1e-4 and sim3['rpe_trans_rmse_m'] < 1e-6
+    assert se3['drift_trans_pct'] == pytest.approx(50.0, rel=0.05)  # every segment half as long
+    # the same ground truth as TUM and KITTI text (exported from the bag) gives the same numbers
+    tum, kitti = tmp_path / 'gt.tum', tmp_path / 'gt.kitti'
+    assert (
+        main(['export', str(gt_bag), '--topic', '/ground_truth/odom', '--format', 'tum', '--out', str(tum)])
+        == 0
+    )
+    assert (
+        main(
+            ['export', str(gt_bag), '--topic', '/ground_truth/odom', '--format', 'kitti', '--out', str(kitti)]
+        )
+        == 0
+    )
+    for f in (tum, kitti):
+        t = eval_json(capsys, res, '--gt', f)['trajectory']
+        assert t['ate_rmse_m'] == pytest.approx(se3['ate_rmse_m'], rel=1e-6)
+        assert t['drift_trans_pct'] == pytest.approx(se3['drift_trans_pct'], rel=1e-6)
+
+
+def test_export_formats(tmp_path, capsys, traj):
+    gt, est = traj
+    bag = tmp_path / 'b'
+    st = stamps(len(est))
+    with BagWriter(bag) as w:
+        write_odom(w, '/ground_truth/odom', gt, st)
+        write_odom(w, '/vo/odom', est, st)
+    tum, kitti, times = tmp_path / 'e.tum', tmp_path / 'e.txt', tmp_path / 'times.txt'
+    assert main(['export', str(bag), '--format', 'tum', '--out', str(tum)]) == 0  # picks /vo/odom
+    assert main(['export', str(bag), '--format', 'kitti', '--out', str(kitti), '--times', str(times)]) == 0
+    s, T = read_trajectory(tum)
+    assert np.array_equal(s, st) and np.allclose(T, est, atol=1e-8)
+    from evo.tools import file_interface
+
+    ev = file_interface.read_kitti_poses_file(str(kitti))
+    rel = np.linalg.inv(est[0]) @ est
+    assert np.allclose(np.stack(ev.poses_se3), rel, atol=1e-8) and np.allclose(ev.poses_se3[0], np.eye(4))
+    assert [float(v) for v in times.read_text().split()][:2] == pytest.approx([st[0] / 1e9, st[1] / 1e9])
+    ev_tum = file_interface.read_tum_trajectory_file(str(tum))
+    assert np.allclose(ev_tum.timestamps, st / 1e9)
+
+
+def disparity_case():
+    h, w = 20, 30
+    gt = np.full((h, w), 10.0, np.float32)
+    est = gt.copy().reshape(-1)
+    est[:60] += 1.5  # bad-1 only
+    est[60:90] = np.nan  # no estimate: bad at every threshold, density 95 %
+    est[90:120] += 2.5  # bad-1 and bad-2, not bad-3
+    return gt, est.reshape(h, w)
+
+
+def test_eval_disparity_and_diagnostics(tmp_path, capsys):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    from mvg_ros.ros.convert import array_to_image, disparity_to_msg
+
+    gt, est = disparity_case()
+    bag = tmp_path / 'disp'
+    mask = np.full(gt.shape, 255, np.uint8)
+    mask.reshape(-1)[60:90] = 0  # the nonocc mask leaves out the missing estimates
+    with BagWriter(bag) as w:
+        for k in range(3):
+            s = T0_NS + k * DT_NS
+            w.write('/ground_truth/disparity', disparity_to_msg(gt, s, 'l', 500.0, 0.1, 0.0, 63.0), s)
+            w.write('/stereo/disparity', disparity_to_msg(est, s, 'l', 500.0, 0.1, 0.0, 63.0), s + 5_000_000)
+            w.write('/ground_truth/mask/nonocc', array_to_image(mask, 'mono8', s, 'l'), s)
+            arr = DiagnosticArray()
+            values = [KeyValue(key='compute_ms', value=str(10 + k)), KeyValue(key='state', value='ok')]
+            arr.status = [DiagnosticStatus(name='disparity', values=values)]
+            w.write('/diagnostics', arr, s + 6_000_000)
+    d = eval_json(capsys, bag, '--mask', 'gt-valid')['disparity']
+    assert d['frames'] == 3 and d['mask'] == 'gt-valid'
+    assert d['bad1_pct'] == pytest.approx(20.0) and d['bad2_pct'] == pytest.approx(10.0)
+    assert d['bad3_pct'] == pytest.approx(5.0) and d['density_pct'] == pytest.approx(95.0)
+    assert d['epe_px'] == pytest.approx((60 * 1.5 + 30 * 2.5) / 570, rel=1e-6)
+    r = eval_json(capsys, bag)  # default: the nonocc mask of the bag
+    assert r['disparity']['mask'] == 'nonocc' and r['disparity']['density_pct'] == pytest.approx(100.0)
+    assert r['disparity']['bad1_pct'] == pytest.approx(90 / 570 * 100)
+    diag = r['timing']['diagnostics']['disparity']
+    assert diag['compute_ms']['last'] == 12 and diag['compute_ms']['mean'] == pytest.approx(11.0)
+    assert 'state' not in diag
+    assert r['timing']['topics']['/stereo/disparity']['latency_mean_ms'] == pytest.approx(5.0)
+    capsys.readouterr()
+    assert main(['eval', str(bag)]) == 0
+    text = capsys.readouterr().out
+    assert 'disparity /stereo/disparity: frames=3 mask=nonocc bad1_pct=15.7895' in text
+
+
+def bad(capsys, cmd, *argv):
+    capsys.readouterr()
+    code = main([cmd, *[str(a) for a in argv]])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1, err
+    return err[0]
+
+
+def test_bad_inputs(tmp_path, capsys, traj):
+    gt, est = traj
+    bag = tmp_path / 'b'
+    with BagWriter(bag) as w:
+        write_odom(w, '/odom', est, stamps(len(est)))
+    assert 'no such bag' in bad(capsys, 'eval', tmp_path / 'nope')
+    assert 'topic /vo absent; bag has /odom' in bad(capsys, 'eval', bag, '--topic', '/vo')
+    assert 'ground-truth topic /ground_truth/odom absent' in bad(capsys, 'eval', bag)
+    only_gt = tmp_path / 'g'
+    with BagWriter(only_gt) as w:
+        write_odom(w, '/ground_truth/odom', gt, stamps(len(gt)))
+    assert 'nothing to evaluate' in bad(capsys, 'eval', only_gt)
+    short = tmp_path / 'short.kitti'
+    short.write_text('1 0 0 0 0 1 0 0 0 0 1 0\n' * 5)
+    assert 'has 5 poses, estimate 120' in bad(capsys, 'eval', bag, '--gt', short)
+    assert '--segments' in bad(capsys, 'eval', bag, '--gt', only_gt, '--segments', '5,-1')
+    out = tmp_path / 'x.tum'
+    assert 'trajectory topic' in bad(capsys, 'export', only_gt, '--format', 'tum', '--out', out)
+    assert 'topic /vo absent' in bad(
+        capsys, 'export', bag, '--topic', '/vo', '--format', 'kitti', '--out', out
+    )
+    assert not out.exists() and not list(tmp_path.glob('.x.tum.*'))
+    two = tmp_path / 'two'
+    with BagWriter(two) as w:
+        write_odom(w, '/a', est, stamps(len(est)))
+        write_odom(w, '/b', est, stamps(len(est)))
+    assert 'several (/a, /b): give --topic' in bad(capsys, 'eval', two)
+    disp = tmp_path / 'd'
+    from mvg_ros.ros.convert import disparity_to_msg
+
+    g, e = disparity_case()
+    with BagWriter(disp) as w:
+        w.write('/stereo/disparity', disparity_to_msg(e, T0_NS, 'l', 500.0, 0.1, 0.0, 63.0), T0_NS)
+    assert '/ground_truth/disparity absent' in bad(capsys, 'eval', disp, '--gt', disp)
+    with BagWriter(tmp_path / 'd2') as w:
+        w.write('/stereo/disparity', disparity_to_msg(e, T0_NS, 'l', 500.0, 0.1, 0.0, 63.0), T0_NS)
+        w.write('/ground_truth/disparity', disparity_to_msg(g, T0_NS, 'l', 500.0, 0.1, 0.0, 63.0), T0_NS)
+    msg = bad(capsys, 'eval', tmp_path / 'd2', '--mask', 'nonocc')
+    assert '--mask nonocc needs topic /ground_truth/mask/nonocc' in msg
