@@ -271,7 +271,7 @@ def _set(info: CameraInfo, field: str, index: int | None, value) -> CameraInfo:
 def test_camera_info_errors(side, field, index, value, match):
     left, right = _infos()
     if field == 'distortion_model':
-        left.d = [0.1, 0, 0, 0, 0]
+        left.d = [0.1, 0.0, 0.0, 0.0, 0.0]
     _set(left if side == 'left' else right, field, index, value)
     with pytest.raises(CalibrationError, match=match):
         convert.camera_infos_to_model(left, right, topic=('/s/left/camera_info', '/s/right/camera_info'))
