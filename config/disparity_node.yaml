@@ -66,7 +66,7 @@
     lr_max_diff_px: 1.0
     # Fill pixels without an estimate along the row with the farther (smaller) of the nearest valid disparities left and right
     fill_holes: false
-    # Edge-aware smoothing of the disparity guided by the left image (joint bilateral weighted median)
+    # Edge-aware filter: weighted median of the disparity near its edges, weights from the left image grey levels (snaps boundaries to image edges)
     edge_filter: false
     # Edge-aware filter radius in pixels; range [1, 15] step 1
     edge_filter_radius: 4

@@ -30,5 +30,5 @@
     # --- CloudParams
     # write 16-byte points (x y z rgb) instead of the padded 32-byte layout
     avoid_point_cloud_padding: false
-    # fill the rgb field from the left image (false: white)
+    # add an rgb field coloured from the left image (false: x y z only)
     use_color: true

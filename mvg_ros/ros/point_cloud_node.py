@@ -3,9 +3,9 @@
 Subscribes (relative names, sync of all four): ``left/image_rect_color`` (sensor_msgs/Image
 mono8, mono16, bgr8 or rgb8), ``left/camera_info``, ``right/camera_info``, ``disparity``
 (stereo_msgs/DisparityImage). Publishes ``points2`` (sensor_msgs/PointCloud2, organized
-HxW in the left camera optical frame, metres, NaN xyz for invalid pixels, x y z rgb fields;
-16-byte points with ``avoid_point_cloud_padding``, else stereo_image_proc's padded 32-byte
-layout; ``use_color`` false writes white).
+HxW in the left camera optical frame, metres, NaN xyz for invalid pixels; fields x y z rgb,
+or x y z only when ``use_color`` is false; with ``avoid_point_cloud_padding`` 16-byte points
+(12 without colour), else stereo_image_proc's padded 32-byte layout (16 without colour)).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from mvg_ros.ros.node_main import spin_node
 from mvg_ros.ros.params import declare_params, on_params_change
 from mvg_ros.ros.stereo_common import StereoIOParams, StereoNodeBase
 
-__all__ = ['PointCloudNode', 'CloudParams', 'make_cloud', 'colour_rgb', 'NODE_NAME', 'PARAM_CLASSES', 'main']
+__all__ = ['PointCloudNode', 'CloudParams', 'make_cloud', 'packed_rgb', 'NODE_NAME', 'PARAM_CLASSES', 'main']
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,22 +36,23 @@ class CloudParams:
     avoid_point_cloud_padding: bool = spec(
         False, 'write 16-byte points (x y z rgb) instead of the padded 32-byte layout'
     )
-    use_color: bool = spec(True, 'fill the rgb field from the left image (false: white)')
+    use_color: bool = spec(True, 'add an rgb field coloured from the left image (false: x y z only)')
 
 
 NODE_NAME = 'point_cloud_node'
 PARAM_CLASSES = (StereoIOParams, CloudParams)
-_WHITE = np.array([255, 255, 255], np.uint8)
 
 
-def colour_rgb(image: np.ndarray, encoding: str) -> np.ndarray:
-    """RGB uint8 (H,W,3) from an image array of a mono8 / mono16 / bgr8 / rgb8 (or bgra8 / rgba8) image."""
-    if encoding in ('rgb8', 'rgba8'):
-        return np.ascontiguousarray(image[..., :3])
-    if encoding in ('bgr8', 'bgra8'):
-        return np.ascontiguousarray(image[..., 2::-1])
+def packed_rgb(image: np.ndarray, encoding: str) -> np.ndarray:
+    """uint32 (H,W) 0x00RRGGBB (PCL / RViz ``rgb``) of a mono8, mono16, bgr8, rgb8, bgra8 or rgba8 image."""
+    if encoding in ('rgb8', 'rgba8', 'bgr8', 'bgra8'):
+        r, b = (0, 2) if encoding.startswith('rgb') else (2, 0)
+        out = image[..., r].astype(np.uint32) << 16
+        out |= image[..., 1].astype(np.uint32) << 8
+        out |= image[..., b]
+        return out
     grey = convert.to_gray8(image, encoding)
-    return np.repeat(grey[..., None], 3, axis=2)
+    return np.multiply(grey, np.uint32(0x010101), dtype=np.uint32)
 
 
 def make_cloud(
@@ -62,11 +63,33 @@ def make_cloud(
     frame_id: str,
     params: CloudParams,
 ) -> PointCloud2:
-    """The organized cloud (HxW, left optical frame, metres, NaN invalid) of one disparity image."""
-    xyz = disparity_to_points(disparity_px, model)
-    if rgb is None or not params.use_color:
-        rgb = np.broadcast_to(_WHITE, xyz.shape)
-    return convert.points_to_cloud(xyz, stamp_ns, frame_id, rgb=rgb, pad=not params.avoid_point_cloud_padding)
+    """The organized cloud (HxW, left optical frame, metres, NaN invalid) of one disparity image.
+
+    ``rgb``: uint32 (H,W) 0x00RRGGBB from :func:`packed_rgb`, or None. The layout is
+    stereo_image_proc's (:func:`mvg_ros.ros.convert.cloud_fields`): the rgb field only with
+    ``use_color``, 16-byte points with ``avoid_point_cloud_padding``. Written straight into one
+    buffer (no intermediate per-point arrays) and copied into the message once; padding bytes 0.
+    """
+    h, w = disparity_px.shape
+    with_rgb = rgb is not None and params.use_color
+    fields, point_step = convert.cloud_fields(with_rgb, pad=not params.avoid_point_cloud_padding)
+    buf = np.zeros((h, w, point_step // 4), np.float32)
+    disparity_to_points(disparity_px, model, out=buf[..., :3])
+    if with_rgb:
+        assert rgb is not None
+        buf.view(np.uint32)[..., fields[3].offset // 4] = rgb
+    msg = PointCloud2(
+        header=convert.make_header(stamp_ns, frame_id),
+        height=h,
+        width=w,
+        fields=fields,
+        is_bigendian=False,
+        point_step=point_step,
+        row_step=point_step * w,
+        is_dense=False,  # as stereo_image_proc: invalid points are NaN
+    )
+    msg.data.frombytes(buf.data.cast('B'))  # one bulk copy
+    return msg
 
 
 class PointCloudNode(StereoNodeBase):
@@ -101,7 +124,7 @@ class PointCloudNode(StereoNodeBase):
                 f'{self.resolve_topic_name("disparity")}: {disparity_px.shape[1]}x{disparity_px.shape[0]} '
                 f'differs from the image {image.shape[1]}x{image.shape[0]}'
             )
-        rgb = colour_rgb(image, image_msg.encoding) if self.cloud_params.use_color else None
+        rgb = packed_rgb(image, image_msg.encoding) if self.cloud_params.use_color else None
         stamp_ns = convert.stamp_to_ns(left_info.header.stamp)
         self.pub_points.publish(
             make_cloud(model, disparity_px, rgb, stamp_ns, left_info.header.frame_id, self.cloud_params)

@@ -1,0 +1,354 @@
+"""Stereo nodes (disparity, point_cloud, stereo): content against synthetic ground truth, fields,
+parameters, calibration checks, sync diagnostics, bad input.
+
+One small synthetic bag (320x240, a few frames, exact ground-truth disparity) is generated per
+module and replayed through the real nodes with the lockstep runner; the tests read the output
+bag. Bounds are stated where asserted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import rclpy
+import yaml
+from rclpy.context import Context
+from rclpy.parameter import Parameter
+
+from mvg_ros.bag.io import BagWriter, deserialize, read_messages
+from mvg_ros.bag.runner import run_bag
+from mvg_ros.bag.synth_bag import write_bag
+from mvg_ros.core.stereo import PRESETS, StereoParams, valid_window
+from mvg_ros.core.synth import SynthConfig
+from mvg_ros.ros import convert, disparity_node, point_cloud_node, stereo_node
+from mvg_ros.ros.diagnostics import ERROR, WARN, status_level  # noqa: F401 (used below)
+from mvg_ros.ros.point_cloud_node import CloudParams
+from mvg_ros.ros.stereo_common import StereoIOParams
+from mvg_ros.ros.stereo_node import StereoNodeParams
+
+REPO = Path(__file__).resolve().parents[1]
+NODE_MODULES = {'disparity': disparity_node, 'point_cloud': point_cloud_node, 'stereo': stereo_node}
+# the bag has mono left/image_rect only: point_cloud_node takes its colour from it
+CLOUD_REMAP = 'point_cloud_node:left/image_rect_color:=left/image_rect'
+
+
+# --------------------------------------------------------------------------------------- helpers
+@pytest.fixture
+def context():
+    ctx = Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+def read_bag(path):
+    """topic -> list of (log stamp_ns, message)."""
+    out = {}
+    for m in read_messages(path):
+        out.setdefault(m.topic, []).append((m.stamp_ns, deserialize(m.data, m.msgtype)))
+    return out
+
+
+def node_statuses(bag, name):
+    """The DiagnosticStatus messages of node fqn `name`, in order."""
+    return [s for _, arr in bag.get('/diagnostics', []) for s in arr.status if s.name == name]
+
+
+def rewrite_bag(src, dst, edit):
+    """Copy bag src to dst passing each (topic, msg, stamp_ns) through edit (returns a list of them)."""
+    with BagWriter(dst) as writer:
+        for m in read_messages(src):
+            for topic, msg, stamp_ns in edit(m.topic, deserialize(m.data, m.msgtype), m.stamp_ns):
+                writer.write(topic, msg, stamp_ns)
+    return dst
+
+
+# ------------------------------------------------------------------------------------ parameters
+# every parameter of every stereo node, each different from its default (and valid together)
+NON_DEFAULT = {
+    StereoIOParams: dict(
+        queue_size=7,
+        approximate_sync=True,
+        approximate_sync_tolerance_seconds=0.02,
+        lazy_subscription=True,
+        rectify=True,
+        input_qos_reliability='reliable',
+        input_qos_history='keep_all',
+        input_qos_depth=3,
+        output_qos_reliability='best_effort',
+        output_qos_history='keep_all',
+        output_qos_depth=4,
+        sync_warn_after_s=2.5,
+    ),
+    StereoParams: dict(
+        stereo_algorithm=1,
+        prefilter_size=11,
+        prefilter_cap=40,
+        correlation_window_size=9,
+        min_disparity=2,
+        disparity_range=96,
+        texture_threshold=20,
+        speckle_size=150,
+        speckle_range=6,
+        disp12_max_diff=1,
+        sgbm_mode=2,
+        uniqueness_ratio=12.5,
+        P1=150.0,
+        P2=900.0,
+        preset='accuracy',
+        lr_check=True,
+        lr_max_diff_px=1.5,
+        fill_holes=True,
+        edge_filter=True,
+        edge_filter_radius=3,
+        edge_filter_sigma_color=12.0,
+        full_width=True,
+    ),
+    CloudParams: dict(avoid_point_cloud_padding=True, use_color=False),
+    StereoNodeParams: dict(color_input=True),
+}
+
+
+def test_non_default_values_cover_every_field_and_differ():
+    for cls, values in NON_DEFAULT.items():
+        defaults = cls()
+        assert set(values) == {f.name for f in dataclasses.fields(cls)}, cls.__name__
+        for name, value in values.items():
+            assert getattr(defaults, name) != value, f'{cls.__name__}.{name} equals its default'
+        cls(**values)  # valid together
+
+
+@pytest.mark.parametrize('kind', sorted(NODE_MODULES))
+def test_params_file_with_every_value_changed_reads_back_exactly(kind, context, tmp_path):
+    module = NODE_MODULES[kind]
+    values = {k: v for cls in module.PARAM_CLASSES for k, v in NON_DEFAULT[cls].items()}
+    path = tmp_path / 'params.yaml'
+    path.write_text(yaml.safe_dump({f'/**/{module.NODE_NAME}': {'ros__parameters': values}}))
+    cls_name = {'disparity': 'DisparityNode', 'point_cloud': 'PointCloudNode', 'stereo': 'StereoNode'}[kind]
+    node = getattr(module, cls_name)(
+        context=context, namespace='/stereo', cli_args=['--ros-args', '--params-file', str(path)]
+    )
+    try:
+        for name, value in values.items():
+            got = node.get_parameter(name).value
+            assert got == value and type(got) is type(value), f'{name}: {got!r} != {value!r}'
+        assert dataclasses.asdict(node.io) == NON_DEFAULT[StereoIOParams]
+        if hasattr(node, 'params'):
+            assert node.params == StereoParams(**NON_DEFAULT[StereoParams])  # explicit values win over preset
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.parametrize('kind', sorted(NODE_MODULES))
+def test_config_yaml_lists_every_declared_parameter_with_its_default(kind, context):
+    module = NODE_MODULES[kind]
+    path = REPO / 'config' / f'{module.NODE_NAME}.yaml'
+    text = path.read_text()
+    lines = text.splitlines()
+    for i, line in enumerate(lines):  # every parameter line has its comment (description; range) above
+        if line.startswith('    ') and not line.lstrip().startswith('#'):
+            assert lines[i - 1].lstrip().startswith('# '), line
+    params = yaml.safe_load(text)[f'/**/{module.NODE_NAME}']['ros__parameters']
+    cls_name = {'disparity': 'DisparityNode', 'point_cloud': 'PointCloudNode', 'stereo': 'StereoNode'}[kind]
+    node = getattr(module, cls_name)(context=context)
+    try:
+        declared = set(node._parameters) - {'use_sim_time', 'start_type_description_service'}  # rclpy's own
+        assert set(params) == declared
+        for name, value in params.items():
+            assert node.get_parameter(name).value == value, name
+    finally:
+        node.destroy_node()
+
+
+@pytest.fixture
+def disparity(context):
+    node = disparity_node.DisparityNode(context=context)
+    yield node
+    node.destroy_node()
+
+
+@pytest.mark.parametrize(
+    ('name', 'value', 'reason'),
+    [
+        ('correlation_window_size', 16, 'correlation_window_size'),  # even (rclpy step 2 from 5)
+        ('disparity_range', 70, 'disparity_range'),  # not a multiple of 16
+        ('P2', 100.0, 'P2 = 100 must be >= P1 = 200'),  # cross-field rule of StereoParams
+        ('preset', 'fastest', "preset = 'fastest'"),
+        ('queue_size', 10, 'read-only'),  # sync parameters are read once at start
+        ('approximate_sync', True, 'read-only'),
+    ],
+)
+def test_bad_runtime_value_is_rejected_with_reason_and_old_value_stays(disparity, name, value, reason):
+    before_param = disparity.get_parameter(name).value
+    before = disparity.params
+    result = disparity.set_parameters([Parameter(name, value=value)])[0]
+    assert not result.successful
+    assert reason in result.reason
+    assert disparity.get_parameter(name).value == before_param
+    assert disparity.params == before and disparity.matcher.params == before
+
+
+def test_runtime_change_rebuilds_matcher_and_preset_applies_its_values(disparity):
+    result = disparity.set_parameters([Parameter('correlation_window_size', value=21)])[0]
+    assert result.successful, result.reason
+    assert (
+        disparity.params.correlation_window_size == 21
+        and disparity.matcher.params.correlation_window_size == 21
+    )
+    result = disparity.set_parameters([Parameter('preset', value='accuracy')])[0]
+    assert result.successful, result.reason
+    assert disparity.params == StereoParams.for_preset('accuracy')
+    for name, value in PRESETS['accuracy'].items():  # the ROS parameters show the values in force
+        assert disparity.get_parameter(name).value == value, name
+
+
+# ------------------------------------------------------------------------------ replay fixtures
+SYNTH = SynthConfig(scene='corridor', trajectory='straight', frames=3, width=320, height=240, seed=1)
+W, H = SYNTH.width, SYNTH.height
+
+
+@pytest.fixture(scope='module')
+def synth(tmp_path_factory):
+    """(bag path, {stamp_ns: synth frame with ground truth}, camera model)."""
+    path = tmp_path_factory.mktemp('synth') / 'corridor'
+    seq = write_bag(path, SYNTH, progress=False)
+    return path, {f.stamp_ns: f for f in seq}, seq.model
+
+
+def replay(bag, out, nodes, **kwargs):
+    summary = run_bag(bag, out, nodes, progress=False, **kwargs)
+    assert not summary.lost, summary.format()
+    return read_bag(out)
+
+
+@pytest.fixture(scope='module')
+def split_run(synth, tmp_path_factory):
+    """disparity_node + point_cloud_node over the synthetic bag."""
+    return replay(
+        synth[0], tmp_path_factory.mktemp('split') / 'out', ['disparity', 'point_cloud'], remaps=[CLOUD_REMAP]
+    )
+
+
+@pytest.fixture(scope='module')
+def combined_run(synth, tmp_path_factory):
+    """stereo_node over the synthetic bag."""
+    return replay(synth[0], tmp_path_factory.mktemp('combined') / 'out', ['stereo'])
+
+
+WINDOW = valid_window(StereoParams(), W, H)
+
+
+def textured(frame, window=WINDOW):
+    """Pixels with ground truth, seen by both cameras, in the valid window, local grey std > 5."""
+    img = frame.left.astype(np.float32)
+    std = np.sqrt(np.maximum(cv2.blur(img * img, (9, 9)) - cv2.blur(img, (9, 9)) ** 2, 0))
+    x, y, w, h = window
+    inside = np.zeros(img.shape, bool)
+    inside[y : y + h, x : x + w] = True
+    return np.isfinite(frame.disparity_px) & frame.nonocc & inside & (std > 5)
+
+
+# ------------------------------------------------------------------------------- content vs GT
+def test_every_pair_gives_one_output_per_topic(split_run, synth):
+    stamps = sorted(synth[1])
+    for topic in ('/stereo/disparity', '/stereo/depth', '/stereo/disparity/image', '/stereo/points2'):
+        got = [convert.stamp_to_ns(msg.header.stamp) for _, msg in split_run[topic]]
+        assert got == stamps, topic
+
+
+def test_disparity_within_bad_pixel_bound_of_ground_truth(split_run, synth):
+    # compatible preset (stereo_image_proc defaults, block matching) on textured pixels:
+    # bad-1 <= 5 % with missing estimates counted bad, and <= 2 % among the estimates
+    _, frames, _ = synth
+    for _, msg in split_run['/stereo/disparity']:
+        frame = frames[convert.stamp_to_ns(msg.header.stamp)]
+        disparity_px, _ = convert.msg_to_disparity(msg)
+        mask = textured(frame)
+        assert mask.sum() > 0.3 * mask.size
+        err = np.abs(disparity_px - frame.disparity_px)[mask]
+        good = np.isfinite(err) & (err <= 1.0)
+        assert 1 - good.mean() <= 0.05
+        assert (err[np.isfinite(err)] > 1.0).mean() <= 0.02
+
+
+def test_disparity_message_fields(split_run, synth):
+    _, frames, model = synth
+    infos = {
+        convert.stamp_to_ns(m.header.stamp): m for _, m in read_bag(synth[0])['/stereo/left/camera_info']
+    }
+    for _, msg in split_run['/stereo/disparity']:
+        stamp_ns = convert.stamp_to_ns(msg.header.stamp)
+        assert stamp_ns in frames  # the left image's stamp
+        assert msg.header.frame_id == infos[stamp_ns].header.frame_id == 'stereo_left_optical'
+        assert msg.f == pytest.approx(model.right.fx, rel=1e-6)
+        assert msg.t == pytest.approx(SYNTH.baseline_m, rel=1e-6)
+        assert msg.delta_d == pytest.approx(1 / 16)
+        assert (msg.min_disparity, msg.max_disparity) == (0.0, 63.0)
+        vw = msg.valid_window
+        assert (vw.x_offset, vw.y_offset, vw.width, vw.height) == valid_window(StereoParams(), W, H)
+        assert (msg.image.encoding, msg.image.width, msg.image.height) == ('32FC1', W, H)
+        assert msg.image.header == msg.header
+
+
+def test_depth_is_fx_b_over_d_and_within_half_a_pixel_of_ground_truth(split_run, synth):
+    # depth error bound stated in disparity pixels: |z - z_gt| <= z_gt^2 / (fx B) * 0.5 px
+    # (the depth difference half a pixel of disparity makes) on 95 % of the textured pixels
+    _, frames, model = synth
+    fb = model.fx * SYNTH.baseline_m
+    disparities = {convert.stamp_to_ns(m.header.stamp): m for _, m in split_run['/stereo/disparity']}
+    for _, msg in split_run['/stereo/depth']:
+        stamp_ns = convert.stamp_to_ns(msg.header.stamp)
+        frame = frames[stamp_ns]
+        assert (msg.encoding, msg.header.frame_id) == ('32FC1', 'stereo_left_optical')
+        depth_m = convert.image_to_array(msg)
+        disparity_px, _ = convert.msg_to_disparity(disparities[stamp_ns])
+        valid = np.isfinite(disparity_px) & (disparity_px > 0)
+        assert np.array_equal(np.isfinite(depth_m), valid)  # NaN exactly where no estimate
+        np.testing.assert_allclose(depth_m[valid], fb / disparity_px[valid], rtol=1e-5)
+        mask = textured(frame) & valid
+        z_gt = frame.depth_m[mask]
+        err_px = np.abs(depth_m[mask] - z_gt) * fb / z_gt**2
+        assert np.quantile(err_px, 0.95) <= 0.5
+
+
+def test_cloud_points_within_half_a_pixel_of_ground_truth_and_coloured(split_run, synth):
+    _, frames, model = synth
+    for _, msg in split_run['/stereo/points2']:
+        frame = frames[convert.stamp_to_ns(msg.header.stamp)]
+        assert (msg.height, msg.width, msg.point_step) == (H, W, 32)  # organized, padded (default)
+        assert [(f.name, f.offset) for f in msg.fields] == [('x', 0), ('y', 4), ('z', 8), ('rgb', 16)]
+        assert msg.header.frame_id == 'stereo_left_optical'
+        xyz, rgb = convert.cloud_to_points(msg)
+        v, u = np.mgrid[0:H, 0:W]
+        z = frame.depth_m
+        gt = np.dstack([(u - model.cx) * z / model.fx, (v - model.cy) * z / model.fy, z])
+        mask = textured(frame) & np.isfinite(xyz[..., 2])
+        dist = np.linalg.norm(xyz[mask] - gt[mask], axis=1)
+        # same bound as depth: the distance half a pixel of disparity makes, on 95 % of pixels
+        bound = (
+            z[mask] ** 2 / (model.fx * SYNTH.baseline_m) * 0.5 * np.linalg.norm(gt[mask], axis=1) / z[mask]
+        )
+        assert np.quantile(dist / bound, 0.95) <= 1.0
+        assert np.isnan(xyz[~np.isfinite(xyz[..., 2])]).all()  # invalid points: NaN x, y, z
+        np.testing.assert_array_equal(rgb, np.repeat(frame.left[..., None], 3, axis=2))  # mono8 -> grey rgb
+
+
+def test_stereo_node_equals_disparity_plus_point_cloud(split_run, combined_run):
+    for topic in ('/stereo/disparity', '/stereo/depth', '/stereo/disparity/image', '/stereo/points2'):
+        a = [m for _, m in split_run[topic]]
+        b = [m for _, m in combined_run[topic]]
+        assert len(a) == len(b) == SYNTH.frames, topic
+        for ma, mb in zip(a, b, strict=True):
+            assert ma == mb, topic
+
+
+def test_diagnostics_ok_for_a_good_bag(split_run):
+    for name in ('/stereo/disparity_node', '/stereo/point_cloud_node'):
+        last = node_statuses(split_run, name)[-1]
+        assert status_level(last) == 0, last.message
+        values = {kv.key: kv.value for kv in last.values}
+        assert values['calibration'] == 'OK'
