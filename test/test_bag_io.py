@@ -147,6 +147,32 @@ def test_ros1_bag_is_converted_to_cdr(tmp_path):
     assert bag_topics(path) == {'/cam/image_raw': ('sensor_msgs/msg/Image', 2)}
 
 
+def test_ros1_camera_info_fields_map_to_ros2(tmp_path):
+    ts1 = get_typestore(Stores.ROS1_NOETIC)
+    t = ts1.types
+    stamp = t['builtin_interfaces/msg/Time'](sec=3, nanosec=4)
+    msg = t['sensor_msgs/msg/CameraInfo'](
+        header=t['std_msgs/msg/Header'](seq=1, stamp=stamp, frame_id='c'),
+        height=480, width=640, distortion_model='plumb_bob', D=np.array([0.1, -0.2, 0.0, 0.001, 0.0]),
+        K=np.arange(9.0), R=np.eye(3).ravel(), P=np.arange(12.0) - 5, binning_x=1, binning_y=2,
+        roi=t['sensor_msgs/msg/RegionOfInterest'](x_offset=1, y_offset=2, height=3, width=4, do_rectify=True),
+    )
+    with Writer1(tmp_path / 'ci.bag') as writer:
+        conn = writer.add_connection('/left/camera_info', 'sensor_msgs/msg/CameraInfo', typestore=ts1)
+        writer.write(conn, 5, ts1.serialize_ros1(msg, 'sensor_msgs/msg/CameraInfo'))
+    (rec,) = read_messages(tmp_path / 'ci.bag')
+    info = deserialize(rec.data, rec.msgtype)
+    assert (info.header.stamp.sec, info.header.stamp.nanosec, info.header.frame_id) == (3, 4, 'c')
+    assert (info.height, info.width, info.distortion_model) == (480, 640, 'plumb_bob')
+    np.testing.assert_array_equal(info.d, msg.D)
+    np.testing.assert_array_equal(info.k, msg.K)
+    np.testing.assert_array_equal(info.r, msg.R)
+    np.testing.assert_array_equal(info.p, msg.P)
+    assert (info.binning_x, info.binning_y) == (1, 2)
+    roi = info.roi
+    assert (roi.x_offset, roi.y_offset, roi.height, roi.width, roi.do_rectify) == (1, 2, 3, 4, True)
+
+
 def test_ros1_custom_type_is_read_but_not_deserialised(tmp_path):
     ts1 = get_typestore(Stores.ROS1_NOETIC)
     ts1.register(get_types_from_msg('int32 x\nstring name', 'my_pkg/msg/Thing'))

@@ -16,10 +16,12 @@ are CDR bytes. Every failure is a :class:`mvg_ros.errors.BagError` naming the fi
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import shutil
 import sqlite3
 import struct
+import sys
 import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -295,9 +297,10 @@ def _read_ros1(path: Path, topics: list[str] | None) -> Iterator[BagMessage]:
             for conn, stamp_ns, raw in reader.messages(connections=conns):
                 msgtype = STATIC_MSGTYPE_RENAMES.get(conn.msgtype, conn.msgtype)
                 if conn.msgtype not in converters:
-                    converters[conn.msgtype] = generate_message_converter(
-                        reader.typestore, dst, conn.msgtype, msgtype, cache, src_is2=False, dst_is2=True
-                    )
+                    with contextlib.redirect_stdout(sys.stderr):  # rosbags prints 'will be migrated'
+                        converters[conn.msgtype] = generate_message_converter(
+                            reader.typestore, dst, conn.msgtype, msgtype, cache, src_is2=False, dst_is2=True
+                        )
                 yield BagMessage(conn.topic, msgtype, stamp_ns, bytes(converters[conn.msgtype](raw)))
     except BagError:
         raise
