@@ -254,12 +254,21 @@ def test_euroc_generated(tmp_path, capsys):
     check_euroc_bag(out, mav0, 5)
     imu = messages(out, '/imu')
     assert len(imu) == 4 * 10 + 1  # 200 Hz over 4 frame periods of 50 ms, both ends included
-    assert imu[3].angular_velocity.y == pytest.approx(0.006) and imu[
-        3
-    ].linear_acceleration.z == pytest.approx(-0.03)
+    assert imu[3].angular_velocity.y == pytest.approx(0.006)
+    assert imu[3].linear_acceleration.z == pytest.approx(-0.03)
     out_all = tmp_path / 'euroc_all'
-    assert convert('euroc', tmp_path / 'V1', out_all, '--all-samples') == 0  # parent of mav0 is accepted too
+    # the parent of mav0/ is accepted too
+    assert convert('euroc', tmp_path / 'V1', out_all, '--all-samples', '--rectify') == 0
     assert bag_topics(out_all)['/imu'][1] == 10 + 5 * 5 * 10
+    # --rectify: image_rect = cv2.remap of image_raw with the maps of the camera_info
+    model = load_euroc(mav0).camera
+    raw = messages(out_all, '/stereo/right/image_raw')[2]
+    rect = messages(out_all, '/stereo/right/image_rect')[2]
+    raw_arr = np.frombuffer(bytes(raw.data), np.uint8).reshape(480, 752)
+    mx, my = model.right.rectification_maps()
+    expected = cv2.remap(raw_arr, mx, my, cv2.INTER_LINEAR)
+    assert np.array_equal(np.frombuffer(bytes(rect.data), np.uint8).reshape(480, 752), expected)
+    assert stamp_ns(rect.header) == stamp_ns(raw.header) and rect.header.frame_id == 'stereo_right_optical'
 
 
 @pytest.mark.skipif(not EUROC_REAL.is_dir(), reason=f'real EuRoC excerpt not present at {EUROC_REAL}')

@@ -8,7 +8,8 @@ Topics (log time = header stamp = the dataset's stamp, int ns):
   ``/stereo_color/{left,right}/{image_rect,camera_info}`` (bgr8 from image_2/ image_3/, P2/P3).
 - EuRoC: ``/stereo/{left,right}/image_raw`` (mono8, distorted), camera_infos with the sensors' K/D
   and R/P of cv2.stereoRectify, ``/imu`` (sensor_msgs/Imu, frame ``imu0``), ``/ground_truth/odom``
-  (frame ``world`` = Vicon, child ``stereo_left_optical`` = rectified cam0).
+  (frame ``world`` = Vicon, child ``stereo_left_optical`` = rectified cam0); ``--rectify`` adds
+  ``/stereo/{left,right}/image_rect`` remapped with those camera_infos.
 - Middlebury: one frame per scene: ``/stereo/{left,right}/image_rect`` (mono8),
   ``/stereo/{left,right}/image_rect_color`` (bgr8), camera_infos (nominal fx / baseline, see --fx),
   ``/ground_truth/disparity`` (stereo_msgs/DisparityImage), ``/ground_truth/mask/{nonocc,all,disc}``
@@ -81,6 +82,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help='cv2.stereoRectify alpha: 0 = only valid pixels (default), 1 = all source pixels',
     )
     e.add_argument(
+        '--rectify',
+        action='store_true',
+        help='also write /stereo/{left,right}/image_rect (cv2.remap with the camera_infos, bilinear)',
+    )
+    e.add_argument(
         '--all-samples',
         action='store_true',
         help='write IMU and ground truth outside the image time span too (default: clip to it)',
@@ -138,13 +144,25 @@ def _write_stereo(
     right: Path,
     stamp_ns: int,
     topics: tuple[str, str, str, str],
+    rectified_topics: tuple[str, str] | None = None,
 ) -> None:
-    """Images + camera_infos of one frame; topics = (left image, right image, left info, right info)."""
-    from mvg_ros.ros.convert import model_to_camera_infos
+    """Images + camera_infos of one frame; topics = (left image, right image, left info, right info).
+
+    With `rectified_topics`, the images remapped with the model's rectification maps go there too.
+    """
+    import cv2
+
+    from mvg_ros.ros.convert import array_to_image, image_to_array, model_to_camera_infos
 
     size = (model.width, model.height)
-    writer.write(topics[0], _image_msg(left, stamp_ns, model.left.frame_id, size), stamp_ns)
-    writer.write(topics[1], _image_msg(right, stamp_ns, model.right.frame_id, size), stamp_ns)
+    for topic, path, cam in ((topics[0], left, model.left), (topics[1], right, model.right)):
+        msg = _image_msg(path, stamp_ns, cam.frame_id, size)
+        writer.write(topic, msg, stamp_ns)
+        if rectified_topics is not None:
+            map_x, map_y = cam.rectification_maps()
+            rect = cv2.remap(image_to_array(msg, topic), map_x, map_y, cv2.INTER_LINEAR)
+            out_topic = rectified_topics[0] if cam is model.left else rectified_topics[1]
+            writer.write(out_topic, array_to_image(rect, msg.encoding, stamp_ns, cam.frame_id), stamp_ns)
     info_l, info_r = model_to_camera_infos(model, stamp_ns)
     writer.write(topics[2], info_l, stamp_ns)
     writer.write(topics[3], info_r, stamp_ns)
@@ -196,6 +214,7 @@ def _convert_sequence(args: argparse.Namespace, seq: StereoSequence, clip: bool)
     topics = (*image_topics, TOPICS['left_info'], TOPICS['right_info'])
     events = _events(seq, clip)
     colour = getattr(args, 'colour', False)
+    rect_topics = (TOPICS['left_rect'], TOPICS['right_rect']) if getattr(args, 'rectify', False) else None
     if colour and seq.colour_paths is None:
         raise DatasetError(f'{args.src}: --colour given but no image_2/ and image_3/ with P2/P3 in calib.txt')
     writer = BagWriter(args.out, keep_partial=False, overwrite=args.overwrite)
@@ -211,7 +230,9 @@ def _convert_sequence(args: argparse.Namespace, seq: StereoSequence, clip: bool)
     ):
         for stamp_ns, kind, i in events:
             if kind == 0:
-                _write_stereo(writer, seq.camera, seq.left_paths[i], seq.right_paths[i], stamp_ns, topics)
+                _write_stereo(
+                    writer, seq.camera, seq.left_paths[i], seq.right_paths[i], stamp_ns, topics, rect_topics
+                )
                 if colour and seq.colour_paths is not None and seq.colour_camera is not None:
                     _write_stereo(
                         writer,
