@@ -170,7 +170,8 @@ class _NodeRig:
 
 def _cloud_ms(repeats: int = 30) -> tuple[float, float]:
     """(ms per 640x480 xyz+rgb cloud, ms for disparity -> xyz alone), median over repeats."""
-    from mvg_ros.ros.point_cloud_node import CloudParams, make_cloud, packed_rgb
+    from mvg_ros.ros import convert
+    from mvg_ros.ros.point_cloud_node import CloudParams, make_cloud
 
     model, frames = _frames(640, 480, 1)
     left, right = frames[0]
@@ -179,7 +180,7 @@ def _cloud_ms(repeats: int = 30) -> tuple[float, float]:
     full, xyz_only = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        make_cloud(model, disparity_px, packed_rgb(left, 'mono8'), 1, 'left', params)
+        make_cloud(model, disparity_px, convert.to_rgb8(left, 'mono8'), 1, 'left', params)
         t1 = time.perf_counter()
         disparity_to_points(disparity_px, model)
         t2 = time.perf_counter()

@@ -26,7 +26,7 @@ from mvg_ros.ros.node_main import spin_node
 from mvg_ros.ros.params import declare_params, on_params_change
 from mvg_ros.ros.stereo_common import StereoIOParams, StereoNodeBase
 
-__all__ = ['PointCloudNode', 'CloudParams', 'make_cloud', 'packed_rgb', 'NODE_NAME', 'PARAM_CLASSES', 'main']
+__all__ = ['PointCloudNode', 'CloudParams', 'make_cloud', 'NODE_NAME', 'PARAM_CLASSES', 'main']
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,18 +43,6 @@ NODE_NAME = 'point_cloud_node'
 PARAM_CLASSES = (StereoIOParams, CloudParams)
 
 
-def packed_rgb(image: np.ndarray, encoding: str) -> np.ndarray:
-    """uint32 (H,W) 0x00RRGGBB (PCL / RViz ``rgb``) of a mono8, mono16, bgr8, rgb8, bgra8 or rgba8 image."""
-    if encoding in ('rgb8', 'rgba8', 'bgr8', 'bgra8'):
-        r, b = (0, 2) if encoding.startswith('rgb') else (2, 0)
-        out = image[..., r].astype(np.uint32) << 16
-        out |= image[..., 1].astype(np.uint32) << 8
-        out |= image[..., b]
-        return out
-    grey = convert.to_gray8(image, encoding)
-    return np.multiply(grey, np.uint32(0x010101), dtype=np.uint32)
-
-
 def make_cloud(
     model: StereoCameraModel,
     disparity_px: np.ndarray,
@@ -65,31 +53,15 @@ def make_cloud(
 ) -> PointCloud2:
     """The organized cloud (HxW, left optical frame, metres, NaN invalid) of one disparity image.
 
-    ``rgb``: uint32 (H,W) 0x00RRGGBB from :func:`packed_rgb`, or None. The layout is
+    ``rgb``: uint8 (H,W,3) R,G,B (:func:`mvg_ros.ros.convert.to_rgb8`) or None. The layout is
     stereo_image_proc's (:func:`mvg_ros.ros.convert.cloud_fields`): the rgb field only with
-    ``use_color``, 16-byte points with ``avoid_point_cloud_padding``. Written straight into one
-    buffer (no intermediate per-point arrays) and copied into the message once; padding bytes 0.
+    ``use_color``, 16-byte points with ``avoid_point_cloud_padding``.
     """
-    h, w = disparity_px.shape
-    with_rgb = rgb is not None and params.use_color
-    fields, point_step = convert.cloud_fields(with_rgb, pad=not params.avoid_point_cloud_padding)
-    buf = np.zeros((h, w, point_step // 4), np.float32)
-    disparity_to_points(disparity_px, model, out=buf[..., :3])
-    if with_rgb:
-        assert rgb is not None
-        buf.view(np.uint32)[..., fields[3].offset // 4] = rgb
-    msg = PointCloud2(
-        header=convert.make_header(stamp_ns, frame_id),
-        height=h,
-        width=w,
-        fields=fields,
-        is_bigendian=False,
-        point_step=point_step,
-        row_step=point_step * w,
-        is_dense=False,  # as stereo_image_proc: invalid points are NaN
+    xyz = disparity_to_points(disparity_px, model)
+    colour = rgb if params.use_color else None
+    return convert.points_to_cloud(
+        xyz, stamp_ns, frame_id, rgb=colour, pad=not params.avoid_point_cloud_padding
     )
-    msg.data.frombytes(buf.data.cast('B'))  # one bulk copy
-    return msg
 
 
 class PointCloudNode(StereoNodeBase):
@@ -124,7 +96,7 @@ class PointCloudNode(StereoNodeBase):
                 f'{self.resolve_topic_name("disparity")}: {disparity_px.shape[1]}x{disparity_px.shape[0]} '
                 f'differs from the image {image.shape[1]}x{image.shape[0]}'
             )
-        rgb = packed_rgb(image, image_msg.encoding) if self.cloud_params.use_color else None
+        rgb = convert.to_rgb8(image, image_msg.encoding) if self.cloud_params.use_color else None
         stamp_ns = convert.stamp_to_ns(left_info.header.stamp)
         self.pub_points.publish(
             make_cloud(model, disparity_px, rgb, stamp_ns, left_info.header.frame_id, self.cloud_params)

@@ -18,10 +18,11 @@ from sensor_msgs.msg import Image, PointCloud2
 
 from mvg_ros.core.params import spec
 from mvg_ros.core.stereo import StereoParams
+from mvg_ros.ros import convert
 from mvg_ros.ros.disparity_node import STEREO_INPUTS, DisparityNode
 from mvg_ros.ros.node_main import spin_node
 from mvg_ros.ros.params import declare_params, on_params_change
-from mvg_ros.ros.point_cloud_node import CloudParams, make_cloud, packed_rgb
+from mvg_ros.ros.point_cloud_node import CloudParams, make_cloud
 from mvg_ros.ros.stereo_common import StereoIOParams
 
 __all__ = ['StereoNode', 'StereoNodeParams', 'NODE_NAME', 'PARAM_CLASSES', 'main']
@@ -71,7 +72,9 @@ class StereoNode(DisparityNode):
         if self.cloud_params.use_color:
             colour_msg = msgs[4] if self.node_params.color_input else left_img
             topic = 'left/image_rect_color' if self.node_params.color_input else 'left/image_rect'
-            rgb = packed_rgb(self.image_array(colour_msg, topic, frame.model, 'left'), colour_msg.encoding)
+            rgb = convert.to_rgb8(
+                self.image_array(colour_msg, topic, frame.model, 'left'), colour_msg.encoding
+            )
         self.pub_points.publish(
             make_cloud(frame.model, disparity_px, rgb, frame.stamp_ns, frame.frame_id, self.cloud_params)
         )
