@@ -587,3 +587,20 @@ def test_odometry_covariance_and_errors():
     msg.pose.pose.orientation.w = 0.0
     with pytest.raises(ConversionError, match=r'/odom: field pose.pose.orientation = \[0.0, 0.0, 0.0, 0.0\]'):
         convert.odometry_to_pose(msg, topic='/odom')
+
+
+# ------------------------------------------------------------------------------------- benchmark
+def test_bench_convert_prints_one_ratio_line_per_case(capsys):
+    import argparse
+    import re
+
+    from mvg_ros.bench import convert as bench
+
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    assert bench.run(parser.parse_args(['--repeat', '3'])) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 5  # 4 cases + summary; no timing asserted (shared, noisy machine)
+    assert lines[0].startswith('image mono8 640x480') and lines[2].startswith('cloud xyzrgb 307200 points')
+    for line in lines:
+        assert re.search(r' ratio=\d+\.\d+$', line), line

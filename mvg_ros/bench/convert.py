@@ -4,7 +4,9 @@ For each case it times, in one run and interleaved, ``to_msg`` (array -> rclpy m
 ``from_msg`` (message -> array, what a subscriber calls) and ``bytes_copy`` (``bytes(msg.data)``,
 one plain copy of the message's buffer), repeats ``--repeat`` times and takes the median of each.
 Printed ratios: ``to_ratio = to_msg / bytes_copy``, ``from_ratio = from_msg / bytes_copy`` and
-``ratio`` = the worse (larger) of the two. Goal (issue 2): every ratio <= 3.
+``ratio`` = the worse (larger) of the two. Goal (issue 2): every ratio <= 3 for its three cases
+(mono8 640x480, bgr8 1241x376, 307,200-point xyzrgb cloud in stereo_image_proc's default padded
+layout); a fourth line shows the unpadded cloud layout (``avoid_point_cloud_padding``) for reference.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from typing import Any
 import numpy as np
 
 GOAL_RATIO = 3.0
+ISSUE_CASES = 3  # the first three cases are the issue's; the rest are extra lines
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -59,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
 
     repeat = max(3, int(args.repeat))
     cases = _cases()
-    worst = 0.0
+    ratios = []
     lines = []
     for name, to_msg, from_msg in tqdm(cases, desc='bench convert', unit='case', leave=False):
         msg = to_msg()
@@ -72,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         to_ms, from_ms, copy_ms = (statistics.median(t) for t in (to_t, from_t, copy_t))
         to_ratio, from_ratio = to_ms / copy_ms, from_ms / copy_ms
         ratio = max(to_ratio, from_ratio)
-        worst = max(worst, ratio)
+        ratios.append(ratio)
         lines.append(
             f'{name} ({len(msg.data) / 1e6:.2f} MB): to_msg {to_ms:.3f} ms from_msg {from_ms:.3f} ms '
             f'bytes_copy {copy_ms:.3f} ms (median of {repeat}) to_ratio={to_ratio:.2f} '
@@ -80,6 +83,11 @@ def run(args: argparse.Namespace) -> int:
         )
     for line in lines:
         print(line)
-    met = 'true' if worst <= GOAL_RATIO else 'false'
-    print(f'summary: {len(cases)} cases, goal every ratio <= {GOAL_RATIO:g} goal_met={met} ratio={worst:.2f}')
+    issue_worst = max(ratios[:ISSUE_CASES])
+    met = 'true' if issue_worst <= GOAL_RATIO else 'false'
+    worst = max(ratios)
+    print(
+        f'summary: worst ratio of the {ISSUE_CASES} issue cases {issue_worst:.2f} (goal <= {GOAL_RATIO:g}), '
+        f'all {len(cases)} lines {worst:.2f}: issue_ratio={issue_worst:.2f} goal_met={met} ratio={worst:.2f}'
+    )
     return 0
