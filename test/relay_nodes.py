@@ -6,7 +6,8 @@ InvertNode subscribes ``left/image_rect`` (mono8) and publishes
   moment the image was handled, frame_id = the input's frame_id.
 Parameters: ``offset`` (int, default 0) is added (mod 256) to the inverted pixel values;
 ``delay_s`` (float, default 0) sleeps in each callback and ``announce`` (bool) prints
-``handled N`` after each image, so a test can interrupt a run part-way.
+``handled N`` after each image, so a test can interrupt a run part-way; ``fail_at`` (int,
+default 0 = never) raises ValueError on that image (1-based), to test error paths.
 """
 
 import time
@@ -26,12 +27,15 @@ class InvertNode(Node):
         self.offset = self.declare_parameter('offset', 0).value
         self.delay_s = self.declare_parameter('delay_s', 0.0).value
         self.announce = self.declare_parameter('announce', False).value
+        self.fail_at = self.declare_parameter('fail_at', 0).value
         self.handled = 0
         self.pub = self.create_publisher(Image, 'inverted', 10)
         self.seen = self.create_publisher(Header, 'seen', 10)
         self.create_subscription(Image, 'left/image_rect', self.on_image, qos_profile_sensor_data)
 
     def on_image(self, msg):
+        if self.handled + 1 == self.fail_at:
+            raise ValueError(f'fail_at={self.fail_at} reached')
         pixels = np.frombuffer(msg.data, np.uint8)
         out = Image(header=msg.header, height=msg.height, width=msg.width, encoding=msg.encoding)
         out.step = msg.step

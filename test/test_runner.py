@@ -186,3 +186,29 @@ def test_signal_leaves_readable_bag(tmp_path, signum):
     assert 4 <= len(records) < n  # the 5th may still be in flight when the signal lands
     check_inverted(records, n=len(records))  # every message before the signal is there, intact
     assert not any(p.name.startswith('.') for p in tmp_path.iterdir()), 'partial staging left behind'
+
+
+def test_corrupted_message_names_topic(tmp_path):
+    with BagWriter(tmp_path / 'in', keep_partial=False) as writer:
+        writer.write_raw(
+            '/stereo/left/image_rect', 'sensor_msgs/msg/Image', b'\x00\x01\x00\x00\x05\x00garbage', 42
+        )
+    with pytest.raises(
+        BagError, match=r'/stereo/left/image_rect: message at 42 ns: cannot deserialise 13 bytes'
+    ):
+        run_bag(tmp_path / 'in', tmp_path / 'out', NODE, progress=False)
+    assert list(read_messages(tmp_path / 'out')) == []  # closed and readable
+
+
+def test_node_error_keeps_what_was_recorded(bag, tmp_path):
+    with pytest.raises(ValueError, match='fail_at=3 reached'):
+        run_bag(bag, tmp_path / 'out', NODE, extra_parameters={'fail_at': 3}, progress=False)
+    check_inverted(outputs(tmp_path / 'out')['/stereo/inverted'], n=2)
+
+
+def test_up_rejects_unknown_node_before_starting(tmp_path, capsys):
+    assert cli_main(['up', '--nodes', 'nosuch']) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count('\n') == 0 and "unknown node 'nosuch'" in err
+    assert cli_main(['up', '--nodes', NODE, '--params', str(tmp_path / 'none.yaml')]) == 1
+    assert 'none.yaml: no such file' in capsys.readouterr().err

@@ -35,7 +35,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from mvg_ros.bag.io import BagWriter, bag_topics, message_class, msgtype_of, read_messages
+from mvg_ros.bag.io import BagWriter, bag_topics, deserialize, message_class, msgtype_of, read_messages
 from mvg_ros.errors import BagError
 
 __all__ = [
@@ -104,10 +104,11 @@ class RunSummary:
 class _Inbound:
     """One wrapped subscription: seq numbers published to it, and messages received, in order."""
 
-    __slots__ = ('sub', 'order', 'topic', 'callback', 'expected', 'inbox')
+    __slots__ = ('sub', 'owner', 'order', 'topic', 'callback', 'expected', 'inbox')
 
-    def __init__(self, sub: Any, order: int) -> None:
+    def __init__(self, sub: Any, owner: str, order: int) -> None:
         self.sub = sub
+        self.owner = owner
         self.order = order
         self.topic: str = sub.topic_name
         self.callback: Callable[..., Any] = sub.callback
@@ -137,7 +138,7 @@ class LockstepGraph:
         self._inbound: list[_Inbound] = []
         for node in nodes:
             for sub in node.subscriptions:
-                self._wrap_subscription(_Inbound(sub, len(self._inbound)))
+                self._wrap_subscription(_Inbound(sub, node.get_fully_qualified_name(), len(self._inbound)))
             for timer in node.timers:
                 self._wrap_timer(timer)
         for node in nodes:
@@ -227,8 +228,8 @@ class LockstepGraph:
             if ib.expected:
                 self.lost[ib.topic] += len(ib.expected)
                 self._warn(
-                    f'lockstep: {len(ib.expected)} message(s) on {ib.topic} not received by '
-                    f'{ib.sub.callback!r} within {self.delivery_timeout_s} s; counted as lost'
+                    f'lockstep: {len(ib.expected)} message(s) on {ib.topic} not received by {ib.owner} '
+                    f'within {self.delivery_timeout_s} s; counted as lost'
                 )
                 ib.expected.clear()
 
@@ -408,7 +409,12 @@ class GraphRunner:
         return record
 
     def feed(self, topic: str, data: bytes, stamp_ns: int) -> None:
-        """Publish /clock = stamp_ns, then the raw message; run the graph until idle."""
+        """Publish /clock = stamp_ns, then the raw message; run the graph until idle.
+
+        The CDR is decoded once first (cheap: arrays are bulk copies) so that a corrupted
+        message is a BagError naming topic and stamp instead of a silent loss inside DDS.
+        """
+        _check_cdr(topic, data, self.fed[topic].msg_type, stamp_ns)
         self.now_ns = stamp_ns
         self._clock_pub.publish(self._clock_cls(clock=_to_time(stamp_ns)))
         self.fed[topic].publish(data)
@@ -609,7 +615,14 @@ def play_live(
         raise ParameterError(f'--rate {rate}: must be > 0')
     names = parse_node_list(nodes) if nodes else []
     types_counts = bag_topics(bag)
-    classes = {t: message_class(mt) for t, (mt, _) in sorted(types_counts.items()) if t != CLOCK_TOPIC}
+    classes: dict[str, Any] = {}
+    for topic, (msgtype, _) in sorted(types_counts.items()):
+        if topic == CLOCK_TOPIC:
+            continue
+        try:
+            classes[topic] = message_class(msgtype)
+        except BagError as exc:
+            print(f'mvg-ros run --live: {topic} not played: {exc}', file=sys.stderr)
     summary = RunSummary(str(bag), str(out_bag), names or ['(external)'])
     default_to_loopback()
     context = rclpy.Context()
@@ -671,6 +684,7 @@ def play_live(
                     delay = wall0 + (msg.stamp_ns - bag0) / 1e9 / rate - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
+                    _check_cdr(msg.topic, msg.data, classes[msg.topic], msg.stamp_ns)
                     recorder.set_time(msg.stamp_ns)
                     clock_pub.publish(Clock(clock=_to_time(msg.stamp_ns)))
                     pubs[msg.topic].publish(msg.data)
@@ -705,6 +719,13 @@ def _all_matched(feeder: Any, pubs: Mapping[str, Any], recorder: LiveRecorder) -
     return all(
         sub.get_publisher_count() >= recorder.node.count_publishers(t) for t, sub in recorder.subs.items()
     )
+
+
+def _check_cdr(topic: str, data: bytes, cls: Any, stamp_ns: int) -> None:
+    try:
+        deserialize(data, msgtype_of(cls))
+    except BagError as exc:
+        raise BagError(f'{topic}: message at {stamp_ns} ns: {exc}') from exc
 
 
 def _to_time(stamp_ns: int) -> Any:

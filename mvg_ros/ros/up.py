@@ -119,8 +119,12 @@ def run(args: argparse.Namespace) -> int:
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
     from mvg_ros.ros.dds import default_to_loopback
+    from mvg_ros.ros.registry import load_node_class
 
     names = parse_node_list(args.nodes)
+    for name in names:  # bad names / files fail before any DDS participant exists
+        load_node_class(name)
+    node_cli_args(args.params, args.remap)
     default_to_loopback()
     rclpy.init(args=[])  # the default context: rclpy turns SIGINT / SIGTERM into a shutdown
     context = rclpy.get_default_context()
