@@ -255,6 +255,22 @@ def test_unknown_message_type(tmp_path):
         deserialize(b'\x00\x01\x00', 'sensor_msgs/msg/Image')
 
 
+def test_write_after_close(tmp_path):
+    writer = BagWriter(tmp_path / 'bag')
+    with writer:
+        writer.write('/odom', make_odom(0), 0)
+    with pytest.raises(BagError, match='bag is not open for writing .topic /odom'):
+        writer.write('/odom', make_odom(1), 1)
+
+
+def test_abort_drops_the_output(tmp_path):
+    writer = BagWriter(tmp_path / 'bag', keep_partial=True)
+    writer.open()
+    writer.write('/odom', make_odom(0), 0)
+    writer.abort()
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_existing_output(tmp_path):
     path = small_bag(tmp_path, n=2)
     with pytest.raises(BagError, match='exists already'):

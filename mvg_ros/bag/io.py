@@ -23,6 +23,7 @@ import sqlite3
 import struct
 import sys
 import tempfile
+import threading
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from types import TracebackType
@@ -140,6 +141,7 @@ class BagWriter:
         self._writer: Writer | None = None
         self._tmpdir: Path | None = None
         self._connections: dict[str, Connection] = {}
+        self._lock = threading.Lock()
 
     def __enter__(self) -> BagWriter:
         self.open()
@@ -187,8 +189,7 @@ class BagWriter:
             if conn.msgtype != msgtype:
                 raise BagError(f'{self.path}: topic {topic} already holds {conn.msgtype}, not {msgtype}')
             return conn
-        if self._writer is None:
-            raise BagError(f'{self.path}: bag is not open for writing')
+        assert self._writer is not None
         if msgtype not in TYPESTORE.fielddefs:
             raise BagError(f'{self.path}: unknown message type {msgtype!r} for topic {topic}')
         conn = self._writer.add_connection(topic, msgtype, typestore=TYPESTORE)
@@ -202,14 +203,17 @@ class BagWriter:
 
     def write_raw(self, topic: str, msgtype: str, data: bytes | memoryview, stamp_ns: int) -> None:
         """Write CDR bytes of type ``msgtype`` (``'sensor_msgs/msg/Image'``) at ``stamp_ns``."""
-        conn = self._connection(topic, msgtype)
-        assert self._writer is not None
-        self._writer.write(conn, int(stamp_ns), data)
-        self.counts[topic] += 1
+        with self._lock:  # subscription callbacks of a multi-threaded executor may record at once
+            if self._writer is None:
+                raise BagError(f'{self.path}: bag is not open for writing (topic {topic})')
+            conn = self._connection(topic, msgtype)
+            self._writer.write(conn, int(stamp_ns), data)
+            self.counts[topic] += 1
 
     def close(self) -> None:
         """Finish the bag (metadata + index) and move it into place if it was staged."""
-        writer, self._writer = self._writer, None
+        with self._lock:
+            writer, self._writer = self._writer, None
         if writer is None:
             return
         try:
@@ -224,10 +228,14 @@ class BagWriter:
             self._remove_tmp()
 
     def abort(self) -> None:
-        """Drop the output after an error (only meaningful with keep_partial=False)."""
-        writer, self._writer = self._writer, None
-        if writer is not None:
-            writer.abort()
+        """Drop the output; nothing is kept (``__exit__`` calls it on error if keep_partial=False)."""
+        with self._lock:
+            writer, self._writer = self._writer, None
+        if writer is None:
+            return
+        writer.abort()
+        if self._tmpdir is None:  # written in place: open() created the directory, remove it
+            shutil.rmtree(self.path, ignore_errors=True)
         self._remove_tmp()
 
     def _remove_tmp(self) -> None:
