@@ -1,4 +1,8 @@
-"""`mvg-ros bench NAME`: dispatch to mvg_ros.bench.NAME (each provides add_arguments and run)."""
+"""`mvg-ros bench NAME [options]`: dispatch to mvg_ros.bench.NAME (add_arguments and run).
+
+Only the chosen benchmark's module is imported, so one benchmark's dependencies never stop
+another from running.
+"""
 
 from __future__ import annotations
 
@@ -13,13 +17,14 @@ BENCHES = {
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Register one sub-parser per benchmark."""
-    sub = parser.add_subparsers(dest='bench', required=True, metavar='{' + ','.join(BENCHES) + '}')
-    for name, help_text in BENCHES.items():
-        module = importlib.import_module(f'mvg_ros.bench.{name}')
-        module.add_arguments(sub.add_parser(name, help=help_text, description=help_text))
+    """Take the benchmark name; its own options are parsed by its module in run()."""
+    parser.add_argument('bench', choices=sorted(BENCHES), help='; '.join(f'{k}: {v}' for k, v in BENCHES.items()))
+    parser.add_argument('options', nargs=argparse.REMAINDER, help='options of that benchmark (NAME --help)')
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the chosen benchmark."""
-    return int(importlib.import_module(f'mvg_ros.bench.{args.bench}').run(args) or 0)
+    """Parse the chosen benchmark's options and run it."""
+    module = importlib.import_module(f'mvg_ros.bench.{args.bench}')
+    parser = argparse.ArgumentParser(prog=f'mvg-ros bench {args.bench}', description=BENCHES[args.bench])
+    module.add_arguments(parser)
+    return int(module.run(parser.parse_args(args.options)) or 0)
