@@ -25,7 +25,7 @@ from mvg_ros.bag.synth_bag import write_bag
 from mvg_ros.core.stereo import PRESETS, StereoParams, valid_window
 from mvg_ros.core.synth import SynthConfig
 from mvg_ros.ros import convert, disparity_node, point_cloud_node, stereo_node
-from mvg_ros.ros.diagnostics import ERROR, WARN, status_level  # noqa: F401 (used below)
+from mvg_ros.ros.diagnostics import ERROR, WARN, status_level
 from mvg_ros.ros.point_cloud_node import CloudParams
 from mvg_ros.ros.stereo_common import StereoIOParams
 from mvg_ros.ros.stereo_node import StereoNodeParams
@@ -352,3 +352,155 @@ def test_diagnostics_ok_for_a_good_bag(split_run):
         assert status_level(last) == 0, last.message
         values = {kv.key: kv.value for kv in last.values}
         assert values['calibration'] == 'OK'
+
+
+# ---------------------------------------------------------------------- calibration / bad input
+def _set(msg, field, index, value=None, scale=None):
+    values = np.array(getattr(msg, field), dtype=np.float64)
+    values[index] = values[index] * scale if scale is not None else value
+    setattr(msg, field, values)
+
+
+def _edit_info(side, change):
+    def edit(topic, msg, stamp_ns):
+        if topic == f'/stereo/{side}/camera_info':
+            change(msg)
+        return [(topic, msg, stamp_ns)]
+
+    return edit
+
+
+def _frame_id(msg):
+    msg.header.frame_id = 'some_other_frame'
+
+
+CALIBRATION_ERRORS = {
+    'zero_baseline': (_edit_info('right', lambda m: _set(m, 'p', 3, 0.0)), 'zero baseline'),
+    'negative_baseline': (_edit_info('right', lambda m: _set(m, 'p', 3, scale=-1.0)), 'negative baseline'),
+    'left_P03_nonzero': (_edit_info('left', lambda m: _set(m, 'p', 3, -12.5)), 'left P[0,3] = -12.5'),
+    'size_mismatch': (_edit_info('right', lambda m: setattr(m, 'width', W + 10)), 'size mismatch'),
+    'fx_mismatch': (_edit_info('right', lambda m: _set(m, 'p', [0, 3], scale=1.05)), 'fx differs'),
+    'fy_mismatch': (_edit_info('right', lambda m: _set(m, 'p', 5, scale=1.05)), 'fy differs'),
+    'cy_mismatch': (_edit_info('right', lambda m: _set(m, 'p', 6, value=H / 2 + 7)), 'cy differs'),
+    'frame_id_mismatch': (_edit_info('left', _frame_id), 'frame_id mismatch'),
+}
+
+
+@pytest.fixture(scope='module')
+def two_frames(synth, tmp_path_factory):
+    """The first two frames of the synthetic bag."""
+    keep = sorted(synth[1])[:2]
+    return rewrite_bag(
+        synth[0],
+        tmp_path_factory.mktemp('two') / 'bag',
+        lambda topic, msg, stamp_ns: [(topic, msg, stamp_ns)] if stamp_ns in keep else [],
+    )
+
+
+@pytest.mark.parametrize('case', sorted(CALIBRATION_ERRORS))
+def test_calibration_error_is_reported_and_pair_not_matched(case, two_frames, tmp_path):
+    edit, expected = CALIBRATION_ERRORS[case]
+    bag = rewrite_bag(two_frames, tmp_path / 'bad', edit)
+    out = replay(bag, tmp_path / 'out', ['disparity'])
+    assert '/stereo/disparity' not in out and '/stereo/depth' not in out  # nothing matched
+    errors = [s for s in node_statuses(out, '/stereo/disparity_node') if status_level(s) == ERROR]
+    assert errors, 'no ERROR diagnostics'
+    assert 'calibration' in errors[-1].message and expected in errors[-1].message, errors[-1].message
+    assert {kv.key: kv.value for kv in errors[-1].values}['calibration'] == 'ERROR'
+
+
+def test_point_cloud_node_checks_calibration_too(two_frames, split_run, tmp_path):
+    edit, expected = CALIBRATION_ERRORS['zero_baseline']
+    disparities = {stamp: msg for stamp, msg in split_run['/stereo/disparity']}
+
+    def with_disparity(topic, msg, stamp_ns):  # a good disparity beside the bad camera_info
+        out = edit(topic, msg, stamp_ns)
+        if topic == '/stereo/left/camera_info':
+            out.append(('/stereo/disparity', disparities[stamp_ns], stamp_ns))
+        return out
+
+    bag = rewrite_bag(two_frames, tmp_path / 'bad', with_disparity)
+    out = replay(bag, tmp_path / 'out', ['point_cloud'], remaps=[CLOUD_REMAP])
+    assert '/stereo/points2' not in out
+    errors = [s for s in node_statuses(out, '/stereo/point_cloud_node') if status_level(s) == ERROR]
+    assert errors and expected in errors[-1].message
+
+
+def test_bad_image_is_counted_skipped_and_the_node_keeps_running(synth, tmp_path):
+    first = sorted(synth[1])[0]
+
+    def edit(topic, msg, stamp_ns):
+        if topic == '/stereo/left/image_rect' and stamp_ns == first:
+            msg.encoding = '32FC1'  # the data length no longer matches height * step
+        return [(topic, msg, stamp_ns)]
+
+    out = replay(rewrite_bag(synth[0], tmp_path / 'bad', edit), tmp_path / 'out', ['disparity'])
+    stamps = [convert.stamp_to_ns(m.header.stamp) for _, m in out['/stereo/disparity']]
+    assert stamps == sorted(synth[1])[1:]  # the bad pair skipped, the others matched
+    statuses = node_statuses(out, '/stereo/disparity_node')
+    assert not any('sync:' in s.message for s in statuses)
+    warned = [s for s in statuses if status_level(s) == WARN and 'input:' in s.message]
+    assert warned and '/stereo/left/image_rect' in warned[0].message
+    assert {kv.key: kv.value for kv in warned[0].values}['messages_bad'] == '1'
+
+
+@pytest.mark.parametrize('encoding', ['mono16', 'bgr8', 'rgb8'])
+def test_input_encodings_give_the_mono8_result(encoding, synth, split_run, tmp_path):
+    def edit(topic, msg, stamp_ns):
+        if topic.endswith('image_rect'):
+            grey = convert.image_to_array(msg)
+            arr = (
+                grey.astype(np.uint16) << 8 if encoding == 'mono16' else np.repeat(grey[..., None], 3, axis=2)
+            )
+            msg = convert.array_to_image(arr, encoding, stamp_ns, msg.header.frame_id)
+        return [(topic, msg, stamp_ns)]
+
+    out = replay(
+        rewrite_bag(synth[0], tmp_path / 'enc', edit),
+        tmp_path / 'out',
+        ['disparity', 'point_cloud'],
+        remaps=[CLOUD_REMAP],
+    )
+    for (_, a), (_, b) in zip(out['/stereo/disparity'], split_run['/stereo/disparity'], strict=True):
+        assert a == b
+    xyz, rgb = convert.cloud_to_points(out['/stereo/points2'][0][1])
+    ref_xyz, ref_rgb = convert.cloud_to_points(split_run['/stereo/points2'][0][1])
+    np.testing.assert_array_equal(xyz, ref_xyz)
+    np.testing.assert_array_equal(rgb, ref_rgb)  # grey replicated (mono16 scaled) in every case
+
+
+# -------------------------------------------------------------------------------- sync diagnostics
+@pytest.fixture(scope='module')
+def offset_bag(synth, tmp_path_factory):
+    """7 s at 10 Hz of the first frame, the right image and camera_info stamped 3 ms late."""
+    first = sorted(synth[1])[0]
+    msgs = {m.topic: deserialize(m.data, m.msgtype) for m in read_messages(synth[0]) if m.stamp_ns == first}
+    path = tmp_path_factory.mktemp('offset') / 'bag'
+    with BagWriter(path) as writer:
+        for i in range(70):
+            for side in ('left', 'right'):
+                stamp_ns = first + i * 100_000_000 + (3_000_000 if side == 'right' else 0)
+                for kind in ('image_rect', 'camera_info'):
+                    msg = msgs[f'/stereo/{side}/{kind}']
+                    msg.header.stamp = convert.ns_to_stamp(stamp_ns)
+                    writer.write(f'/stereo/{side}/{kind}', msg, stamp_ns)
+    return path
+
+
+def test_sync_warning_gives_stamp_offsets_and_the_parameter_to_change(offset_bag, tmp_path):
+    out = replay(offset_bag, tmp_path / 'out', ['disparity'])
+    assert '/stereo/disparity' not in out
+    warnings = [s for s in node_statuses(out, '/stereo/disparity_node') if 'sync:' in s.message]
+    assert warnings and all(status_level(s) == WARN for s in warnings)
+    text = warnings[-1].message
+    assert 'no synchronised input set for' in text
+    assert 'left/image_rect and right/image_rect stamps differ by 3.0 ms' in text
+    assert 'left/image_rect and right/camera_info stamps differ by 3.0 ms' in text
+    assert 'approximate_sync:=true' in text and 'approximate_sync_tolerance_seconds >= 0.004' in text
+
+
+def test_following_the_sync_advice_matches_every_pair(offset_bag, tmp_path):
+    params = {'approximate_sync': True, 'approximate_sync_tolerance_seconds': 0.004}
+    out = replay(offset_bag, tmp_path / 'out', ['disparity'], extra_parameters=params)
+    assert len(out['/stereo/disparity']) == 70
+    assert not any('sync:' in s.message for s in node_statuses(out, '/stereo/disparity_node'))

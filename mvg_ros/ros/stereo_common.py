@@ -169,6 +169,7 @@ class StereoNodeBase(Node):
         self._synced: SyncedSubscriber | None = None
         self._calib_key: tuple[Any, ...] | None = None
         self._calib: _Calibration | None = None
+        # node-clock times; 0 = not started (sim time before the first /clock)
         self._last_pair_ns = self._now_ns()
         self._rate_window: tuple[int, int] = (self._last_pair_ns, 0)
         for key in ('pairs_processed', 'pairs_rejected_calibration', 'messages_bad'):
@@ -335,7 +336,9 @@ class StereoNodeBase(Node):
 
     def _refresh_diagnostics(self) -> None:
         now = self._now_ns()
-        if now < self._last_pair_ns:  # the clock jumped back (a bag restarted)
+        if now == 0:  # sim time without /clock yet: nothing can be timed
+            return
+        if now < self._last_pair_ns or self._last_pair_ns == 0:  # clock started, or jumped back
             self._last_pair_ns = now
             self._rate_window = (now, self.diag.counters['pairs_processed'])
         t_prev, n_prev = self._rate_window
