@@ -18,7 +18,8 @@ BENCHES = {
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Take the benchmark name; its own options are parsed by its module in run()."""
-    parser.add_argument('bench', choices=sorted(BENCHES), help='; '.join(f'{k}: {v}' for k, v in BENCHES.items()))
+    choices_help = '; '.join(f'{name}: {text}' for name, text in BENCHES.items())
+    parser.add_argument('bench', choices=sorted(BENCHES), help=choices_help)
     parser.add_argument('options', nargs=argparse.REMAINDER, help='options of that benchmark (NAME --help)')
 
 
