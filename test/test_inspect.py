@@ -202,6 +202,25 @@ def test_report_content(full_bag: tuple[Path, dict]) -> None:
     assert series.values['latency_ms'][1] == [2.0 + i for i in range(FRAMES)]
 
 
+def test_several_bags_merge_by_topic(full_bag: tuple[Path, dict], tmp_path: Path) -> None:
+    bag, truth = full_bag
+    extra = tmp_path / 'result'
+    shift = np.eye(4)
+    shift[:3, 3] = (1.0, 2.0, 3.0)
+    with BagWriter(extra) as w:
+        for s, xyz in zip(truth['stamps'], truth['xyz'], strict=True):
+            T = shift.copy()
+            T[:3, 3] += xyz
+            w.write('/vo/odom', pose_to_odometry(T, s), s)
+            w.write('/stereo/odom', pose_to_odometry(np.eye(4), s), s)  # also in the first bag
+    report = build_report([bag, extra], frames=[0], progress=False)
+    assert report.notes == [f'/stereo/odom is also in {extra}: taken from {bag}']
+    assert set(report.errors) == {'/stereo/odom', '/vo/odom'}
+    assert max(e.max() for _, e in report.errors.values()) < 1e-6
+    offset = report.trajectories['/vo/odom'][1] - np.asarray(truth['xyz'])
+    np.testing.assert_allclose(offset, np.tile(shift[:3, 3], (FRAMES, 1)), atol=1e-9)
+
+
 def test_cloud_from_disparity_and_missing_sections(tmp_path: Path) -> None:
     bag = tmp_path / 'nocloud'
     truth = write_bag(bag, cloud=False, diagnostics=False)
@@ -327,4 +346,4 @@ def test_live_records_and_reports(tmp_path: Path, capsys) -> None:
     assert images == ['trajectory.png']
     assert '/live/odom' in (out / 'index.html').read_text()
     err = run_error(['inspect', str(bag), '--live', '--out', str(out)], capsys)
-    assert 'give either a BAG or --live' in err
+    assert 'give either BAG(s) or --live' in err

@@ -18,7 +18,7 @@ import struct
 import sys
 import tempfile
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -116,6 +116,7 @@ class Report:
     clouds: list[CloudFrame] = field(default_factory=list)
     diagnostics: dict[str, DiagSeries] = field(default_factory=dict)
     missing: dict[str, str] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -163,14 +164,24 @@ class _Scan:
     diagnostics: dict[str, DiagSeries] = field(default_factory=dict)
 
 
-def _scan(bag: Path, counts: dict[str, tuple[str, int]], progress: bool) -> _Scan:
-    from mvg_ros.bag.io import deserialize, read_messages
+def _messages(sources: dict[str, Path], topics: Iterable[str] | None = None) -> Iterator[Any]:
+    """BagMessages of the given topics (default all), bag by bag; sources maps topic -> its bag."""
+    from mvg_ros.bag.io import read_messages
+
+    wanted = set(sources if topics is None else topics)
+    for bag in dict.fromkeys(sources.values()):
+        mine = [t for t, b in sources.items() if b == bag and t in wanted]
+        if mine:
+            yield from read_messages(bag, topics=mine)
+
+
+def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
+    from mvg_ros.bag.io import deserialize
     from mvg_ros.ros.convert import odometry_to_pose, stamp_to_ns
 
     scan = _Scan()
-    total = sum(n for _, n in counts.values())
     with tqdm(total=total, desc='inspect: scan', unit='msg', disable=not progress, file=sys.stderr) as bar:
-        for m in read_messages(bag):
+        for m in _messages(sources):
             bar.update(1)
             if m.topic not in scan.types:
                 scan.types[m.topic] = m.msgtype
@@ -308,10 +319,12 @@ class _FrameTopic:
 def _frame_topics(scan: _Scan) -> list[_FrameTopic]:
     out: list[_FrameTopic] = []
     images = [t for t, mt in sorted(scan.types.items()) if mt == IMAGE and t in scan.first_msg]
-    gray = [
+    gray = [  # camera images, not colour-mapped disparity/depth images
         t
         for t in images
         if scan.first_msg[t].encoding in ('mono8', 'mono16', 'bgr8', 'rgb8', 'bgra8', 'rgba8')
+        and 'disparity' not in t
+        and 'depth' not in t
     ]
     left = sorted((t for t in gray if 'left' in t), key=lambda t: ('image_rect' not in t, t))
     if left or gray:
@@ -345,10 +358,10 @@ def _stereo_model(scan: _Scan) -> Any:
 
 
 def _read_frames(
-    bag: Path, scan: _Scan, report: Report, frames: Sequence[int] | None, progress: bool
+    sources: dict[str, Path], scan: _Scan, report: Report, frames: Sequence[int] | None, progress: bool
 ) -> tuple[dict[tuple[str, int], Any], list[_FrameTopic]]:
     """Choose the columns and deserialise the wanted frames; fills report.strip_stamps_ns."""
-    from mvg_ros.bag.io import deserialize, read_messages
+    from mvg_ros.bag.io import deserialize
 
     ftopics = _frame_topics(scan)
     if not ftopics:
@@ -374,7 +387,7 @@ def _read_frames(
     with tqdm(
         total=total, desc='inspect: frames', unit='frame', disable=not progress, file=sys.stderr
     ) as bar:
-        for m in read_messages(bag, topics=list(wanted)):
+        for m in _messages(sources, wanted):
             i = counter[m.topic]
             counter[m.topic] += 1
             if i in wanted[m.topic]:
@@ -514,24 +527,42 @@ def _fill_trajectories(report: Report, scan: _Scan, max_dt_ns: int) -> None:
 
 
 def build_report(
-    bag: str | Path, frames: Sequence[int] | None = None, max_dt_ms: float = 20.0, progress: bool = True
+    bags: str | Path | Sequence[str | Path],
+    frames: Sequence[int] | None = None,
+    max_dt_ms: float = 20.0,
+    progress: bool = True,
 ) -> Report:
-    """Read a bag and collect everything the report shows. BagError if nothing is inspectable."""
+    """Read one bag or several (e.g. a result bag and its input with ground truth) into a Report.
+
+    A topic found in more than one bag is taken from the first and noted in the report. BagError
+    if a bag is unreadable or nothing is inspectable.
+    """
     from mvg_ros.bag.io import bag_topics
 
-    bag = Path(bag)
-    counts = bag_topics(bag)
-    inspectable = {t: mt for t, (mt, n) in counts.items() if mt in INSPECTABLE and n > 0}
-    if not inspectable:
-        found = ', '.join(f'{t} ({mt}, {n})' for t, (mt, n) in sorted(counts.items())) or 'no topics'
-        raise BagError(f'{bag}: nothing to inspect: no messages of {", ".join(INSPECTABLE)}; bag has {found}')
-    scan = _scan(bag, counts, progress)
+    paths = [Path(bags)] if isinstance(bags, (str, Path)) else [Path(b) for b in bags]
+    sources: dict[str, Path] = {}
+    counts: dict[str, tuple[str, int]] = {}
+    duplicates = []
+    for bag in paths:
+        for topic, (msgtype, n) in bag_topics(bag).items():
+            if topic in sources:
+                duplicates.append(f'{topic} is also in {bag}: taken from {sources[topic]}')
+                continue
+            if n > 0:
+                sources[topic], counts[topic] = bag, (msgtype, n)
+    names = ' + '.join(str(b) for b in paths)
+    if not any(mt in INSPECTABLE for mt, _ in counts.values()):
+        found = ', '.join(f'{t} ({mt}, {n})' for t, (mt, n) in sorted(counts.items())) or 'no messages'
+        raise BagError(
+            f'{names}: nothing to inspect: no messages of {", ".join(INSPECTABLE)}; bag has {found}'
+        )
+    scan = _scan(sources, sum(n for _, n in counts.values()), progress)
     used = [scan.stamps_ns[t] if any(scan.stamps_ns[t]) else scan.log_ns[t] for t in scan.types]
     firsts = [min(v) for v in used if v]
-    report = Report(bag=str(bag), t0_ns=min(firsts) if firsts else 0)
+    report = Report(bag=names, t0_ns=min(firsts) if firsts else 0, notes=duplicates)
     report.topics = _topic_rows(scan)
     report.offsets = [_offset(scan, a, b) for a, b in _offset_pairs(scan)]
-    got, ftopics = _read_frames(bag, scan, report, frames, progress)
+    got, ftopics = _read_frames(sources, scan, report, frames, progress)
     _fill_frames(report, scan, got, ftopics)
     _fill_trajectories(report, scan, int(max_dt_ms * 1e6))
     report.diagnostics = scan.diagnostics
@@ -601,6 +632,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
         f'{html.escape(report.bag)}</title><style>{_CSS}</style></head><body>',
         f'<h1>Bag report: {html.escape(report.bag)}</h1>',
     ]
+    parts += [f'<p class="missing">{html.escape(note)}</p>' for note in report.notes]
     parts.append('<h2>Topics</h2>')
     parts.append(
         _table(
@@ -848,7 +880,11 @@ def record_live(
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `mvg-ros inspect`."""
     parser.add_argument(
-        'bag', nargs='?', help='bag to inspect (rosbag2 directory, .mcap, .db3 or ROS 1 .bag)'
+        'bags',
+        nargs='*',
+        metavar='BAG',
+        help='bag(s) to inspect (rosbag2 directory, .mcap, .db3 or ROS 1 .bag); several are merged '
+        'by topic, e.g. a result bag of `mvg-ros run` and its input bag with the ground truth',
     )
     parser.add_argument('--out', required=True, help='report directory (index.html + PNGs + PLY)')
     parser.add_argument(
@@ -879,8 +915,8 @@ def run(args: argparse.Namespace) -> int:
     """Build the report of a bag (or of a live recording) and print a one-line summary."""
     started = time.monotonic()
     progress = not args.no_progress
-    if args.live == bool(args.bag):
-        raise ParameterError('give either a BAG or --live (with --duration S), not both or neither')
+    if args.live == bool(args.bags):
+        raise ParameterError('give either BAG(s) or --live (with --duration S), not both or neither')
     if args.live and not args.duration > 0:
         raise ParameterError(f'--duration {args.duration}: must be > 0 s')
     if args.rerun:
@@ -888,10 +924,10 @@ def run(args: argparse.Namespace) -> int:
 
         check_available()
     with tempfile.TemporaryDirectory(prefix='mvg_ros_inspect_') as tmpdir:
-        bag = Path(args.bag) if args.bag else Path(tmpdir) / 'live'
+        bags = [Path(b) for b in args.bags] or [Path(tmpdir) / 'live']
         if args.live:
-            record_live(bag, args.duration, args.topics, progress=progress)
-        report = build_report(bag, frames=args.frames, max_dt_ms=args.max_dt_ms, progress=progress)
+            record_live(bags[0], args.duration, args.topics, progress=progress)
+        report = build_report(bags, frames=args.frames, max_dt_ms=args.max_dt_ms, progress=progress)
         files = write_report(report, args.out, rerun=args.rerun, ascii_ply=args.ascii_ply, progress=progress)
     shown = [
         s

@@ -321,6 +321,7 @@ def plot_diagnostics(
         ax.set_ylim(-0.3, 3.3)
         ax.set_title('level', fontsize=9)
         ax.set_xlabel('time since first stamp [s]', fontsize=8)
+        ax.tick_params(labelsize=7)
         ax.grid(True, alpha=0.3)
     for ax in axes[panels:]:
         ax.set_visible(False)
