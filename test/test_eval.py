@@ -233,3 +233,22 @@ def test_bad_inputs(tmp_path, capsys, traj):
         w.write('/ground_truth/disparity', disparity_to_msg(g, T0_NS, 'l', 500.0, 0.1, 0.0, 63.0), T0_NS)
     msg = bad(capsys, 'eval', tmp_path / 'd2', '--mask', 'nonocc')
     assert '--mask nonocc needs topic /ground_truth/mask/nonocc' in msg
+
+
+def test_auto_detected_metric_without_ground_truth_is_skipped(tmp_path, capsys, traj):
+    from mvg_ros.ros.convert import disparity_to_msg
+
+    gt, est = traj
+    g, e = disparity_case()
+    bag = tmp_path / 'b'
+    with BagWriter(bag) as w:
+        write_odom(w, '/ground_truth/odom', gt, stamps(len(gt)))
+        write_odom(w, '/vo/odom', est, stamps(len(gt)))
+        w.write('/stereo/disparity', disparity_to_msg(e, T0_NS, 'l', 500.0, 0.1, 0.0, 63.0), T0_NS)
+    r = eval_json(capsys, bag)
+    assert 'disparity' not in r and r['trajectory']['poses_matched'] == 120
+    why = f'topic /ground_truth/disparity absent in {bag}'
+    assert r['skipped'] == [f'disparity /stereo/disparity skipped: {why}']
+    # asked explicitly: an error instead
+    msg = bad(capsys, 'eval', bag, '--disparity-topic', '/stereo/disparity')
+    assert '/ground_truth/disparity absent' in msg

@@ -35,6 +35,7 @@ __all__ = ['add_arguments', 'run', 'read_trajectory_topic', 'find_trajectory_top
 TRAJECTORY_TYPES = ('nav_msgs/msg/Odometry', 'nav_msgs/msg/Path', 'geometry_msgs/msg/PoseStamped')
 GT_ODOM = '/ground_truth/odom'
 GT_DISPARITY = '/ground_truth/disparity'
+DEFAULT_DISPARITY = '/stereo/disparity'
 GT_MASK = '/ground_truth/mask/'
 BAG_SUFFIXES = ('.mcap', '.db3', '.bag')
 
@@ -57,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         '--disparity-topic',
-        default='/stereo/disparity',
+        default=None,
         help='estimated stereo_msgs/DisparityImage topic (default /stereo/disparity)',
     )
     parser.add_argument(
@@ -334,6 +335,18 @@ def evaluate_disparity(
         'density_pct': float(mean[4]),
         'pixels_per_frame': float(mean[5]),
         'averaging': 'mean over frames; pixels without estimate count as bad, are excluded from EPE',
+        'per_frame': [
+            {
+                'stamp_ns': int(e_st[a]),
+                'bad1_pct': r[0],
+                'bad2_pct': r[1],
+                'bad3_pct': r[2],
+                'epe_px': r[3],
+                'density_pct': r[4],
+                'pixels': int(r[5]),
+            }
+            for a, r in zip(ie, rows, strict=True)
+        ],
     }
 
 
@@ -433,6 +446,27 @@ def _line(title: str, d: dict[str, Any], keys: Iterable[str]) -> str:
     return f'{title}: ' + ' '.join(f'{k}={_fmt(d[k])}' for k in keys if k in d)
 
 
+def _trajectory_report(
+    args: argparse.Namespace, bag: Path, topic: str, msgtype: str, gt_path: Path, gt_is_bag: bool, tol_ns: int
+) -> dict[str, Any]:
+    """Trajectory metrics of `topic` in `bag` against the ground truth named by the arguments."""
+    st, T, frame, child = read_trajectory_topic(bag, topic, msgtype)
+    gchild = ''
+    if gt_is_bag:
+        gst, gT, _, gchild = read_trajectory_topic(gt_path, args.gt_topic)
+        gt: tuple[np.ndarray | None, np.ndarray] = (gst, gT)
+    else:
+        gt = M.read_trajectory(gt_path)
+    traj = evaluate_trajectory((st, T), gt, tol_ns, args.sim3, args.rpe_delta, _segments(args.segments))
+    traj.update({'topic': topic, 'frame_id': frame, 'child_frame_id': child})
+    if gchild and child and gchild != child:
+        traj['note'] = (
+            f'child frames differ: estimate {child!r}, ground truth {gchild!r}; '
+            'RPE/drift compare them as if equal'
+        )
+    return traj
+
+
 def run(args: argparse.Namespace) -> int:
     """Evaluate the result bag; print text lines (key=value) or one JSON object."""
     bag: Path = args.bag
@@ -448,41 +482,44 @@ def run(args: argparse.Namespace) -> int:
     est_cands = [
         t for t, (ty, _) in topics.items() if ty in TRAJECTORY_TYPES and not t.startswith('/ground_truth/')
     ]
+    disp_topic = args.disparity_topic or DEFAULT_DISPARITY
+    if args.disparity_topic is not None and disp_topic not in topics:
+        raise BagError(f'{bag}: topic {disp_topic} absent; bag has {", ".join(sorted(topics))}')
     want_traj = args.topic is not None or bool(est_cands)
-    want_disp = args.disparity_topic in topics
+    want_disp = disp_topic in topics
     if not want_traj and not want_disp:
         raise BagError(
             f'{bag}: nothing to evaluate: no trajectory topic (Odometry/Path/PoseStamped outside '
-            f'/ground_truth/) and no {args.disparity_topic}; bag has {", ".join(sorted(topics))}'
+            f'/ground_truth/) and no {disp_topic}; bag has {", ".join(sorted(topics))}'
         )
+    # An explicitly asked evaluation without ground truth is an error; an auto-detected one is skipped.
+    explicit = args.gt is not None
+    skipped: list[str] = []
     if want_traj:
         topic, msgtype = find_trajectory_topic(bag, args.topic)
-        st, T, frame, child = read_trajectory_topic(bag, topic, msgtype)
-        if gt_is_bag:
-            gt_topics = bag_topics(gt_path)
-            if args.gt_topic not in gt_topics:
-                raise BagError(
-                    f'{gt_path}: ground-truth topic {args.gt_topic} absent (give --gt BAG_OR_FILE or '
-                    f'--gt-topic); bag has {", ".join(sorted(gt_topics))}'
-                )
-            gst, gT, _, gchild = read_trajectory_topic(gt_path, args.gt_topic)
-            gt: tuple[np.ndarray | None, np.ndarray] = (gst, gT)
-        else:
-            gt = M.read_trajectory(gt_path)
-            gchild = ''
-        traj = evaluate_trajectory((st, T), gt, tol_ns, args.sim3, args.rpe_delta, _segments(args.segments))
-        traj.update({'topic': topic, 'frame_id': frame, 'child_frame_id': child})
-        if gchild and child and gchild != child:
-            traj['note'] = (
-                f'child frames differ: estimate {child!r}, ground truth {gchild!r}; RPE/drift compare '
-                'them as if equal'
+        gt_topics = bag_topics(gt_path) if gt_is_bag else {}
+        if gt_is_bag and args.gt_topic not in gt_topics:
+            why = (
+                f'{gt_path}: ground-truth topic {args.gt_topic} absent (give --gt BAG_OR_FILE or '
+                f'--gt-topic); bag has {", ".join(sorted(gt_topics))}'
             )
-        report['trajectory'] = traj
+            if explicit or args.topic is not None:
+                raise BagError(why)
+            skipped.append(f'trajectory {topic} skipped: {why}')
+        else:
+            report['trajectory'] = _trajectory_report(args, bag, topic, msgtype, gt_path, gt_is_bag, tol_ns)
     if want_disp:
         gt_disp_bag = bag if GT_DISPARITY in topics else gt_path
-        if not _is_bag(gt_disp_bag):
-            raise BagError(f'{bag}: topic {GT_DISPARITY} absent and --gt {gt_path} is not a bag')
-        report['disparity'] = evaluate_disparity(bag, args.disparity_topic, gt_disp_bag, args.mask, tol_ns)
+        if not (_is_bag(gt_disp_bag) and GT_DISPARITY in bag_topics(gt_disp_bag)):
+            why = f'topic {GT_DISPARITY} absent in {bag}' + (f' and in {gt_path}' if explicit else '')
+            if explicit or args.disparity_topic is not None:
+                raise BagError(f'{why} (needed to score {disp_topic})')
+            skipped.append(f'disparity {disp_topic} skipped: {why}')
+        else:
+            report['disparity'] = evaluate_disparity(bag, disp_topic, gt_disp_bag, args.mask, tol_ns)
+    if 'trajectory' not in report and 'disparity' not in report:
+        raise BagError(f'nothing to evaluate: {"; ".join(skipped)}')
+    report['skipped'] = skipped
     report['timing'] = evaluate_timing(bag, gt_path if gt_is_bag else None)
     if args.json:
         print(json.dumps(_json_clean(report), indent=2, allow_nan=False))
@@ -527,11 +564,13 @@ def run(args: argparse.Namespace) -> int:
     if 'disparity' in report:
         print(
             _line(
-                f'disparity {args.disparity_topic}',
+                f'disparity {report["disparity"]["disparity_topic"]}',
                 report['disparity'],
                 ('frames', 'mask', 'bad1_pct', 'bad2_pct', 'bad3_pct', 'epe_px', 'density_pct'),
             )
         )
+    for note in skipped:
+        print(f'note: {note}')
     for t, row in report['timing']['topics'].items():
         print(
             _line(
