@@ -71,7 +71,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         'lr_max_diff_px': 1.0,
         'fill_holes': True,
         'edge_filter': True,
-        'edge_filter_radius': 4,
+        'edge_filter_radius': 5,
         'edge_filter_sigma_color': 10.0,
     },
 }
@@ -247,12 +247,18 @@ class StereoMatcher:
         return self._match(self._left, left_gray8, right_gray8)
 
     def _match(self, matcher: cv2.StereoMatcher, left: Gray8, right: Gray8) -> npt.NDArray[np.int16]:
-        pad = self.params.min_disparity + self.params.disparity_range if self.params.full_width else 0
+        pad = max(self.params.min_disparity + self.params.disparity_range, 0) if self.params.full_width else 0
         if pad > 0:
-            left_padded = cv2.copyMakeBorder(left, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
-            right_padded = cv2.copyMakeBorder(right, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
-            return np.asarray(matcher.compute(left_padded, right_padded)[:, pad:], dtype=np.int16)
-        return np.asarray(matcher.compute(left, right), dtype=np.int16)
+            left = cv2.copyMakeBorder(left, 0, 0, pad, 0, cv2.BORDER_REPLICATE)  # type: ignore[assignment]
+            right = cv2.copyMakeBorder(right, 0, 0, pad, 0, cv2.BORDER_REPLICATE)  # type: ignore[assignment]
+        try:
+            raw = matcher.compute(left, right)
+        except cv2.error as exc:
+            raise ParameterError(
+                f'OpenCV rejected the matcher parameters for a {left.shape[1] - pad}x{left.shape[0]} pair: '
+                f'{str(exc).strip().splitlines()[-1]}'
+            ) from exc
+        return np.asarray(raw[:, pad:] if pad else raw, dtype=np.int16)
 
     def compute(self, left_gray8: Gray8, right_gray8: Gray8) -> Float32:
         """Disparity x_left - x_right in pixels, float32 (H,W), NaN where there is no estimate."""
@@ -427,13 +433,11 @@ def disparity_to_points(
     cy: float | None = None,
     baseline_m: float | None = None,
     delta_cx: float = 0.0,
-    out: Float32 | None = None,
 ) -> Float32:
     """Points xyz float32 (H,W,3) in metres in the left optical frame; NaN where the disparity gives no depth.
 
     Give a StereoCameraModel (mvg_ros.core.camera) or fx, fy, cx, cy, baseline_m (and delta_cx).
     x = (u - cx) z / fx, y = (v - cy) z / fy, z = depth (image_geometry's reprojection).
-    ``out``: an (H,W,3) float32 array (may be a strided view, e.g. into a PointCloud2 buffer) to write into.
     """
     if model is not None:
         fx, fy, cx, cy = model.fx, model.fy, model.cx, model.cy
@@ -452,7 +456,7 @@ def disparity_to_points(
                  np.ascontiguousarray(np.broadcast_to(yn, (h, w))))
         _GRID_CACHE[key] = grids
     z = disparity_to_depth(disparity_px, fx, baseline_m, delta_cx)
-    xyz = np.empty((h, w, 3), dtype=np.float32) if out is None else out
+    xyz = np.empty((h, w, 3), dtype=np.float32)
     np.multiply(grids[0], z, out=xyz[..., 0])
     np.multiply(grids[1], z, out=xyz[..., 1])
     xyz[..., 2] = z
