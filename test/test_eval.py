@@ -201,7 +201,7 @@ def test_bad_inputs(tmp_path, capsys, traj):
         write_odom(w, '/odom', est, stamps(len(est)))
     assert 'no such bag' in bad(capsys, 'eval', tmp_path / 'nope')
     assert 'topic /vo absent; bag has /odom' in bad(capsys, 'eval', bag, '--topic', '/vo')
-    assert 'ground-truth topic /ground_truth/odom absent' in bad(capsys, 'eval', bag)
+    assert 'ground-truth topic /ground_truth/odom absent' in bad(capsys, 'eval', bag, '--topic', '/odom')
     only_gt = tmp_path / 'g'
     with BagWriter(only_gt) as w:
         write_odom(w, '/ground_truth/odom', gt, stamps(len(gt)))
@@ -227,7 +227,8 @@ def test_bad_inputs(tmp_path, capsys, traj):
     g, e = disparity_case()
     with BagWriter(disp) as w:
         w.write('/stereo/disparity', disparity_to_msg(e, T0_NS, 'l', 500.0, 0.1, 0.0, 63.0), T0_NS)
-    assert '/ground_truth/disparity absent' in bad(capsys, 'eval', disp, '--gt', disp)
+    msg = bad(capsys, 'eval', disp, '--gt', disp, '--disparity-topic', '/stereo/disparity')
+    assert '/ground_truth/disparity absent' in msg
     with BagWriter(tmp_path / 'd2') as w:
         w.write('/stereo/disparity', disparity_to_msg(e, T0_NS, 'l', 500.0, 0.1, 0.0, 63.0), T0_NS)
         w.write('/ground_truth/disparity', disparity_to_msg(g, T0_NS, 'l', 500.0, 0.1, 0.0, 63.0), T0_NS)

@@ -8,8 +8,9 @@ integer ns within ``--tolerance-ms`` (10 ms). Metrics: see :mod:`mvg_ros.core.me
 Disparity: ``--disparity-topic`` (``/stereo/disparity``) against ``/ground_truth/disparity``
 matched by header stamp, on the mask ``--mask`` (``nonocc`` when ``/ground_truth/mask/nonocc``
 exists, else ``gt-valid`` = pixels with finite ground truth); missing estimates count as bad.
-Timing: per topic of the result bag, count, rate and latency = log time - header stamp; numeric
-``/diagnostics`` key/values (last, mean, max) per status name.
+Auto-detected metrics without ground truth are skipped with a note; asked ones (--topic,
+--disparity-topic) are an error. Timing: per topic of the result bag, count, rate and latency =
+log time - header stamp; numeric ``/diagnostics`` key/values (last, mean, max) per status name.
 """
 
 from __future__ import annotations
@@ -492,7 +493,8 @@ def run(args: argparse.Namespace) -> int:
             f'{bag}: nothing to evaluate: no trajectory topic (Odometry/Path/PoseStamped outside '
             f'/ground_truth/) and no {disp_topic}; bag has {", ".join(sorted(topics))}'
         )
-    # An explicitly asked evaluation without ground truth is an error; an auto-detected one is skipped.
+    # A metric asked for by --topic / --disparity-topic without ground truth is an error; an
+    # auto-detected one is skipped with a note (the timing statistics are still reported).
     explicit = args.gt is not None
     skipped: list[str] = []
     if want_traj:
@@ -503,7 +505,7 @@ def run(args: argparse.Namespace) -> int:
                 f'{gt_path}: ground-truth topic {args.gt_topic} absent (give --gt BAG_OR_FILE or '
                 f'--gt-topic); bag has {", ".join(sorted(gt_topics))}'
             )
-            if explicit or args.topic is not None:
+            if args.topic is not None:
                 raise BagError(why)
             skipped.append(f'trajectory {topic} skipped: {why}')
         else:
@@ -512,13 +514,11 @@ def run(args: argparse.Namespace) -> int:
         gt_disp_bag = bag if GT_DISPARITY in topics else gt_path
         if not (_is_bag(gt_disp_bag) and GT_DISPARITY in bag_topics(gt_disp_bag)):
             why = f'topic {GT_DISPARITY} absent in {bag}' + (f' and in {gt_path}' if explicit else '')
-            if explicit or args.disparity_topic is not None:
+            if args.disparity_topic is not None:
                 raise BagError(f'{why} (needed to score {disp_topic})')
             skipped.append(f'disparity {disp_topic} skipped: {why}')
         else:
             report['disparity'] = evaluate_disparity(bag, disp_topic, gt_disp_bag, args.mask, tol_ns)
-    if 'trajectory' not in report and 'disparity' not in report:
-        raise BagError(f'nothing to evaluate: {"; ".join(skipped)}')
     report['skipped'] = skipped
     report['timing'] = evaluate_timing(bag, gt_path if gt_is_bag else None)
     if args.json:
