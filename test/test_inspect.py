@@ -121,7 +121,9 @@ def check_links(out: Path) -> tuple[list[str], list[str]]:
     for name, width, height in images:
         assert (out / name).is_file(), name
         assert png_size(out / name) == (int(width), int(height)), name
-    links = re.findall(r'<a href="([^"]+)"', text)
+    links = re.findall(r'<a href="([^"#][^"]*)"', text)
+    for anchor in re.findall(r'<a href="#([^"]+)"', text):
+        assert f'id="{anchor}"' in text, anchor
     for name in links:
         assert (out / name).is_file(), name
     pngs = {p.name for p in out.glob('*.png')}
@@ -145,7 +147,7 @@ def test_report_files_clouds_and_error(full_bag: tuple[Path, dict], tmp_path: Pa
     images, links = check_links(out)
     assert {'frames.png', 'trajectory.png', 'error.png', 'diagnostics_0.png'} <= set(images)
     text = (out / 'index.html').read_text()
-    assert 'Not in this bag' not in text
+    assert 'Not in this bag' not in text and 'class="missing"' not in text
     # topic table: 8 messages at 10 Hz (100 ms gaps) on each stereo topic; left vs right offsets exact
     assert re.search(
         r'<td>/stereo/left/image_rect</td><td>sensor_msgs/msg/Image</td><td>8</td><td>header</td>'
@@ -203,19 +205,27 @@ def test_report_content(full_bag: tuple[Path, dict]) -> None:
 
 
 def test_several_bags_merge_by_topic(full_bag: tuple[Path, dict], tmp_path: Path) -> None:
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Path as Path_
+
     bag, truth = full_bag
     extra = tmp_path / 'result'
     shift = np.eye(4)
     shift[:3, 3] = (1.0, 2.0, 3.0)
+    path = Path_(header=make_header(0, 'odom'))
     with BagWriter(extra) as w:
         for s, xyz in zip(truth['stamps'], truth['xyz'], strict=True):
             T = shift.copy()
             T[:3, 3] += xyz
             w.write('/vo/odom', pose_to_odometry(T, s), s)
             w.write('/stereo/odom', pose_to_odometry(np.eye(4), s), s)  # also in the first bag
+            odom = pose_to_odometry(T, s)
+            path.poses.append(PoseStamped(header=odom.header, pose=odom.pose.pose))
+            w.write('/vo/path', path, s)  # a growing path: its last message is the trajectory
     report = build_report([bag, extra], frames=[0], progress=False)
     assert report.notes == [f'/stereo/odom is also in {extra}: taken from {bag}']
-    assert set(report.errors) == {'/stereo/odom', '/vo/odom'}
+    assert set(report.errors) == {'/stereo/odom', '/vo/odom', '/vo/path'}
+    np.testing.assert_array_equal(report.trajectories['/vo/path'][1], report.trajectories['/vo/odom'][1])
     assert max(e.max() for _, e in report.errors.values()) < 1e-6
     offset = report.trajectories['/vo/odom'][1] - np.asarray(truth['xyz'])
     np.testing.assert_allclose(offset, np.tile(shift[:3, 3], (FRAMES, 1)), atol=1e-9)

@@ -41,9 +41,9 @@ PATH = 'nav_msgs/msg/Path'
 POSE_STAMPED = 'geometry_msgs/msg/PoseStamped'
 DIAGNOSTICS = 'diagnostic_msgs/msg/DiagnosticArray'
 INSPECTABLE = (IMAGE, CAMERA_INFO, DISPARITY, CLOUD, ODOMETRY, PATH, POSE_STAMPED, DIAGNOSTICS)
-SMALL_TYPES = (CAMERA_INFO, ODOMETRY, PATH, POSE_STAMPED, DIAGNOSTICS)
+SMALL_TYPES = (CAMERA_INFO, ODOMETRY, POSE_STAMPED, DIAGNOSTICS)  # deserialised in the scan
 DEFAULT_FRAMES = 4
-LIVE_SKIP = ('/rosout', '/parameter_events')
+SECTIONS = ('topics', 'offsets', 'frames', 'trajectory', 'error', 'clouds', 'diagnostics')
 
 
 # ---------------------------------------------------------------------------------------------
@@ -180,6 +180,7 @@ def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
     from mvg_ros.ros.convert import odometry_to_pose, stamp_to_ns
 
     scan = _Scan()
+    last_path: dict[str, bytes] = {}  # a Path topic's trajectory is its last message
     with tqdm(total=total, desc='inspect: scan', unit='msg', disable=not progress, file=sys.stderr) as bar:
         for m in _messages(sources):
             bar.update(1)
@@ -191,6 +192,8 @@ def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
             if scan.header[m.topic]:
                 scan.stamps_ns[m.topic].append(_peek_stamp_ns(m.data))
             first = m.topic not in scan.first_msg
+            if m.msgtype == PATH:
+                last_path[m.topic] = m.data
             if m.msgtype not in SMALL_TYPES and not (first and m.msgtype == IMAGE):
                 continue
             msg = deserialize(m.data, m.msgtype)
@@ -206,14 +209,6 @@ def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
                 ts.append(stamp_to_ns(msg.header.stamp))
                 p = msg.pose.position
                 xyz.append(np.array([p.x, p.y, p.z]))
-            elif m.msgtype == PATH and msg.poses:  # the last path of the topic is the trajectory
-                scan.poses[m.topic] = (
-                    [stamp_to_ns(ps.header.stamp) for ps in msg.poses],
-                    [
-                        np.array([ps.pose.position.x, ps.pose.position.y, ps.pose.position.z])
-                        for ps in msg.poses
-                    ],
-                )
             elif m.msgtype == DIAGNOSTICS:
                 stamp_ns = stamp_to_ns(msg.header.stamp) or m.stamp_ns
                 for status in msg.status:
@@ -228,6 +223,13 @@ def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
                         ts_v, vs = series.values.setdefault(kv.key, ([], []))
                         ts_v.append(stamp_ns)
                         vs.append(value)
+    for topic, data in last_path.items():
+        poses = deserialize(data, PATH).poses
+        if poses:
+            scan.poses[topic] = (
+                [stamp_to_ns(ps.header.stamp) for ps in poses],
+                [np.array([ps.pose.position.x, ps.pose.position.y, ps.pose.position.z]) for ps in poses],
+            )
     return scan
 
 
@@ -633,7 +635,14 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
         f'<h1>Bag report: {html.escape(report.bag)}</h1>',
     ]
     parts += [f'<p class="missing">{html.escape(note)}</p>' for note in report.notes]
-    parts.append('<h2>Topics</h2>')
+    msgs = sum(r.count for r in report.topics)
+    span = max((r.span_s for r in report.topics), default=0.0)
+    toc = ' · '.join(
+        f'<a href="#{sid}">{sid}</a>' if sid not in report.missing else f'<span class="missing">{sid}</span>'
+        for sid in SECTIONS
+    )
+    parts.append(f'<p>{len(report.topics)} topics, {msgs} messages, {span:.2f} s. Sections: {toc}</p>')
+    parts.append('<h2 id="topics">Topics</h2>')
     parts.append(
         _table(
             [
@@ -663,7 +672,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
             ],
         )
     )
-    parts.append('<h2>Offsets between stereo inputs</h2>')
+    parts.append('<h2 id="offsets">Offsets between stereo inputs</h2>')
     if report.offsets:
         parts.append('<p>For every message of A, the header stamp of the nearest message of B.</p>')
         parts.append(
@@ -678,7 +687,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
     else:
         parts.append(_missing(report.missing['offsets']))
 
-    parts.append('<h2>Disparity and depth frames</h2>')
+    parts.append('<h2 id="frames">Disparity and depth frames</h2>')
     if report.strip:
         titles = [f't = {(s - t0) * 1e-9:.2f} s' for s in report.strip_stamps_ns]
         size = plots.plot_image_strip(report.strip, titles, out / 'frames.png')
@@ -688,11 +697,13 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
             f'<p>Columns: messages of {html.escape(report.strip_ref)} at the chosen frames; other rows '
             'show the message with the nearest header stamp (within half a frame period).</p>'
         )
+        if not any(r.kind in ('disparity', 'depth') for r in report.strip):
+            parts.append(_missing(f'no {DISPARITY} or 32FC1 depth topic; camera images only'))
         parts.append(_img('frames.png', size, 'disparity and depth frames'))
     else:
         parts.append(_missing(report.missing['frames']))
 
-    parts.append('<h2>Trajectory</h2>')
+    parts.append('<h2 id="trajectory">Trajectory</h2>')
     if report.trajectories:
         traj = {t: ((ts - t0) * 1e-9, xyz) for t, (ts, xyz) in report.trajectories.items()}
         size = plots.plot_trajectories(traj, out / 'trajectory.png')
@@ -702,7 +713,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
     else:
         parts.append(_missing(report.missing['trajectory']))
 
-    parts.append('<h2>Position error over time</h2>')
+    parts.append('<h2 id="error">Position error over time</h2>')
     if report.errors:
         errs = {t: ((ts - t0) * 1e-9, e) for t, (ts, e) in report.errors.items()}
         size = plots.plot_errors(errs, out / 'error.png', title=f'Position error against {report.gt_label}')
@@ -722,7 +733,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
     else:
         parts.append(_missing(report.missing['error']))
 
-    parts.append('<h2>Point clouds</h2>')
+    parts.append('<h2 id="clouds">Point clouds</h2>')
     if report.clouds:
         for k, c in enumerate(report.clouds):
             base = f'cloud_{_slug(c.label)}_{k}'
@@ -744,7 +755,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
     else:
         parts.append(_missing(report.missing['clouds']))
 
-    parts.append('<h2>Diagnostics over time</h2>')
+    parts.append('<h2 id="diagnostics">Diagnostics over time</h2>')
     if 'diagnostics' not in report.missing:
         for k, (name, d) in enumerate(sorted(report.diagnostics.items())):
             series = {
@@ -929,16 +940,12 @@ def run(args: argparse.Namespace) -> int:
             record_live(bags[0], args.duration, args.topics, progress=progress)
         report = build_report(bags, frames=args.frames, max_dt_ms=args.max_dt_ms, progress=progress)
         files = write_report(report, args.out, rerun=args.rerun, ascii_ply=args.ascii_ply, progress=progress)
-    shown = [
-        s
-        for s in ('offsets', 'frames', 'trajectory', 'error', 'clouds', 'diagnostics')
-        if s not in report.missing
-    ]
+    shown = [s for s in SECTIONS if s not in report.missing]
     msgs = sum(r.count for r in report.topics)
     extra = f' + {args.rerun}' if args.rerun else ''
     print(
         f'inspect: {len(report.topics)} topics, {msgs} messages -> {Path(args.out) / "index.html"}{extra} '
-        f'({len(files)} files; sections: topics {" ".join(shown)}) '
+        f'({len(files)} files; sections: {" ".join(shown)}) '
         f'topics={len(report.topics)} messages={msgs} '
         f'files={len(files)} seconds={time.monotonic() - started:.1f}'
     )
