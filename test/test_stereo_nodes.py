@@ -504,3 +504,58 @@ def test_following_the_sync_advice_matches_every_pair(offset_bag, tmp_path):
     out = replay(offset_bag, tmp_path / 'out', ['disparity'], extra_parameters=params)
     assert len(out['/stereo/disparity']) == 70
     assert not any('sync:' in s.message for s in node_statuses(out, '/stereo/disparity_node'))
+
+
+# ------------------------------------------------------------------------------------- raw input
+DISTORTION = [-0.3, 0.05, 0.001, -0.001, 0.0]  # plumb_bob k1 k2 p1 p2 k3 (strong barrel)
+
+
+def _raw_maps(info):
+    """For each raw pixel, where it lies in the rectified image (inverse of the rectification)."""
+    K, P = np.reshape(info.k, (3, 3)), np.reshape(info.p, (3, 4))
+    pts = np.stack(np.meshgrid(np.arange(W), np.arange(H)), -1).reshape(-1, 1, 2).astype(np.float64)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-6)
+    rect = cv2.undistortPoints(pts, K, np.array(DISTORTION), R=np.eye(3), P=P, criteria=criteria)
+    rect = rect.reshape(H, W, 2).astype(np.float32)
+    return rect[..., 0], rect[..., 1]
+
+
+def test_raw_distorted_input_is_rectified_from_camera_info(synth, tmp_path):
+    _, frames, _ = synth
+    infos = {
+        side: deserialize(m.data, m.msgtype)
+        for side in ('left', 'right')
+        for m in read_messages(synth[0], topics=[f'/stereo/{side}/camera_info'])
+    }
+    maps = {side: _raw_maps(info) for side, info in infos.items()}
+
+    def distort(topic, msg, stamp_ns):
+        side = topic.split('/')[2] if topic.startswith('/stereo/') else ''
+        if topic.endswith('image_rect'):  # the camera's raw (distorted) image
+            raw = cv2.remap(convert.image_to_array(msg), *maps[side], cv2.INTER_LINEAR)
+            msg = convert.array_to_image(raw, 'mono8', stamp_ns, msg.header.frame_id)
+        elif topic.endswith('camera_info'):
+            msg.d = list(DISTORTION)
+        return [(topic, msg, stamp_ns)]
+
+    bag = rewrite_bag(synth[0], tmp_path / 'raw', distort)
+    out = replay(bag, tmp_path / 'out', ['disparity'], extra_parameters={'rectify': True})
+    # pixels whose raw location is inside both raw images with a 3 px margin
+    for info in infos.values():
+        info.d = list(DISTORTION)
+    m1x, m1y, m2x, m2y = convert.camera_infos_to_model(infos['left'], infos['right']).rectification_maps()
+    inside = np.ones((H, W), bool)
+    for mx, my in ((m1x, m1y), (m2x, m2y)):
+        inside &= (mx > 3) & (mx < W - 4) & (my > 3) & (my < H - 4)
+    for _, msg in out['/stereo/disparity']:
+        frame = frames[convert.stamp_to_ns(msg.header.stamp)]
+        disparity_px, _ = convert.msg_to_disparity(msg)
+        mask = textured(frame) & inside
+        assert mask.sum() > 0.2 * mask.size
+        err = np.abs(disparity_px - frame.disparity_px)[mask]
+        # missing counted bad: bad-1 <= 3 %, bad-0.5 <= 5 % (measured ~0.4 % / 1.3 %; without the
+        # rectification step the same bag gives ~25 % / 42 %)
+        assert 1 - (np.isfinite(err) & (err <= 1.0)).mean() <= 0.03
+        assert 1 - (np.isfinite(err) & (err <= 0.5)).mean() <= 0.05
+    values = {kv.key: kv.value for kv in node_statuses(out, '/stereo/disparity_node')[-1].values}
+    assert values['camera_info_rectified'] == 'false' and values['calibration'] == 'OK'
