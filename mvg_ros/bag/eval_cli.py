@@ -579,6 +579,13 @@ def run(args: argparse.Namespace) -> int:
                 ('count', 'rate_hz', 'latency_mean_ms', 'latency_p95_ms', 'latency_max_ms'),
             )
         )
+    if report['timing'].get('input_frames') is not None:
+        print(f'timing input {gt_path}: input_frames={report["timing"]["input_frames"]}')
     for name, kvs in report['timing'].get('diagnostics', {}).items():
-        print(f'diagnostics {name}: ' + ' '.join(f'{k}={_fmt(v["last"])}' for k, v in kvs.items()))
+        parts = []
+        for k, v in kvs.items():
+            parts.append(f'{k}={_fmt(v["last"])}')
+            if k.endswith('_ms'):  # durations: also their mean and max over the bag
+                parts.append(f'{k}_mean={_fmt(v["mean"])} {k}_max={_fmt(v["max"])}')
+        print(f'diagnostics {name}: ' + ' '.join(parts))
     return 0
