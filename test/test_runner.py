@@ -86,6 +86,12 @@ def test_output_content_stamps_and_sim_time(bag, tmp_path):
     assert 'messages_in=6 messages_out=12 lost=0' in summary.format()
 
 
+def test_exclude_topic(bag, tmp_path):
+    summary = run_bag(bag, tmp_path / 'out', NODE, exclude=['/stereo/seen'], progress=False)
+    assert set(outputs(tmp_path / 'out')) == {'/stereo/inverted'}
+    assert summary.messages_out == {'/stereo/inverted': 6}
+
+
 def test_namespace_and_remaps(tmp_path):
     bag = make_bag(tmp_path / 'in', topic='/cam/left/image_rect')
     run_bag(

@@ -251,19 +251,20 @@ class LockstepGraph:
         self.executor.shutdown(timeout_sec=1.0)
 
 
-def recorded_topics(nodes: Iterable[Any]) -> dict[str, tuple[Any, Any]]:
-    """Topic -> (message class, recorder QoS) of everything the nodes publish (minus EXCLUDED_TOPICS).
+def recorded_topics(nodes: Iterable[Any], exclude: Iterable[str] = ()) -> dict[str, tuple[Any, Any]]:
+    """Topic -> (message class, recorder QoS) of what the nodes publish, minus EXCLUDED_TOPICS, ``exclude``.
 
     The recorder is reliable unless some publisher of the topic is best effort, keeps 1000
     messages, and is volatile (matches volatile and transient-local publishers).
     """
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+    skip = EXCLUDED_TOPICS | set(exclude)
     found: dict[str, tuple[Any, bool]] = {}
     for node in nodes:
         for pub in node.publishers:
             topic = pub.topic_name
-            if topic in EXCLUDED_TOPICS:
+            if topic in skip:
                 continue
             best_effort = pub.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
             if topic in found:
@@ -332,6 +333,7 @@ class GraphRunner:
         extra_parameters: Mapping[str, Any] | None = None,
         delivery_timeout_s: float = 2.0,
         warn: Callable[[str], None] | None = None,
+        exclude: Sequence[str] = (),
     ) -> None:
         import rclpy
 
@@ -348,7 +350,7 @@ class GraphRunner:
         with _discovery_range('OFF'):  # nothing outside this process can reach the run
             rclpy.init(args=[], context=self.context)
             try:
-                self._build(bag_types, params_file, namespace, remaps, extra_parameters)
+                self._build(bag_types, params_file, namespace, remaps, extra_parameters, exclude)
             except BaseException:
                 self.close()
                 raise
@@ -362,6 +364,7 @@ class GraphRunner:
         namespace: str,
         remaps: Sequence[str],
         extra_parameters: Mapping[str, Any] | None,
+        exclude: Sequence[str],
     ) -> None:
         import rclpy
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -397,7 +400,7 @@ class GraphRunner:
         self._clock_pub = feeder.create_publisher(Clock, CLOCK_TOPIC, reliable)
         self._clock_cls = Clock
 
-        for topic, (cls, qos) in sorted(recorded_topics(graph_nodes).items()):
+        for topic, (cls, qos) in sorted(recorded_topics(graph_nodes, exclude).items()):
             recorder.create_subscription(
                 cls, topic, self._recorder_callback(topic, msgtype_of(cls)), qos, raw=True
             )
@@ -447,11 +450,14 @@ def run_bag(
     overwrite: bool = False,
     storage: str = 'mcap',
     delivery_timeout_s: float = 2.0,
+    exclude: Sequence[str] = (),
 ) -> RunSummary:
     """Feed ``bag`` through ``nodes`` in lockstep with sim time; record their outputs in ``out_bag``.
 
     ``nodes``: registry names or ``module:Class`` (list or ``'a,b'``). ``remaps``: ``from:=to``.
     ``extra_parameters``: ``{name: value}`` given to every node (overrides ``params_file``).
+    ``exclude``: node output topics not to record (e.g. ``/diagnostics``, whose processing times
+    are wall-clock measurements and so differ between runs).
     The output bag is closed and readable after an error, SIGINT or SIGTERM (KeyboardInterrupt
     is re-raised after closing). Raises BagError / ParameterError on bad input.
     """
@@ -480,6 +486,7 @@ def run_bag(
                 extra_parameters,
                 delivery_timeout_s,
                 warn=lambda text: tqdm.write(text, file=sys.stderr),
+                exclude=exclude,
             )
             summary.skipped = {t: n for t, (_, n) in types_counts.items() if t not in runner.fed and n}
             total = sum(types_counts[t][1] for t in runner.fed)
@@ -589,6 +596,7 @@ def play_live(
     overwrite: bool = False,
     wait_s: float = 1.0,
     linger_s: float = 1.0,
+    exclude: Sequence[str] = (),
 ) -> RunSummary:
     """Publish ``bag`` over DDS at ``rate`` x real time with ``/clock`` (no lockstep), and record.
 
@@ -598,7 +606,8 @@ def play_live(
     every topic that appears on the graph and is not in the bag. ``wait_s``: discovery time
     before the first message (with ``record``: at most that long, playback starts once the
     recorded topics have publishers and every discovered endpoint is matched; BagError if a
-    recorded topic has no publisher by then); ``linger_s``: recording time after the last one.
+    recorded topic has no publisher by then); ``linger_s``: recording time after the last one;
+    ``exclude``: topics never recorded.
     Output log times are the sim time at reception. Not deterministic (real DDS timing).
     """
     import rclpy
@@ -645,8 +654,8 @@ def play_live(
                 graph_nodes.append(feeder)
                 recorder_node = rclpy.create_node('mvg_ros_bag_recorder', context=context)
                 graph_nodes.append(recorder_node)
-                recorder = LiveRecorder(recorder_node, writer, ignore=classes)
-                for topic, (cls, qos) in sorted(recorded_topics(graph_nodes[:-2]).items()):
+                recorder = LiveRecorder(recorder_node, writer, ignore=[*classes, *exclude])
+                for topic, (cls, qos) in sorted(recorded_topics(graph_nodes[:-2], exclude).items()):
                     recorder.add(topic, cls, qos)
                 wanted = list(record or [])
                 if not names and not wanted:

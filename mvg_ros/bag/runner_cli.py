@@ -28,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument('--namespace', default='/stereo', help='namespace of the nodes (default /stereo)')
     parser.add_argument('--remap', action='append', default=[], metavar='FROM:=TO', help='topic remapping')
+    parser.add_argument(
+        '--exclude', action='append', default=[], metavar='TOPIC', help='node output topic not to record'
+    )
     parser.add_argument('--overwrite', action='store_true', help='replace an existing output bag')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     live = parser.add_argument_group('live mode')
@@ -59,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
         remaps=args.remap,
         progress=not args.no_progress,
         overwrite=args.overwrite,
+        exclude=args.exclude,
     )
     if args.live:
         summary = play_live(
