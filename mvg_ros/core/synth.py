@@ -213,8 +213,8 @@ def _texture_tile(rng: np.random.Generator) -> F32:
     """One periodic tile, grey levels: value noise over 8 octaves plus sharp random shapes."""
     tex = np.zeros((_TILE, _TILE), np.float32)
     for cell in (256, 128, 64, 32, 16, 8, 4, 2):
-        tex += np.float32(0.9 * (cell / 256.0) ** 0.35) * _value_noise(rng, cell)
-    tex = 128.0 + 26.0 * tex
+        tex += np.float32((cell / 256.0) ** 0.12) * _value_noise(rng, cell)
+    tex = 128.0 + 16.0 * tex
     canvas = np.zeros((_TILE, _TILE), np.float32)
     for _ in range(int(rng.integers(25, 45))):
         value = float(rng.uniform(-70, 70))
@@ -649,7 +649,8 @@ class Renderer:
         self.baseline_m = model.baseline_m
         self._xr = ((np.arange(w, dtype=np.float64) - self.cx) / self.fx).astype(np.float32)[None, :]
         self._yr = ((np.arange(h, dtype=np.float64) - self.cy) / self.fy).astype(np.float32)[:, None]
-        self._d2 = (1.0 + self._xr * self._xr + self._yr * self._yr).astype(np.float32)  # |ray|^2
+        ray2 = 1.0 + self._xr.astype(np.float64) ** 2 + self._yr.astype(np.float64) ** 2  # |ray|^2, ray z = 1
+        self._d15 = (ray2 * np.sqrt(np.sqrt(ray2))).astype(np.float32)  # |ray|^1.5
         surf = scene.surfaces
         n = len(surf)
         inv_texel = np.array([1.0 / s_.texel_m for s_ in surf])
@@ -672,15 +673,14 @@ class Renderer:
         self._tint = np.zeros((n + 1, 3), np.float32)
         for i, s_ in enumerate(surf, start=1):
             r, c = divmod(s_.tile, cols)
-            self._tile_x[i] = c * stride + _GUTTER
-            self._tile_y[i] = r * stride + _GUTTER
+            self._tile_x[i] = c * stride + _GUTTER + 0.5  # + 0.5: texel centres
+            self._tile_y[i] = r * stride + _GUTTER + 0.5
             self._gain[i] = s_.shade
             self._tint[i] = np.array(s_.tint_bgr) * s_.shade
         self._sky = np.zeros(n + 1, np.float32)
         self._sky[0] = scene.sky_grey
         self._sky_bgr = np.zeros((n + 1, 3), np.float32)
         self._sky_bgr[0] = scene.sky_bgr
-        self._level_y = np.array(scene.atlas_level_y, np.float32)
 
     # -- geometry ------------------------------------------------------------------------------
 
@@ -766,30 +766,37 @@ class Renderer:
         tile = np.float32(_TILE)
         s = view.s - np.floor(view.s * np.float32(1.0 / _TILE)) * tile  # wrap into the periodic tile
         t = view.t - np.floor(view.t * np.float32(1.0 / _TILE)) * tile
-        # footprint of a pixel on the surface along its most stretched direction, in texels:
-        # range / (fx cos(incidence)) = z^2 |ray|^2 / (fx |h|), h = distance of the camera to the plane
-        per_id = (self._inv_texel_fx / view.plane_h).astype(np.float32)
+        # footprint of a pixel on the surface in texels: geometric mean of its extent across the ray,
+        # range / fx, and along the most stretched direction, range / (fx cos(incidence)); with h the
+        # distance of the camera to the plane, cos(incidence) = |h| / range and range = z |ray|:
+        # rho = (z |ray|)^1.5 / (fx sqrt(|h|)) (sharper than the max-axis rule, little aliasing)
+        per_id = (self._inv_texel_fx / np.sqrt(view.plane_h)).astype(np.float32)
         z = view.z
-        rho = z * z
-        rho *= self._d2
+        rho = np.sqrt(z)
+        rho *= z
+        rho *= self._d15
         with np.errstate(invalid='ignore'):  # sky: inf * 0
             rho *= per_id.take(ids)
         rho[ids == 0] = 1.0
         mant, expo = np.frexp(rho)  # rho = (2 mant) 2^(expo-1), log2 ~ expo - 1 + (2 mant - 1)
-        lod = mant * np.float32(2.0) + (expo - 2).astype(np.float32)
+        lod = mant * np.float32(2.0)
+        lod += (expo - 2).astype(np.float32)
         np.clip(lod, 0.0, _LEVELS - 1, out=lod)
         level = lod.astype(np.int32)
-        frac = lod - level
+        frac = lod - np.floor(lod)
         tx, ty = self._tile_x.take(ids), self._tile_y.take(ids)
         tx += s
-        tx += np.float32(0.5)
         ty += t
-        ty += np.float32(0.5)
+        h0 = np.float32(self.scene.atlas_level_y[1])  # rows of level 0; level L starts at 2 h0 (1 - 2^-L)
         samples = []
         for lv in (level, np.minimum(level + 1, _LEVELS - 1)):
-            scale = np.ldexp(np.float32(1.0), -lv).astype(np.float32)
-            mx = tx * scale - np.float32(0.5)
-            my = ty * scale + (self._level_y.take(lv) - np.float32(0.5))
+            scale = np.ldexp(np.float32(1.0), -lv)
+            mx = tx * scale
+            mx -= np.float32(0.5)
+            my = ty * scale
+            my += np.float32(2.0) * h0 - np.float32(0.5)
+            scale *= np.float32(2.0) * h0
+            my -= scale
             sample = cv2.remap(self.scene.atlas, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
             samples.append(np.asarray(sample, np.float32))
         tex = samples[1] - samples[0]
