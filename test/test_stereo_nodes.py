@@ -24,6 +24,7 @@ from mvg_ros.bag.runner import run_bag
 from mvg_ros.bag.synth_bag import write_bag
 from mvg_ros.core.stereo import PRESETS, StereoParams, valid_window
 from mvg_ros.core.synth import SynthConfig
+from mvg_ros.errors import ParameterError
 from mvg_ros.ros import convert, disparity_node, point_cloud_node, stereo_node
 from mvg_ros.ros.diagnostics import ERROR, WARN, status_level
 from mvg_ros.ros.point_cloud_node import CloudParams
@@ -559,3 +560,87 @@ def test_raw_distorted_input_is_rectified_from_camera_info(synth, tmp_path):
         assert 1 - (np.isfinite(err) & (err <= 0.5)).mean() <= 0.05
     values = {kv.key: kv.value for kv in node_statuses(out, '/stereo/disparity_node')[-1].values}
     assert values['camera_info_rectified'] == 'false' and values['calibration'] == 'OK'
+
+
+# ------------------------------------------------------------------------------ QoS and lazy mode
+def test_qos_defaults_and_overrides(context):
+    from rclpy.qos import HistoryPolicy, ReliabilityPolicy
+
+    node = disparity_node.DisparityNode(context=context)
+    try:
+        inputs = [s for s in node.subscriptions if s.topic_name != '/parameter_events']
+        assert sorted(s.topic_name for s in inputs) == sorted(
+            f'/{t}' for t, _ in disparity_node.STEREO_INPUTS
+        )
+        for sub in inputs:  # sensor-data QoS
+            q = sub.qos_profile
+            assert (q.reliability, q.history, q.depth) == (
+                ReliabilityPolicy.BEST_EFFORT,
+                HistoryPolicy.KEEP_LAST,
+                5,
+            )
+        outputs = {p.topic_name: p.qos_profile for p in node.publishers}
+        for topic in ('/disparity', '/depth', '/disparity/image'):
+            assert outputs[topic].reliability == ReliabilityPolicy.RELIABLE and outputs[topic].depth == 10
+    finally:
+        node.destroy_node()
+    overrides = [
+        Parameter('input_qos_reliability', value='reliable'),
+        Parameter('input_qos_depth', value=2),
+        Parameter('output_qos_reliability', value='best_effort'),
+        Parameter('output_qos_history', value='keep_all'),
+    ]
+    node = disparity_node.DisparityNode(context=context, parameter_overrides=overrides)
+    try:
+        sub = next(s for s in node.subscriptions if s.topic_name == '/left/image_rect')
+        assert (sub.qos_profile.reliability, sub.qos_profile.depth) == (ReliabilityPolicy.RELIABLE, 2)
+        pub = next(p for p in node.publishers if p.topic_name == '/disparity')
+        assert (pub.qos_profile.reliability, pub.qos_profile.history) == (
+            ReliabilityPolicy.BEST_EFFORT,
+            HistoryPolicy.KEEP_ALL,
+        )
+    finally:
+        node.destroy_node()
+
+
+def test_bad_qos_value_is_refused_at_start(context):
+    with pytest.raises(
+        ParameterError, match="input_qos_reliability='sometimes'; accepted: best_effort, reliable"
+    ):
+        disparity_node.DisparityNode(
+            context=context, parameter_overrides=[Parameter('input_qos_reliability', value='sometimes')]
+        )
+
+
+def test_lazy_subscription_subscribes_only_while_an_output_is_wanted(context):
+    from rclpy.executors import SingleThreadedExecutor
+    from stereo_msgs.msg import DisparityImage
+
+    node = disparity_node.DisparityNode(
+        context=context, parameter_overrides=[Parameter('lazy_subscription', value=True)]
+    )
+    reader = rclpy.create_node('reader', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    executor.add_node(reader)
+
+    def inputs():
+        return [s for s in node.subscriptions if s.topic_name != '/parameter_events']
+
+    def spin_until(condition, limit=400):
+        for _ in range(limit):  # bounded: 400 x 25 ms
+            if condition():
+                return True
+            executor.spin_once(timeout_sec=0.025)
+        return condition()
+
+    try:
+        assert inputs() == []
+        sub = reader.create_subscription(DisparityImage, 'disparity', lambda msg: None, 10)
+        assert spin_until(lambda: len(inputs()) == 4)
+        reader.destroy_subscription(sub)
+        assert spin_until(lambda: inputs() == [])
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        reader.destroy_node()
