@@ -19,12 +19,14 @@ import argparse
 import json
 import math
 import struct
+import sys
 from collections import defaultdict
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from mvg_ros.bag.io import BagMessage, bag_topics, deserialize, read_messages
 from mvg_ros.core import metrics as M
@@ -87,6 +89,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help='drift segment lengths in m, comma-separated (default: chosen from the GT path length)',
     )
     parser.add_argument('--json', action='store_true', help='print one JSON object instead of text lines')
+    parser.add_argument('--no-progress', action='store_true', help='no progress bar (stderr)')
 
 
 # ------------------------------------------------------------------------------------------ reading
@@ -354,7 +357,7 @@ def evaluate_disparity(
 # -------------------------------------------------------------------------------------------- timing
 
 
-def evaluate_timing(result: Path, input_bag: Path | None) -> dict[str, Any]:
+def evaluate_timing(result: Path, input_bag: Path | None, progress: bool = False) -> dict[str, Any]:
     """Per-topic count / rate / latency (log time - header stamp) and /diagnostics numeric statistics."""
     from mvg_ros.bag.io import TYPESTORE
 
@@ -362,7 +365,15 @@ def evaluate_timing(result: Path, input_bag: Path | None) -> dict[str, Any]:
     latency: dict[str, list[int]] = defaultdict(list)
     diag: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     has_header: dict[str, bool] = {}
-    msgs: Iterable[BagMessage] = read_messages(result)
+    total = sum(count for _, count in bag_topics(result).values())
+    msgs: Iterable[BagMessage] = tqdm(
+        read_messages(result),
+        total=total,
+        unit='msg',
+        desc='eval timing',
+        file=sys.stderr,
+        disable=not progress,
+    )
     for m in msgs:
         log_times[m.topic].append(m.stamp_ns)
         if m.msgtype not in has_header:
@@ -520,7 +531,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             report['disparity'] = evaluate_disparity(bag, disp_topic, gt_disp_bag, args.mask, tol_ns)
     report['skipped'] = skipped
-    report['timing'] = evaluate_timing(bag, gt_path if gt_is_bag else None)
+    report['timing'] = evaluate_timing(bag, gt_path if gt_is_bag else None, progress=not args.no_progress)
     if args.json:
         print(json.dumps(_json_clean(report), indent=2, allow_nan=False))
         return 0
