@@ -15,6 +15,7 @@ import pytest
 from mvg_ros.bag.io import BagWriter, deserialize, read_messages
 from mvg_ros.cli import main
 from mvg_ros.core.synth import make_sequence
+from mvg_ros.errors import BagError
 from mvg_ros.report.inspect import build_report, record_live
 from mvg_ros.report.ply import read_ply, write_ply
 from mvg_ros.ros.convert import (
@@ -334,6 +335,31 @@ def odom_publisher():
         thread.join()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def test_failure_leaves_earlier_report(full_bag: tuple[Path, dict], tmp_path: Path, monkeypatch, capsys):
+    from mvg_ros.errors import MvgError
+    from mvg_ros.report import plots
+
+    bag, _ = full_bag
+    out = tmp_path / 'report'
+    argv = ['inspect', str(bag), '--out', str(out), '--frames', '0', '--no-progress']
+    assert main(argv) == 0
+    before = sorted(p.name for p in out.iterdir())
+    capsys.readouterr()
+
+    def broken(*args, **kwargs):
+        raise MvgError('trajectory plot: broken on purpose')
+
+    monkeypatch.setattr(plots, 'plot_trajectories', broken)
+    assert 'broken on purpose' in run_error(argv, capsys)
+    assert sorted(p.name for p in out.iterdir()) == before
+    assert [p.name for p in tmp_path.iterdir()] == ['report']
+
+
+def test_live_nothing_received(tmp_path: Path) -> None:
+    with pytest.raises(BagError, match=r'live: no message received in 0.5 s \(subscribed topics: none\)'):
+        record_live(tmp_path / 'live', 0.5, topics=['/nobody/publishes/this'], progress=False)
 
 
 def test_live_records_and_reports(tmp_path: Path, capsys) -> None:

@@ -611,7 +611,7 @@ _CSS = (
     'body{font-family:sans-serif;margin:1.5em;max-width:1400px}'
     'table{border-collapse:collapse;font-size:13px}'
     'td,th{border:1px solid #bbb;padding:2px 6px;text-align:right}'
-    'td:first-child,th:first-child,td:nth-child(2){text-align:left}'
+    'td:first-child,th:first-child,td:nth-child(2),th:nth-child(2){text-align:left}'
     '.missing{color:#a50;font-style:italic}'
     'img{max-width:100%;height:auto;display:block;margin:6px 0}h2{margin-top:1.4em}'
 )
