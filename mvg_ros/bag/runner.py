@@ -69,6 +69,7 @@ class RunSummary:
     lost: dict[str, int] = field(default_factory=dict)  # subscribed topic -> publications never received
     wall_s: float = 0.0
     interrupted: bool = False
+    live: bool = False  # live playback: no lockstep, losses are not counted
 
     @property
     def total_in(self) -> int:
@@ -92,7 +93,10 @@ class RunSummary:
         lines.append(f'  out: {sum(self.messages_out.values())} messages')
         lines += [f'       {topic:<40} {n}' for topic, n in sorted(self.messages_out.items())]
         lost = sum(self.lost.values())
-        lines.append(f'  lost: {lost}' + ''.join(f'  {t}={n}' for t, n in sorted(self.lost.items())))
+        if self.live:
+            lines.append('  lost: not counted (live playback)')
+        else:
+            lines.append(f'  lost: {lost}' + ''.join(f'  {t}={n}' for t, n in sorted(self.lost.items())))
         lines.append(
             f'  wall {self.wall_s:.2f} s, {self.rate_hz:.1f} msg/s in '
             f'messages_in={self.total_in} messages_out={sum(self.messages_out.values())} lost={lost} '
@@ -632,7 +636,7 @@ def play_live(
             classes[topic] = message_class(msgtype)
         except BagError as exc:
             print(f'mvg-ros run --live: {topic} not played: {exc}', file=sys.stderr)
-    summary = RunSummary(str(bag), str(out_bag), names or ['(external)'])
+    summary = RunSummary(str(bag), str(out_bag), names or ['(external)'], live=True)
     default_to_loopback()
     context = rclpy.Context()
     rclpy.init(args=[], context=context)
