@@ -2,6 +2,7 @@
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -253,3 +254,62 @@ def test_auto_detected_metric_without_ground_truth_is_skipped(tmp_path, capsys, 
     # asked explicitly: an error instead
     msg = bad(capsys, 'eval', bag, '--disparity-topic', '/stereo/disparity')
     assert '/ground_truth/disparity absent' in msg
+
+
+def test_path_and_pose_stamped_topics(tmp_path, capsys, traj):
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Path as PathMsg
+
+    from mvg_ros.core.metrics import quat_from_R
+    from mvg_ros.ros.convert import make_header
+
+    gt, est = traj
+    st = stamps(len(gt))
+
+    def pose_stamped(T, s):
+        ps = PoseStamped(header=make_header(int(s), 'odom'))
+        ps.pose.position.x, ps.pose.position.y, ps.pose.position.z = (float(v) for v in T[:3, 3])
+        q = quat_from_R(T[:3, :3])
+        ps.pose.orientation.x, ps.pose.orientation.y, ps.pose.orientation.z, ps.pose.orientation.w = map(
+            float, q
+        )
+        return ps
+
+    bag = tmp_path / 'p'
+    with BagWriter(bag) as w:
+        write_odom(w, '/ground_truth/odom', gt, st)
+        for i in range(len(est)):
+            w.write('/vo/pose', pose_stamped(est[i], st[i]), int(st[i]))
+        path = PathMsg(
+            header=make_header(int(st[-1]), 'odom'),
+            poses=[pose_stamped(T, s) for T, s in zip(est, st, strict=True)],
+        )
+        w.write('/vo/path', path, int(st[-1]))
+    ref = evo_ape(gt, est)
+    for topic in ('/vo/pose', '/vo/path'):
+        t = eval_json(capsys, bag, '--topic', topic)['trajectory']
+        assert t['poses_matched'] == 120 and t['ate_rmse_m'] == pytest.approx(ref, rel=1e-6)
+
+
+KITTI_POSES = (
+    Path(__file__).resolve().parents[2] / 'shared' / 'data' / 'kitti_odometry' / 'poses' / 'excerpt_a.txt'
+)
+
+
+@pytest.mark.skipif(not KITTI_POSES.is_file(), reason=f'real KITTI excerpt not present at {KITTI_POSES}')
+def test_real_kitti_ground_truth_round_trip(tmp_path, capsys):
+    seq = KITTI_POSES.parents[1] / 'sequences' / 'excerpt_a'
+    bag = tmp_path / 'kitti'
+    assert main(['convert', 'kitti', str(seq), str(bag), '--no-progress']) == 0
+    t = eval_json(capsys, bag, '--topic', '/ground_truth/odom', '--gt', KITTI_POSES)['trajectory']
+    assert t['poses_matched'] == 51 and t['gt_path_m'] == pytest.approx(59.86, abs=0.01)
+    assert t['ate_rmse_m'] < 1e-9 and t['drift_trans_pct'] < 1e-4 and t['rpe_rot_rmse_deg'] < 1e-4
+    assert t['drift_lengths_m'] == [5, 10, 15, 20, 25, 30, 35, 40] and t['drift_segments'] == 29
+    out = tmp_path / 'k.txt'
+    assert (
+        main(['export', str(bag), '--topic', '/ground_truth/odom', '--format', 'kitti', '--out', str(out)])
+        == 0
+    )
+    _, mine = read_trajectory(out)
+    _, theirs = read_trajectory(KITTI_POSES)
+    assert np.allclose(mine, theirs, atol=2e-6)  # 7-digit source text
