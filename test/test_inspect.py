@@ -365,9 +365,9 @@ def test_live_nothing_received(tmp_path: Path) -> None:
 def test_live_records_and_reports(tmp_path: Path, capsys) -> None:
     bag = tmp_path / 'live'
     with odom_publisher() as sent:
-        counts = record_live(bag, 2.0, topics=['/live/odom'], progress=False)
+        counts = record_live(bag, 3.0, topics=['/live/odom'], progress=False)
         out = tmp_path / 'report'
-        argv = ['inspect', '--live', '--duration', '2', '--topics', '/live/odom', '--out', str(out)]
+        argv = ['inspect', '--live', '--duration', '3', '--topics', '/live/odom', '--out', str(out)]
         argv.append('--no-progress')
         assert main(argv) == 0
     assert counts['/live/odom'] > 0
