@@ -69,6 +69,8 @@ _TILE = 512  # texels per texture tile side (periodic)
 _GUTTER = 64  # wrap-around border of each tile in the atlas (keeps bilinear taps inside up to level 6)
 _LEVELS = 8  # mip levels 0..7
 _NEAR_M = 0.05  # rays hit nothing nearer than this depth
+_FAR_M = 1e18  # depth buffer value of rays that hit nothing (finite: keeps the footprint maths NaN-free)
+_FLAT_GREY = 150.0  # grey of the flat (textureless) tile; the sky samples it too
 
 
 # --------------------------------------------------------------------------------------------
@@ -241,7 +243,7 @@ def _build_atlas(rng: np.random.Generator, n_tiles: int) -> tuple[F32, tuple[int
     stride = _TILE + 2 * _GUTTER
     level0 = np.full((rows * stride, cols * stride), 128.0, np.float32)
     for k in range(n_tiles):
-        tile = _texture_tile(rng) if k < n_tiles - 1 else np.full((_TILE, _TILE), 150.0, np.float32)
+        tile = _texture_tile(rng) if k < n_tiles - 1 else np.full((_TILE, _TILE), _FLAT_GREY, np.float32)
         r, c = divmod(k, cols)
         padded = np.pad(tile, _GUTTER, mode='wrap')
         level0[r * stride : (r + 1) * stride, c * stride : (c + 1) * stride] = padded
@@ -663,31 +665,32 @@ class Renderer:
         self._size_t = [s_.size_t_m / s_.texel_m for s_ in surf]
         self._offset_s = [s_.offset_texels[0] for s_ in surf]
         self._offset_t = [s_.offset_texels[1] for s_ in surf]
-        self._inv_texel_fx = np.concatenate([[0.0], inv_texel / self.fx])
+        self._inv_texel_fx = np.concatenate([[0.0], inv_texel / self.fx])  # 0 for the sky
         cols, _ = scene.atlas_tiles
         stride = _TILE + 2 * _GUTTER
-        # per surface id (0 = sky): tile origin in the level-0 atlas, grey gain, colour gain, sky value
+        # per surface id: tile origin in the level-0 atlas (+ 0.5: texel centres), grey and colour gain;
+        # id 0 (sky) samples the flat tile with the gain that turns its grey into the sky's
         self._tile_x = np.zeros(n + 1, np.float32)
         self._tile_y = np.zeros(n + 1, np.float32)
         self._gain = np.zeros(n + 1, np.float32)
         self._tint = np.zeros((n + 1, 3), np.float32)
-        for i, s_ in enumerate(surf, start=1):
-            r, c = divmod(s_.tile, cols)
-            self._tile_x[i] = c * stride + _GUTTER + 0.5  # + 0.5: texel centres
+        tiles = [_N_TILES - 1] + [s_.tile for s_ in surf]
+        for i, tile in enumerate(tiles):
+            r, c = divmod(tile, cols)
+            self._tile_x[i] = c * stride + _GUTTER + 0.5
             self._tile_y[i] = r * stride + _GUTTER + 0.5
+        self._gain[0] = scene.sky_grey / _FLAT_GREY
+        self._tint[0] = np.array(scene.sky_bgr) / _FLAT_GREY
+        for i, s_ in enumerate(surf, start=1):
             self._gain[i] = s_.shade
             self._tint[i] = np.array(s_.tint_bgr) * s_.shade
-        self._sky = np.zeros(n + 1, np.float32)
-        self._sky[0] = scene.sky_grey
-        self._sky_bgr = np.zeros((n + 1, 3), np.float32)
-        self._sky_bgr[0] = scene.sky_bgr
 
     # -- geometry ------------------------------------------------------------------------------
 
     def _cast(self, T_world_cam: FloatArray) -> _View:
-        """Nearest hit of every pixel ray: depth z (m, inf = none), texel coords s, t, surface id."""
+        """Nearest hit of every pixel ray: depth z (m, _FAR_M = none), texel coords s, t, surface id."""
         w, h = self.model.width, self.model.height
-        zb = np.full((h, w), np.inf, np.float32)
+        zb = np.full((h, w), _FAR_M, np.float32)
         sb = np.zeros((h, w), np.float32)
         tb = np.zeros((h, w), np.float32)
         ib = np.zeros((h, w), np.int16)
@@ -762,7 +765,7 @@ class Renderer:
 
     def _shade(self, view: _View, gain: float) -> F32:
         """Trilinear mip-mapped atlas lookup; returns grey levels (H,W) or (H,W,3) float32 (no noise)."""
-        ids = view.ids
+        ids = view.ids.astype(np.intp)
         tile = np.float32(_TILE)
         s = view.s - np.floor(view.s * np.float32(1.0 / _TILE)) * tile  # wrap into the periodic tile
         t = view.t - np.floor(view.t * np.float32(1.0 / _TILE)) * tile
@@ -775,9 +778,7 @@ class Renderer:
         rho = np.sqrt(z)
         rho *= z
         rho *= self._d15
-        with np.errstate(invalid='ignore'):  # sky: inf * 0
-            rho *= per_id.take(ids)
-        rho[ids == 0] = 1.0
+        rho *= per_id.take(ids)  # 0 for the sky: level 0
         mant, expo = np.frexp(rho)  # rho = (2 mant) 2^(expo-1), log2 ~ expo - 1 + (2 mant - 1)
         lod = mant * np.float32(2.0)
         lod += (expo - 2).astype(np.float32)
@@ -805,10 +806,8 @@ class Renderer:
         g = np.float32(gain)
         if self.encoding == 'mono8':
             out = tex * self._gain.take(ids)
-            out += self._sky.take(ids)
         else:
-            out = tex[:, :, None] * self._tint[ids]
-            out += self._sky_bgr[ids]
+            out = tex[:, :, None] * self._tint.take(ids, axis=0)
         if gain != 1.0:
             out *= g
         return out
