@@ -12,7 +12,8 @@ For 640x480 / 64 disparities and 1241x376 / 128 disparities (synthetic street fr
   input QoS) and read by a subscriber of ``disparity``; one pair in flight at a time, so each
   pair pays serialisation, delivery, sync, matching, conversion and publication.
 
-Each line gives pairs/s of both and ends with ``ratio=<node/raw>``. A last line times
+Raw and node pairs alternate (so both see the same machine load); pairs/s are 1 / median time
+per pair. Each line gives pairs/s of both and ends with ``ratio=<node/raw>``. A last line times
 point-cloud creation (disparity -> xyz + rgb PointCloud2) for a 640x480 frame against the 5 ms
 goal (``ratio=<ms/goal>``).
 """
@@ -41,7 +42,7 @@ CLOUD_GOAL_MS = 5.0
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `mvg-ros bench stereo`."""
-    parser.add_argument('--pairs', type=int, default=20, help='pairs timed per case (default 20)')
+    parser.add_argument('--pairs', type=int, default=30, help='pairs timed per case (default 30)')
     parser.add_argument('--frames', type=int, default=4, help='distinct synthetic frames cycled (default 4)')
     parser.add_argument(
         '--presets',
@@ -56,12 +57,22 @@ def _frames(width: int, height: int, count: int) -> tuple[Any, list[tuple[np.nda
     return seq.model, [(f.left, f.right) for f in seq]
 
 
-def _time_raw(compute: Callable[[np.ndarray, np.ndarray], Any], frames: list[Any], pairs: int) -> float:
-    compute(*frames[0])  # warm-up
-    t0 = time.perf_counter()
-    for i in range(pairs):
-        compute(*frames[i % len(frames)])
-    return pairs / (time.perf_counter() - t0)
+def _interleaved(
+    raw_compute: Callable[[np.ndarray, np.ndarray], Any], rig: _NodeRig, frames: list[Any], pairs: int
+) -> tuple[float, float]:
+    """(raw pairs/s, node pairs/s) from the medians of alternating raw / node pairs (same load)."""
+    raw_compute(*frames[0])  # warm-up
+    rig.one_pair(0)
+    raw_s, node_s = [], []
+    for i in range(1, pairs + 1):
+        t0 = time.perf_counter()
+        raw_compute(*frames[i % len(frames)])
+        t1 = time.perf_counter()
+        rig.one_pair(i)
+        t2 = time.perf_counter()
+        raw_s.append(t1 - t0)
+        node_s.append(t2 - t1)
+    return 1.0 / float(np.median(raw_s)), 1.0 / float(np.median(node_s))
 
 
 @contextmanager
@@ -104,7 +115,9 @@ class _NodeRig:
         self.node = DisparityNode(context=self.context, namespace='/bench', parameter_overrides=overrides)
         if self.node.params != params:
             raise RuntimeError(f'bench: node parameters {self.node.params} differ from {params}')
-        self.feeder = rclpy.create_node('bench_feeder', namespace='/bench', context=self.context)
+        self.feeder = rclpy.create_node(
+            'bench_feeder', namespace='/bench', context=self.context, start_parameter_services=False
+        )
         qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
         self.pubs = [
             self.feeder.create_publisher(Image, 'left/image_rect', qos),
@@ -151,14 +164,6 @@ class _NodeRig:
             self.executor.spin_once(timeout_sec=0.05)
             if time.monotonic() > deadline:
                 raise RuntimeError(f'bench: no disparity for pair {index} within {self._timeout_s} s')
-
-    def pairs_per_s(self, pairs: int) -> float:
-        """Pairs/s through the node, after one warm-up pair."""
-        self.one_pair(0)
-        t0 = time.perf_counter()
-        for i in range(1, pairs + 1):
-            self.one_pair(i)
-        return pairs / (time.perf_counter() - t0)
 
     def close(self) -> None:
         """Destroy the nodes and the context."""
@@ -212,10 +217,9 @@ def run(args: argparse.Namespace) -> int:
             matcher = StereoMatcher(params)
             raw_compute = matcher.compute_raw if name == 'compatible' else matcher.compute
             raw_what = 'opencv' if name == 'compatible' else 'core'
-            raw_pps = _time_raw(raw_compute, frames, args.pairs)
             rig = _NodeRig(params, model, frames, args.timeout)
             try:
-                node_pps = rig.pairs_per_s(args.pairs)
+                raw_pps, node_pps = _interleaved(raw_compute, rig, frames, args.pairs)
             finally:
                 rig.close()
             ratio = node_pps / raw_pps

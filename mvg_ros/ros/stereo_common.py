@@ -166,6 +166,7 @@ class StereoNodeBase(Node):
         self.diag = NodeDiagnostics(self, before_publish=self._refresh_diagnostics)
         self._inputs: list[tuple[str, type]] = []
         self._outputs: list[Publisher] = []
+        self._topic_names: dict[str, str] = {}
         self._synced: SyncedSubscriber | None = None
         self._calib_key: tuple[Any, ...] | None = None
         self._calib: _Calibration | None = None
@@ -297,10 +298,11 @@ class StereoNodeBase(Node):
     def image_array(self, msg: Any, topic: str, model: StereoCameraModel, side: str = 'left') -> np.ndarray:
         """The image as an array in the rectified frame (rectified if ``rectify`` is on)."""
         cam = model.left if side == 'left' else model.right
-        arr = convert.image_to_array(msg, topic=self.resolve_topic_name(topic))
+        name = self.topic_name(topic)
+        arr = convert.image_to_array(msg, topic=name)
         if arr.shape[:2] != (cam.height, cam.width):
             raise ConversionError(
-                f'{self.resolve_topic_name(topic)}: image is {arr.shape[1]}x{arr.shape[0]} but camera_info '
+                f'{name}: image is {arr.shape[1]}x{arr.shape[0]} but camera_info '
                 f'says {cam.width}x{cam.height}'
             )
         if self.io.rectify and not model.is_rectified:
@@ -308,6 +310,13 @@ class StereoNodeBase(Node):
             mx, my = (map1x, map1y) if side == 'left' else (map2x, map2y)
             arr = cv2.remap(arr, mx, my, cv2.INTER_LINEAR)
         return arr
+
+    def topic_name(self, topic: str) -> str:
+        """The resolved (namespaced, remapped) name of a relative topic, for messages; cached."""
+        name = self._topic_names.get(topic)
+        if name is None:
+            name = self._topic_names[topic] = self.resolve_topic_name(topic)
+        return name
 
     def gray(self, arr: np.ndarray, encoding: str) -> np.ndarray:
         """Grey uint8 for matching (mono16 scaled, colour converted)."""
