@@ -412,8 +412,9 @@ def test_sample_bags_listed_and_small():
     assert total <= 30e6
 
 
-def test_sample_bag_regenerates_identically(tmp_path):
-    """Regenerate the first sample bag from its README command; compare the bytes of both files.
+@pytest.mark.parametrize('name', sorted(_readme_commands()) if (REPO / 'bags' / 'README.md').exists() else [])
+def test_sample_bag_regenerates_identically(tmp_path, name):
+    """Regenerate a sample bag from its README command; compare the bytes of both files.
 
     Byte identity is expected with the pinned library versions (requirements.txt). Should another
     CPU round a float differently inside OpenCV / numpy, the failure message says which topics
@@ -421,7 +422,7 @@ def test_sample_bag_regenerates_identically(tmp_path):
     """
     from mvg_ros.bag.io import read_messages
 
-    name, argv = next(iter(_readme_commands().items()))
+    argv = _readme_commands()[name]
     out = tmp_path / name
     assert _cli(str(out), *argv[1:], '--no-progress') == 0
     committed = REPO / 'bags' / name

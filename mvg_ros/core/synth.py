@@ -426,7 +426,11 @@ def _rot_rpy(roll: float, pitch: float, yaw: float) -> FloatArray:
 
 
 class _Path:
-    """Planar path of lines and left arcs, parameterised by arc length s (metres)."""
+    """Planar path of lines and left arcs, parameterised by arc length s (metres).
+
+    It runs from ``start`` through ``corners`` (interior points rounded into arcs of ``radius``)
+    and, if ``closed``, back to ``start``.
+    """
 
     def __init__(self, start: tuple[float, float], corners: Sequence[tuple[float, float]], radius: float,
                  closed: bool) -> None:
@@ -533,10 +537,7 @@ def make_trajectory(
                                   (scene.loop_x0, 0.0)], r, closed=True)
         speed = path.total / duration if speed_mps is None else speed_mps
     elif name == 'straight':
-        path = _Path((0.0, 0.0), [], r, closed=False)
-        path.pieces = [('line', (np.zeros(2), np.array([scene.straight_end_m, 0.0])))]
-        path.lengths = [scene.straight_end_m]
-        path.total = scene.straight_end_m
+        path = _Path((0.0, 0.0), [(scene.straight_end_m, 0.0)], r, closed=False)
         speed = scene.speed_mps if speed_mps is None else speed_mps
     else:
         path = _Path((0.0, 0.0), [corner, (scene.loop_x1, scene.loop_y1)], r, closed=False)
@@ -568,7 +569,11 @@ def make_trajectory(
         z = scene.camera_height_m
         roll = pitch = yaw = 0.0
         if jit is not None:
-            roll, pitch, yaw = (float(np.sum(a * np.sin(2 * np.pi * f * t + ph))) for a, f, ph in jit)
+            # scalar libm sin (not numpy's CPU-dependent SIMD kernels) keeps poses bit-reproducible
+            roll, pitch, yaw = (
+                sum(ak * math.sin(2 * math.pi * fk * t + pk) for ak, fk, pk in zip(a, f, ph, strict=True))
+                for a, f, ph in jit
+            )
             z += 0.02 * math.sin(2 * math.pi * 1.8 * t)
             sway = 0.03 * math.sin(2 * math.pi * 0.9 * t)
             x, y = x - sway * math.sin(heading), y + sway * math.cos(heading)
