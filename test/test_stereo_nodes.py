@@ -384,6 +384,7 @@ CALIBRATION_ERRORS = {
     'fy_mismatch': (_edit_info('right', lambda m: _set(m, 'p', 5, scale=1.05)), 'fy differs'),
     'cy_mismatch': (_edit_info('right', lambda m: _set(m, 'p', 6, value=H / 2 + 7)), 'cy differs'),
     'frame_id_mismatch': (_edit_info('left', _frame_id), 'frame_id mismatch'),
+    'nan_in_K': (_edit_info('right', lambda m: _set(m, 'k', 0, float('nan'))), 'k[0] = nan is not finite'),
 }
 
 
@@ -407,7 +408,12 @@ def test_calibration_error_is_reported_and_pair_not_matched(case, two_frames, tm
     errors = [s for s in node_statuses(out, '/stereo/disparity_node') if status_level(s) == ERROR]
     assert errors, 'no ERROR diagnostics'
     assert 'calibration' in errors[-1].message and expected in errors[-1].message, errors[-1].message
-    assert {kv.key: kv.value for kv in errors[-1].values}['calibration'] == 'ERROR'
+    values = {kv.key: kv.value for kv in errors[0].values}
+    assert (values['calibration'], values['pairs_matched'], values['pairs_rejected_calibration']) == (
+        'ERROR',
+        '1',
+        '1',
+    )
 
 
 def test_point_cloud_node_checks_calibration_too(two_frames, split_run, tmp_path):

@@ -233,6 +233,7 @@ class StereoNodeBase(Node):
 
     def _on_synced(self, *msgs: Any) -> None:
         self._last_pair_ns = self._now_ns()
+        self._sync_values()
         self.diag.clear_condition('sync')
         t0 = time.perf_counter()
         try:
@@ -259,25 +260,27 @@ class StereoNodeBase(Node):
         message) and logs a throttled error; the result is cached until an input changes.
         """
         key = (_info_key(left_info), _info_key(right_info), left_frame, right_frame)
-        if key != self._calib_key:
+        changed = key != self._calib_key
+        if changed:
             self._calib_key = key
             self._calib = self._check_calibration(left_info, right_info, left_frame, right_frame)
-            if self._calib.problems:
-                text = '; '.join(self._calib.problems)
-                self.diag.set_value('calibration', 'ERROR')
-                self.diag.set_condition('calibration', ERROR, f'pairs not matched: {text}')
-            else:
-                self.diag.set_value('calibration', 'OK')
-                self.diag.set_condition('calibration', OK)
-        assert self._calib is not None
-        if self._calib.model is None or self._calib.problems:
+        calib = self._calib
+        assert calib is not None
+        if calib.problems:
             self.diag.count('pairs_rejected_calibration')
             self.get_logger().error(
-                f'calibration problem, pair not matched: {"; ".join(self._calib.problems)}',
+                f'calibration problem, pair not matched: {"; ".join(calib.problems)}',
                 throttle_duration_sec=_LOG_THROTTLE_S,
             )
-            return None
-        return self._calib.model
+        if changed:  # publishes the new state at once
+            self.diag.set_value('calibration', 'ERROR' if calib.problems else 'OK')
+            if calib.problems:
+                self.diag.set_condition(
+                    'calibration', ERROR, f'pairs not matched: {"; ".join(calib.problems)}'
+                )
+            else:
+                self.diag.set_condition('calibration', OK)
+        return None if calib.problems else calib.model
 
     def _check_calibration(
         self, left_info: Any, right_info: Any, left_frame: str | None, right_frame: str | None
@@ -343,6 +346,11 @@ class StereoNodeBase(Node):
     def _now_ns(self) -> int:
         return int(self.get_clock().now().nanoseconds)
 
+    def _sync_values(self) -> None:
+        if self._synced is not None:
+            self.diag.set_value('pairs_matched', self._synced.sync.matched)
+            self.diag.set_value('messages_dropped', self._synced.sync.dropped)
+
     def _refresh_diagnostics(self) -> None:
         now = self._now_ns()
         if now == 0:  # sim time without /clock yet: nothing can be timed
@@ -357,9 +365,8 @@ class StereoNodeBase(Node):
             self._rate_window = (now, n)
         if self._synced is None:
             return
+        self._sync_values()
         stats = self._synced.sync
-        self.diag.set_value('pairs_matched', stats.matched)
-        self.diag.set_value('messages_dropped', stats.dropped)
         silent_s = (now - self._last_pair_ns) / 1e9
         if silent_s >= self.io.sync_warn_after_s:
             self.diag.set_condition(
