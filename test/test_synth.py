@@ -143,6 +143,27 @@ def test_sgbm_agrees_with_ground_truth(scene):
     assert within >= 0.95, f'{scene}: SGBM within 1 px on {within:.3f} of matched pixels'
 
 
+@pytest.mark.parametrize('scene', synth.SCENES)
+def test_corners_and_klt_follow_ground_truth_flow(scene):
+    """Shi-Tomasi finds >= 200 corners; pyramidal KLT to the next frame agrees with the flow the
+    GT depth and poses predict: median error < 0.3 px, >= 90 % of tracks within 1 px."""
+    seq = synth.make_sequence(scene=scene, trajectory='handheld', frames=30, width=320, height=240)
+    fi, fj = seq.frame(10), seq.frame(11)
+    pts = cv2.goodFeaturesToTrack(fi.left, maxCorners=300, qualityLevel=0.01, minDistance=7)
+    assert pts is not None and len(pts) >= 200
+    nxt, status, _ = cv2.calcOpticalFlowPyrLK(fi.left, fj.left, pts, None, winSize=(21, 21), maxLevel=3)
+    m = seq.model
+    u, v = pts[:, 0, 0].astype(np.float64), pts[:, 0, 1].astype(np.float64)
+    z = fi.depth_m[np.rint(v).astype(int), np.rint(u).astype(int)].astype(np.float64)
+    X = np.stack([(u - m.cx) / m.fx * z, (v - m.cy) / m.fy * z, z, np.ones_like(z)], 1)
+    Xj = X @ (np.linalg.inv(fj.T_world_cam) @ fi.T_world_cam).T
+    predicted = np.stack([m.fx * Xj[:, 0] / Xj[:, 2] + m.cx, m.fy * Xj[:, 1] / Xj[:, 2] + m.cy], 1)
+    err = np.linalg.norm(nxt[:, 0, :] - predicted, axis=1)
+    ok = (status[:, 0] == 1) & np.isfinite(err)
+    assert ok.mean() > 0.8
+    assert np.median(err[ok]) < 0.3 and (err[ok] < 1.0).mean() >= 0.9, f'{scene}: KLT vs GT flow'
+
+
 def test_noise_and_exposure_change_images_not_geometry():
     kw = dict(scene='yard', trajectory='straight', frames=50, width=160, height=120)
     clean = synth.make_sequence(**kw, noise_sigma=0.0, exposure=0.0)
