@@ -97,9 +97,10 @@ class PointCloudNode(StereoNodeBase):
                 f'differs from the image {image.shape[1]}x{image.shape[0]}'
             )
         rgb = convert.to_rgb8(image, image_msg.encoding) if self.cloud_params.use_color else None
-        stamp_ns = convert.stamp_to_ns(left_info.header.stamp)
+        header = disparity_msg.header  # as stereo_image_proc: the cloud carries the disparity's header
+        stamp_ns = convert.stamp_to_ns(header.stamp)
         self.pub_points.publish(
-            make_cloud(model, disparity_px, rgb, stamp_ns, left_info.header.frame_id, self.cloud_params)
+            make_cloud(model, disparity_px, rgb, stamp_ns, header.frame_id, self.cloud_params)
         )
 
 
