@@ -650,3 +650,40 @@ def test_lazy_subscription_subscribes_only_while_an_output_is_wanted(context):
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         reader.destroy_node()
+
+
+# ------------------------------------------------------------------------------------ colour input
+@pytest.fixture(scope='module')
+def colour_bag(tmp_path_factory):
+    """bgr8 synthetic frames: left/image_rect_color (bgr8) beside mono8 left/ and right/image_rect."""
+    path = tmp_path_factory.mktemp('colour')
+    config = dataclasses.replace(SYNTH, encoding='bgr8', frames=2)
+    seq = write_bag(path / 'bgr', config, progress=False)
+
+    def split(topic, msg, stamp_ns):
+        if not topic.endswith('image_rect'):
+            return [(topic, msg, stamp_ns)]
+        bgr = convert.image_to_array(msg)
+        mono = convert.array_to_image(
+            cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY), 'mono8', stamp_ns, msg.header.frame_id
+        )
+        out = [(topic, mono, stamp_ns)]
+        if topic == '/stereo/left/image_rect':
+            out.append(('/stereo/left/image_rect_color', msg, stamp_ns))
+        return out
+
+    return rewrite_bag(path / 'bgr', path / 'split', split), {f.stamp_ns: f for f in seq}
+
+
+def test_colour_clouds_have_rgb_in_the_right_order(colour_bag, tmp_path):
+    bag, frames = colour_bag
+    out = replay(bag, tmp_path / 'split', ['disparity', 'point_cloud'])
+    combined = replay(bag, tmp_path / 'combined', ['stereo'], extra_parameters={'color_input': True})
+    for run in (out, combined):
+        assert len(run['/stereo/points2']) == len(frames)
+        for _, msg in run['/stereo/points2']:
+            frame = frames[convert.stamp_to_ns(msg.header.stamp)]
+            _, rgb = convert.cloud_to_points(msg)
+            np.testing.assert_array_equal(rgb, frame.left[..., ::-1])  # bgr8 image -> r, g, b
+    for (_, a), (_, b) in zip(out['/stereo/points2'], combined['/stereo/points2'], strict=True):
+        assert a == b
