@@ -13,6 +13,8 @@
     lazy_subscription: false
     # inputs are raw: undistort and rectify them with the camera_info D, R, P before use (false: images are already rectified, D and R are ignored as in stereo_image_proc); read-only (set at start-up only)
     rectify: false
+    # stereo_image_proc's switch: inputs with the system default QoS instead of sensor-data QoS (overrides the input_qos_* parameters); read-only (set at start-up only)
+    use_system_default_qos: false
     # input QoS reliability: best_effort (sensor data) or reliable; read-only (set at start-up only)
     input_qos_reliability: best_effort
     # input QoS history: keep_last or keep_all; read-only (set at start-up only)

@@ -77,6 +77,7 @@ NON_DEFAULT = {
         approximate_sync_tolerance_seconds=0.02,
         lazy_subscription=True,
         rectify=True,
+        use_system_default_qos=True,
         input_qos_reliability='reliable',
         input_qos_history='keep_all',
         input_qos_depth=3,
@@ -570,7 +571,7 @@ def test_raw_distorted_input_is_rectified_from_camera_info(synth, tmp_path):
 
 # ------------------------------------------------------------------------------ QoS and lazy mode
 def test_qos_defaults_and_overrides(context):
-    from rclpy.qos import HistoryPolicy, ReliabilityPolicy
+    from rclpy.qos import HistoryPolicy, ReliabilityPolicy, qos_profile_system_default
 
     node = disparity_node.DisparityNode(context=context)
     try:
@@ -600,6 +601,14 @@ def test_qos_defaults_and_overrides(context):
     try:
         sub = next(s for s in node.subscriptions if s.topic_name == '/left/image_rect')
         assert (sub.qos_profile.reliability, sub.qos_profile.depth) == (ReliabilityPolicy.RELIABLE, 2)
+    finally:
+        node.destroy_node()
+    node = disparity_node.DisparityNode(  # stereo_image_proc's switch wins over input_qos_*
+        context=context, parameter_overrides=[*overrides, Parameter('use_system_default_qos', value=True)]
+    )
+    try:
+        sub = next(s for s in node.subscriptions if s.topic_name == '/left/image_rect')
+        assert sub.qos_profile == qos_profile_system_default
         pub = next(p for p in node.publishers if p.topic_name == '/disparity')
         assert (pub.qos_profile.reliability, pub.qos_profile.history) == (
             ReliabilityPolicy.BEST_EFFORT,

@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 from rclpy.node import Node
 from rclpy.publisher import Publisher
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_system_default
 
 from mvg_ros.core.camera import StereoCameraModel
 from mvg_ros.core.params import spec
@@ -78,6 +78,12 @@ class StereoIOParams:
         False,
         'inputs are raw: undistort and rectify them with the camera_info D, R, P before use '
         '(false: images are already rectified, D and R are ignored as in stereo_image_proc)',
+        read_only=True,
+    )
+    use_system_default_qos: bool = spec(
+        False,
+        "stereo_image_proc's switch: inputs with the system default QoS instead of sensor-data QoS "
+        '(overrides the input_qos_* parameters)',
         read_only=True,
     )
     input_qos_reliability: str = spec(
@@ -157,9 +163,12 @@ class StereoNodeBase(Node):
     def __init__(self, node_name: str, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         self.io = declare_params(self, StereoIOParams)
-        self.input_qos = qos_profile(
-            self.io.input_qos_reliability, self.io.input_qos_history, self.io.input_qos_depth
-        )
+        if self.io.use_system_default_qos:
+            self.input_qos = qos_profile_system_default
+        else:
+            self.input_qos = qos_profile(
+                self.io.input_qos_reliability, self.io.input_qos_history, self.io.input_qos_depth
+            )
         self.output_qos = qos_profile(
             self.io.output_qos_reliability, self.io.output_qos_history, self.io.output_qos_depth
         )
