@@ -202,12 +202,18 @@ class BagWriter:
         self.write_raw(topic, msgtype_of(msg), serialize_message(msg), stamp_ns)
 
     def write_raw(self, topic: str, msgtype: str, data: bytes | memoryview, stamp_ns: int) -> None:
-        """Write CDR bytes of type ``msgtype`` (``'sensor_msgs/msg/Image'``) at ``stamp_ns``."""
+        """Write CDR bytes of type ``msgtype`` (``'sensor_msgs/msg/Image'``) at ``stamp_ns``.
+
+        The bytes are stored in canonical form: rclpy's serializer leaves CDR alignment padding
+        uninitialised (it differs from run to run), so every message is re-serialised with
+        rosbags, which writes padding as zeros. Equal messages thus give equal bags.
+        """
         with self._lock:  # subscription callbacks of a multi-threaded executor may record at once
             if self._writer is None:
                 raise BagError(f'{self.path}: bag is not open for writing (topic {topic})')
             conn = self._connection(topic, msgtype)
-            self._writer.write(conn, int(stamp_ns), data)
+            canonical = TYPESTORE.serialize_cdr(TYPESTORE.deserialize_cdr(bytes(data), msgtype), msgtype)
+            self._writer.write(conn, int(stamp_ns), canonical)
             self.counts[topic] += 1
 
     def close(self) -> None:

@@ -24,13 +24,11 @@ import argparse
 import math
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-from rclpy.serialization import serialize_message
 from tqdm import tqdm
 
-from mvg_ros.bag.io import TYPESTORE, BagWriter, msgtype_of
+from mvg_ros.bag.io import BagWriter
 from mvg_ros.core.synth import ENCODINGS, SCENES, TRAJECTORIES, Sequence_, StereoFrame, SynthConfig
 from mvg_ros.errors import SynthError
 from mvg_ros.ros.convert import array_to_image, disparity_to_msg, model_to_camera_infos, pose_to_odometry
@@ -120,27 +118,16 @@ def config_from_args(args: argparse.Namespace) -> SynthConfig:
     )
 
 
-def _write(writer: BagWriter, topic: str, msg: Any, stamp_ns: int) -> None:
-    """Write ``msg`` as canonical CDR (deterministic bytes).
-
-    rclpy's serializer leaves the CDR alignment padding bytes uninitialised (they differ from run
-    to run), so the message is re-serialised with rosbags, which writes them as zeros.
-    """
-    msgtype = msgtype_of(msg)
-    raw = TYPESTORE.deserialize_cdr(serialize_message(msg), msgtype)
-    writer.write_raw(topic, msgtype, TYPESTORE.serialize_cdr(raw, msgtype), stamp_ns)
-
-
 def _write_frame(writer: BagWriter, seq: Sequence_, frame: StereoFrame) -> None:
     model = seq.model
     stamp = frame.stamp_ns
     enc = seq.config.encoding
     left_info, right_info = model_to_camera_infos(model, stamp)
-    _write(writer, TOPICS['left_info'], left_info, stamp)
-    _write(writer, TOPICS['right_info'], right_info, stamp)
+    writer.write(TOPICS['left_info'], left_info, stamp)
+    writer.write(TOPICS['right_info'], right_info, stamp)
     left, right = model.left.frame_id, model.right.frame_id
-    _write(writer, TOPICS['left_image'], array_to_image(frame.left, enc, stamp, left), stamp)
-    _write(writer, TOPICS['right_image'], array_to_image(frame.right, enc, stamp, right), stamp)
+    writer.write(TOPICS['left_image'], array_to_image(frame.left, enc, stamp, left), stamp)
+    writer.write(TOPICS['right_image'], array_to_image(frame.right, enc, stamp, right), stamp)
     step = np.float32(GT_STEP_PX)
     d = (np.round(frame.disparity_px / step) * step).astype(np.float32)
     finite = d[d == d]  # not NaN
@@ -148,9 +135,9 @@ def _write_frame(writer: BagWriter, seq: Sequence_, frame: StereoFrame) -> None:
     msg = disparity_to_msg(
         d, stamp, left, model.fx, model.baseline_m, 0.0, float(d_max), delta_d=GT_STEP_PX
     )
-    _write(writer, TOPICS['disparity'], msg, stamp)
+    writer.write(TOPICS['disparity'], msg, stamp)
     odom = pose_to_odometry(frame.T_world_cam, stamp, ODOM_FRAME, left)
-    _write(writer, TOPICS['odom'], odom, stamp)
+    writer.write(TOPICS['odom'], odom, stamp)
 
 
 def write_bag(
