@@ -410,11 +410,10 @@ def test_calibration_error_is_reported_and_pair_not_matched(case, two_frames, tm
     assert errors, 'no ERROR diagnostics'
     assert 'calibration' in errors[-1].message and expected in errors[-1].message, errors[-1].message
     values = {kv.key: kv.value for kv in errors[0].values}
-    assert (values['calibration'], values['pairs_matched'], values['pairs_rejected_calibration']) == (
-        'ERROR',
-        '1',
-        '1',
-    )
+    got = [
+        values[k] for k in ('calibration', 'pairs_matched', 'pairs_rejected_calibration', 'pairs_processed')
+    ]
+    assert got == ['ERROR', '1', '1', '0']
 
 
 def test_point_cloud_node_checks_calibration_too(two_frames, split_run, tmp_path):
@@ -450,6 +449,7 @@ def test_bad_image_is_counted_skipped_and_the_node_keeps_running(synth, tmp_path
     warned = [s for s in statuses if status_level(s) == WARN and 'input:' in s.message]
     assert warned and '/stereo/left/image_rect' in warned[0].message
     assert {kv.key: kv.value for kv in warned[0].values}['messages_bad'] == '1'
+    assert status_level(statuses[-1]) == 0  # reported once; the next good pair clears the condition
 
 
 @pytest.mark.parametrize('encoding', ['mono16', 'bgr8', 'rgb8'])

@@ -102,11 +102,13 @@ class DisparityNode(StereoNodeBase):
         self.params = params
         self.get_logger().info(f'stereo parameters changed (preset {params.preset!r})')
 
-    def process(self, msgs: tuple[Any, ...]) -> None:
+    def process(self, msgs: tuple[Any, ...]) -> bool:
         """Match one synchronised pair and publish disparity, depth and the colour view."""
         frame = self.stereo_frame(*msgs[:4])
-        if frame is not None:
-            self.publish_disparity(frame, self.match(frame))
+        if frame is None:
+            return False
+        self.publish_disparity(frame, self.match(frame))
+        return True
 
     def match(self, frame: StereoFrame) -> np.ndarray:
         """Disparity in pixels (float32 HxW, NaN invalid) of a rectified grey pair."""

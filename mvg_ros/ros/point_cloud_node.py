@@ -83,12 +83,12 @@ class PointCloudNode(StereoNodeBase):
     def _apply_params(self, params: CloudParams) -> None:
         self.cloud_params = params
 
-    def process(self, msgs: tuple[Any, ...]) -> None:
+    def process(self, msgs: tuple[Any, ...]) -> bool:
         """Build and publish the cloud of one synchronised (image, infos, disparity) set."""
         image_msg, left_info, right_info, disparity_msg = msgs
         model = self.stereo_model(left_info, right_info, image_msg.header.frame_id)
         if model is None:
-            return
+            return False
         disparity_px, _ = convert.msg_to_disparity(disparity_msg)
         image = self.image_array(image_msg, 'left/image_rect_color', model, 'left')
         if disparity_px.shape != image.shape[:2]:
@@ -102,6 +102,7 @@ class PointCloudNode(StereoNodeBase):
         self.pub_points.publish(
             make_cloud(model, disparity_px, rgb, stamp_ns, header.frame_id, self.cloud_params)
         )
+        return True
 
 
 def main(args: list[str] | None = None) -> None:

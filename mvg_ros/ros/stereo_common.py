@@ -236,8 +236,8 @@ class StereoNodeBase(Node):
             self._unsubscribe()
 
     # ---------------------------------------------------------------- processing
-    def process(self, msgs: tuple[Any, ...]) -> None:
-        """Handle one synchronised input tuple (in the order of ``inputs``)."""
+    def process(self, msgs: tuple[Any, ...]) -> bool:
+        """Handle one synchronised input tuple (in the order of ``inputs``); False if rejected."""
         raise NotImplementedError
 
     def _on_synced(self, *msgs: Any) -> None:
@@ -246,12 +246,14 @@ class StereoNodeBase(Node):
         self.diag.clear_condition('sync')
         t0 = time.perf_counter()
         try:
-            self.process(tuple(msgs))
+            done = self.process(tuple(msgs))
         except MvgError as exc:
             self.report_bad_input(str(exc))
             return
-        self.diag.count('pairs_processed')
-        self.diag.set_value('last_processing_ms', f'{(time.perf_counter() - t0) * 1e3:.2f}')
+        if done:
+            self.diag.count('pairs_processed')
+            self.diag.set_value('last_processing_ms', f'{(time.perf_counter() - t0) * 1e3:.2f}')
+            self.diag.clear_condition('input')  # a bad message is reported once, then counted
 
     def report_bad_input(self, text: str) -> None:
         """Count a bad message, log it (throttled) and mark the input condition."""

@@ -58,16 +58,16 @@ class StereoNode(DisparityNode):
     def _apply_cloud_params(self, params: CloudParams) -> None:
         self.cloud_params = params
 
-    def process(self, msgs: tuple[Any, ...]) -> None:
+    def process(self, msgs: tuple[Any, ...]) -> bool:
         """Match one pair; publish disparity, depth, colour view and the cloud."""
         left_img = msgs[0]
         frame = self.stereo_frame(*msgs[:4])
         if frame is None:
-            return
+            return False
         disparity_px = self.match(frame)
         self.publish_disparity(frame, disparity_px)
         if not self.wanted(self.pub_points):
-            return
+            return True
         rgb = None
         if self.cloud_params.use_color:
             colour_msg = msgs[4] if self.node_params.color_input else left_img
@@ -78,6 +78,7 @@ class StereoNode(DisparityNode):
         self.pub_points.publish(
             make_cloud(frame.model, disparity_px, rgb, frame.stamp_ns, frame.frame_id, self.cloud_params)
         )
+        return True
 
 
 def main(args: list[str] | None = None) -> None:
