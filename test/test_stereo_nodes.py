@@ -696,3 +696,20 @@ def test_colour_clouds_have_rgb_in_the_right_order(colour_bag, tmp_path):
             np.testing.assert_array_equal(rgb, frame.left[..., ::-1])  # bgr8 image -> r, g, b
     for (_, a), (_, b) in zip(out['/stereo/points2'], combined['/stereo/points2'], strict=True):
         assert a == b
+
+
+def test_preset_at_start_with_the_full_config_file(context, tmp_path):
+    config = yaml.safe_load((REPO / 'config' / 'disparity_node.yaml').read_text())
+    config['/**/disparity_node']['ros__parameters']['preset'] = 'accuracy'
+    config['/**/disparity_node']['ros__parameters']['disparity_range'] = 128  # explicit: wins
+    path = tmp_path / 'params.yaml'
+    path.write_text(yaml.safe_dump(config))
+    node = disparity_node.DisparityNode(context=context, cli_args=['--ros-args', '--params-file', str(path)])
+    try:
+        assert node.params == StereoParams.for_preset('accuracy', disparity_range=128)
+        assert (
+            node.get_parameter('correlation_window_size').value
+            == PRESETS['accuracy']['correlation_window_size']
+        )
+    finally:
+        node.destroy_node()

@@ -10,8 +10,9 @@ Publishes ``disparity`` (stereo_msgs/DisparityImage, 32FC1, header from the left
 :class:`mvg_ros.core.stereo.StereoParams` and change at run time through one validated callback.
 
 ``preset`` (``compatible`` | ``accuracy``) sets every matcher field to the preset's values; at
-start-up parameters given explicitly (params file, overrides) win over the preset, and at run
-time fields set in the same call as ``preset`` win. The ROS parameters are then updated so
+start-up fields given a value other than their default (params file, overrides) win over the
+preset (so the full ``config/disparity_node.yaml`` plus ``preset: accuracy`` gives the accuracy
+preset), and at run time fields set in the same call as ``preset`` win. The ROS parameters are then updated so
 ``ros2 param get`` shows the values in force.
 """
 
@@ -62,8 +63,11 @@ class DisparityNode(StereoNodeBase):
     ) -> None:
         super().__init__(node_name, **kwargs)
         declared = declare_params(self, StereoParams)
+        defaults = StereoParams()  # at start-up the preset fills every field left at its default
         explicit = {
-            f: getattr(declared, f) for f in _FIELDS if f in self._parameter_overrides and f != 'preset'
+            f: getattr(declared, f)
+            for f in _FIELDS
+            if f != 'preset' and getattr(declared, f) != getattr(defaults, f)
         }
         self.params: StereoParams = StereoParams.for_preset(declared.preset, **explicit)
         self._param_sync: list[Parameter] = self._ros_updates(declared, self.params)
