@@ -41,6 +41,21 @@ DRIVER = textwrap.dedent(
         if name == 'point_cloud_node':
             args += ['-r', 'left/image_rect_color:=/stereo/left/image_rect', '-r', 'points2:=cloud']
         procs[name] = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
+    # wait (bounded) until the two nodes see each other: one publisher and one subscriber of the
+    # remapped disparity, and both nodes on the bag's left camera_info
+    import time, rclpy
+    rclpy.init()
+    probe = rclpy.create_node('probe')
+    deadline = time.monotonic() + 40
+    while time.monotonic() < deadline and not (
+        probe.count_publishers('/cam/disparity_remapped') == 1
+        and probe.count_subscribers('/cam/disparity_remapped') == 1
+        and probe.count_subscribers('/stereo/left/camera_info') == 2
+    ):
+        time.sleep(0.1)
+    probe.destroy_node()
+    rclpy.shutdown()
+    time.sleep(0.5)  # discovery seen here; let the nodes' own matching settle
     live = subprocess.run(
         [py, '-m', 'mvg_ros.cli', 'run', bag, '--live', '--out', out, '--record', '/cam/disparity_remapped',
          '--record', '/cam/cloud', '--wait', '40', '--linger', '2', '--rate', '0.5', '--no-progress'],
