@@ -40,7 +40,8 @@ DRIVER = textwrap.dedent(
             args += ['-r', f'{t}:=/stereo/{t}']
         if name == 'point_cloud_node':
             args += ['-r', 'left/image_rect_color:=/stereo/left/image_rect', '-r', 'points2:=cloud']
-        procs[name] = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
+        log = open(f'{out}.{name}.log', 'w')  # a file, not a pipe: a chatty node can never block
+        procs[name] = (subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT), log)
     # wait (bounded) until the two nodes see each other: one publisher and one subscriber of the
     # remapped disparity, and both nodes on the bag's left camera_info
     import time, rclpy
@@ -56,15 +57,23 @@ DRIVER = textwrap.dedent(
     probe.destroy_node()
     rclpy.shutdown()
     time.sleep(0.5)  # discovery seen here; let the nodes' own matching settle
-    live = subprocess.run(
-        [py, '-m', 'mvg_ros.cli', 'run', bag, '--live', '--out', out, '--record', '/cam/disparity_remapped',
-         '--record', '/cam/cloud', '--wait', '40', '--linger', '2', '--rate', '0.5', '--no-progress'],
-        capture_output=True, text=True, timeout=120)
-    result = {'live_rc': live.returncode, 'live_out': live.stdout, 'live_err': live.stderr}
-    for name, proc in procs.items():
+    cmd = [py, '-m', 'mvg_ros.cli', 'run', bag, '--live', '--out', out, '--record', '/cam/disparity_remapped',
+           '--record', '/cam/cloud', '--wait', '40', '--linger', '2', '--rate', '0.5', '--no-progress']
+    try:
+        live = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+        result = {'live_rc': live.returncode, 'live_out': live.stdout, 'live_err': live.stderr}
+    except subprocess.TimeoutExpired as exc:
+        result = {'live_rc': 'timeout', 'live_out': str(exc.stdout), 'live_err': str(exc.stderr)}
+    for name, (proc, log) in procs.items():
         proc.send_signal(signal.SIGTERM)
-        result[name] = proc.wait(timeout=20)
-        result[name + '_err'] = proc.stderr.read()
+        try:
+            result[name] = proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            result[name] = 'timeout'
+            proc.wait()
+        log.close()
+        result[name + '_err'] = open(log.name).read()[-3000:]
     print(json.dumps(result))
     """
 )
