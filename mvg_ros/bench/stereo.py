@@ -50,6 +50,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help='comma-separated presets (default: compatible,accuracy)',
     )
     parser.add_argument('--timeout', type=float, default=10.0, help='seconds to wait for one node output')
+    parser.add_argument(
+        '--executor',
+        choices=('single', 'events'),
+        default='single',
+        help="single: rclpy's SingleThreadedExecutor (what rclpy.spin and the node scripts use); "
+        'events: rclpy.experimental.EventsExecutor',
+    )
 
 
 def _frames(width: int, height: int, count: int) -> tuple[Any, list[tuple[np.ndarray, np.ndarray]]]:
@@ -92,7 +99,9 @@ def _isolated_dds() -> Any:
 class _NodeRig:
     """A DisparityNode with a feeder and a sink in one private context."""
 
-    def __init__(self, params: StereoParams, model: Any, frames: list[Any], timeout_s: float) -> None:
+    def __init__(
+        self, params: StereoParams, model: Any, frames: list[Any], timeout_s: float, executor: str = 'single'
+    ) -> None:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.parameter import Parameter
@@ -127,7 +136,12 @@ class _NodeRig:
         ]
         self.received = 0
         self.feeder.create_subscription(DisparityImage, 'disparity', self._on_disparity, qos)
-        self.executor = SingleThreadedExecutor(context=self.context)
+        if executor == 'events':
+            from rclpy.experimental import EventsExecutor
+
+            self.executor = EventsExecutor(context=self.context)
+        else:
+            self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.executor.add_node(self.feeder)
         # messages built once per frame: the bench times the node, not message construction
@@ -217,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
             matcher = StereoMatcher(params)
             raw_compute = matcher.compute_raw if name == 'compatible' else matcher.compute
             raw_what = 'opencv' if name == 'compatible' else 'core'
-            rig = _NodeRig(params, model, frames, args.timeout)
+            rig = _NodeRig(params, model, frames, args.timeout, args.executor)
             try:
                 raw_pps, node_pps = _interleaved(raw_compute, rig, frames, args.pairs)
             finally:
@@ -228,7 +242,8 @@ def run(args: argparse.Namespace) -> int:
             tqdm.write(
                 f'disparity {label:<10} {width}x{height}/{ndisp}: node {node_pps:6.1f} pairs/s, '
                 f'raw {raw_what} {raw_pps:6.1f} pairs/s  preset={name} width={width} height={height} '
-                f'disparities={ndisp} node_pps={node_pps:.2f} raw_pps={raw_pps:.2f} raw={raw_what} '
+                f'disparities={ndisp} executor={args.executor} node_pps={node_pps:.2f} raw_pps={raw_pps:.2f} '
+                f'raw={raw_what} '
                 f'ratio={ratio:.3f}',
                 file=sys.stdout,
             )
