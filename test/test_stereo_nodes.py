@@ -33,6 +33,11 @@ from mvg_ros.ros.stereo_node import StereoNodeParams
 
 REPO = Path(__file__).resolve().parents[1]
 NODE_MODULES = {'disparity': disparity_node, 'point_cloud': point_cloud_node, 'stereo': stereo_node}
+NODE_CLASSES = {
+    'disparity': disparity_node.DisparityNode,
+    'point_cloud': point_cloud_node.PointCloudNode,
+    'stereo': stereo_node.StereoNode,
+}
 # the bag has mono left/image_rect only: point_cloud_node takes its colour from it
 CLOUD_REMAP = 'point_cloud_node:left/image_rect_color:=left/image_rect'
 
@@ -130,8 +135,7 @@ def test_params_file_with_every_value_changed_reads_back_exactly(kind, context, 
     values = {k: v for cls in module.PARAM_CLASSES for k, v in NON_DEFAULT[cls].items()}
     path = tmp_path / 'params.yaml'
     path.write_text(yaml.safe_dump({f'/**/{module.NODE_NAME}': {'ros__parameters': values}}))
-    cls_name = {'disparity': 'DisparityNode', 'point_cloud': 'PointCloudNode', 'stereo': 'StereoNode'}[kind]
-    node = getattr(module, cls_name)(
+    node = NODE_CLASSES[kind](
         context=context, namespace='/stereo', cli_args=['--ros-args', '--params-file', str(path)]
     )
     try:
@@ -155,8 +159,7 @@ def test_config_yaml_lists_every_declared_parameter_with_its_default(kind, conte
         if line.startswith('    ') and not line.lstrip().startswith('#'):
             assert lines[i - 1].lstrip().startswith('# '), line
     params = yaml.safe_load(text)[f'/**/{module.NODE_NAME}']['ros__parameters']
-    cls_name = {'disparity': 'DisparityNode', 'point_cloud': 'PointCloudNode', 'stereo': 'StereoNode'}[kind]
-    node = getattr(module, cls_name)(context=context)
+    node = NODE_CLASSES[kind](context=context)
     try:
         declared = set(node._parameters) - {'use_sim_time', 'start_type_description_service'}  # rclpy's own
         assert set(params) == declared
