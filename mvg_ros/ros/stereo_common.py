@@ -142,6 +142,8 @@ class StereoFrame:
     frame_id: str
     left_gray: np.ndarray
     right_gray: np.ndarray
+    left_image: np.ndarray  # the (rectified) left image as received: colour kept
+    left_encoding: str
 
 
 def _info_key(info: Any) -> tuple[Any, ...]:
@@ -351,6 +353,8 @@ class StereoNodeBase(Node):
             frame_id=left_info.header.frame_id,
             left_gray=self.gray(left, left_img.encoding),
             right_gray=self.gray(right, right_img.encoding),
+            left_image=left,
+            left_encoding=left_img.encoding,
         )
 
     # ---------------------------------------------------------------- diagnostics

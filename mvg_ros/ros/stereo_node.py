@@ -60,7 +60,6 @@ class StereoNode(DisparityNode):
 
     def process(self, msgs: tuple[Any, ...]) -> bool:
         """Match one pair; publish disparity, depth, colour view and the cloud."""
-        left_img = msgs[0]
         frame = self.stereo_frame(*msgs[:4])
         if frame is None:
             return False
@@ -70,11 +69,12 @@ class StereoNode(DisparityNode):
             return True
         rgb = None
         if self.cloud_params.use_color:
-            colour_msg = msgs[4] if self.node_params.color_input else left_img
-            topic = 'left/image_rect_color' if self.node_params.color_input else 'left/image_rect'
-            rgb = convert.to_rgb8(
-                self.image_array(colour_msg, topic, frame.model, 'left'), colour_msg.encoding
-            )
+            if self.node_params.color_input:
+                colour_msg = msgs[4]
+                image = self.image_array(colour_msg, 'left/image_rect_color', frame.model, 'left')
+                rgb = convert.to_rgb8(image, colour_msg.encoding)
+            else:
+                rgb = convert.to_rgb8(frame.left_image, frame.left_encoding)
         self.pub_points.publish(
             make_cloud(frame.model, disparity_px, rgb, frame.stamp_ns, frame.frame_id, self.cloud_params)
         )
