@@ -18,6 +18,7 @@ a random ROS_DOMAIN_ID) plus this folder on PYTHONPATH so ``relay_nodes:InvertNo
 import functools
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from collections.abc import Sequence
@@ -89,12 +90,28 @@ def popen_in_netns(cmd: Sequence[str], **kwargs) -> subprocess.Popen:
 
 
 def run_in_netns(cmd: Sequence[str], timeout: float = 60, **kwargs) -> subprocess.CompletedProcess:
-    """Run ``cmd`` to completion in its own network namespace; output captured as text."""
+    """Run ``cmd`` to completion in its own network namespace; output captured as text.
+
+    The command gets its own process group; on timeout the whole group (the command and
+    everything it started) is killed and the test fails with the output so far.
+    """
     require_netns()
     kwargs.setdefault('env', child_env())
-    kwargs.setdefault('capture_output', True)
-    kwargs.setdefault('text', True)
-    return subprocess.run(netns_command(cmd), timeout=timeout, check=False, **kwargs)
+    proc = subprocess.Popen(
+        netns_command(cmd),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        **kwargs,
+    )
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+        pytest.fail(f'{" ".join(map(str, cmd))} did not finish in {timeout} s\nstdout: {out}\nstderr: {err}')
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
 def python_cmd(*args: str) -> list[str]:

@@ -19,23 +19,43 @@ N = 8
 
 DRIVER = textwrap.dedent(
     """
-    import json, signal, subprocess, sys
+    import json, signal, subprocess, sys, threading
     py, bag, out, node = sys.argv[1:5]
     cli = [py, '-m', 'mvg_ros.cli']
-    up = subprocess.Popen(cli + ['up', '--nodes', node, '--use-sim-time'], stderr=subprocess.PIPE, text=True)
-    ready = False
-    for line in up.stderr:  # wait until the node exists
-        if 'running /stereo/invert' in line:
-            ready = True
-            break
-    live = subprocess.run(
-        cli + ['run', bag, '--live', '--out', out, '--record', '/stereo/inverted', '--record',
-               '/stereo/seen', '--wait', '20', '--linger', '1', '--rate', '2', '--no-progress'],
-        capture_output=True, text=True, timeout=60)
-    up.send_signal(signal.SIGTERM)
-    up_rc = up.wait(timeout=20)
-    print(json.dumps({'ready': ready, 'live_rc': live.returncode, 'live_out': live.stdout,
-                      'live_err': live.stderr, 'up_rc': up_rc, 'up_err': up.stderr.read()}))
+    result = {'ready': False}
+    up = subprocess.Popen(cli + ['up', '--nodes', node, '--use-sim-time'], stdout=subprocess.DEVNULL,
+                          stderr=subprocess.PIPE, text=True)
+    up_err = []
+    ready = threading.Event()
+
+    def read_up():
+        for line in up.stderr:
+            up_err.append(line)
+            if 'running /stereo/invert' in line:
+                ready.set()
+
+    reader = threading.Thread(target=read_up, daemon=True)
+    reader.start()
+    try:
+        result['ready'] = ready.wait(timeout=30)  # the node exists
+        if result['ready']:
+            live = subprocess.run(
+                cli + ['run', bag, '--live', '--out', out, '--record', '/stereo/inverted', '--record',
+                       '/stereo/seen', '--wait', '20', '--linger', '1', '--rate', '1', '--no-progress'],
+                capture_output=True, text=True, timeout=60)
+            result.update(live_rc=live.returncode, live_out=live.stdout, live_err=live.stderr)
+    except subprocess.TimeoutExpired as exc:
+        result.update(live_rc='timeout', live_out=str(exc.stdout), live_err=str(exc.stderr))
+    finally:
+        up.send_signal(signal.SIGTERM)
+        try:
+            result['up_rc'] = up.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            up.kill()
+            result['up_rc'] = 'killed after SIGTERM timeout'
+        reader.join(timeout=5)
+        result['up_err'] = ''.join(up_err)
+        print(json.dumps(result))
     """
 )
 
@@ -48,7 +68,7 @@ def test_node_in_other_process_receives_and_republishes(tmp_path):
     proc = run_in_netns(python_cmd(str(driver), python_cmd()[0], str(bag), str(out), NODE), timeout=90)
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert result['ready'], result['up_err']
+    assert result['ready'], result
     assert result['live_rc'] == 0, result['live_err']
     assert result['up_rc'] == 0 and 'stopped' in result['up_err'], result['up_err']
 
@@ -75,7 +95,7 @@ def test_live_with_in_process_nodes(tmp_path):
     # One process, DDS on loopback (conftest): the nodes run on a MultiThreadedExecutor.
     bag = make_bag(tmp_path / 'in', n=N)
     summary = play_live(
-        bag, tmp_path / 'out', nodes=[NODE], rate=4.0, wait_s=0.5, linger_s=0.5, progress=False
+        bag, tmp_path / 'out', nodes=[NODE], rate=1.0, wait_s=0.5, linger_s=0.5, progress=False
     )
     assert summary.messages_in['/stereo/left/image_rect'] == N
     inverted = outputs(tmp_path / 'out')['/stereo/inverted']

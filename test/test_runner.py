@@ -6,10 +6,11 @@ import subprocess
 import numpy as np
 import pytest
 from netns import popen_in_netns, python_cmd
+from rosbags.rosbag2 import Writer as Rosbag2Writer
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import String
 
-from mvg_ros.bag.io import BagWriter, deserialize, read_messages
+from mvg_ros.bag.io import TYPESTORE, BagWriter, deserialize, read_messages
 from mvg_ros.bag.runner import run_bag
 from mvg_ros.cli import main as cli_main
 from mvg_ros.errors import BagError, ParameterError
@@ -79,11 +80,11 @@ def test_output_content_stamps_and_sim_time(bag, tmp_path):
     # The node's clock is driven by /clock = the bag log time published before each message.
     for i, (log_ns, header) in enumerate(out['/stereo/seen']):
         assert _stamp_ns(header.stamp) == T0_NS + i * PERIOD_NS == log_ns
-    assert summary.messages_in == {'/stereo/left/image_rect': 6}
-    assert summary.skipped == {'/stereo/left/camera_info': 6, '/other': 6}
+    assert summary.messages_in == {'/stereo/left/image_rect': 6, '/stereo/left/camera_info': 6, '/other': 6}
+    assert summary.unsubscribed == ['/other', '/stereo/left/camera_info'] and summary.skipped == {}
     assert summary.messages_out == {'/stereo/inverted': 6, '/stereo/seen': 6}
     assert summary.lost == {}
-    assert 'messages_in=6 messages_out=12 lost=0' in summary.format()
+    assert 'messages_in=18 messages_out=12 lost=0' in summary.format()
 
 
 def test_exclude_topic(bag, tmp_path):
@@ -156,7 +157,7 @@ def test_cli_errors_are_one_line(bag, tmp_path, capsys):
 
 def test_cli_run_prints_summary(bag, tmp_path, capsys):
     assert cli_main(['run', str(bag), '--out', str(tmp_path / 'o'), '--nodes', NODE, '--no-progress']) == 0
-    assert 'messages_in=6 messages_out=12 lost=0' in capsys.readouterr().out
+    assert 'messages_in=18 messages_out=12 lost=0' in capsys.readouterr().out
     check_inverted(outputs(tmp_path / 'o')['/stereo/inverted'])
 
 
@@ -195,10 +196,10 @@ def test_signal_leaves_readable_bag(tmp_path, signum):
 
 
 def test_corrupted_message_names_topic(tmp_path):
-    with BagWriter(tmp_path / 'in', keep_partial=False) as writer:
-        writer.write_raw(
-            '/stereo/left/image_rect', 'sensor_msgs/msg/Image', b'\x00\x01\x00\x00\x05\x00garbage', 42
-        )
+    # rosbags' own writer: BagWriter refuses to store bytes that do not decode.
+    with Rosbag2Writer(tmp_path / 'in', version=Rosbag2Writer.VERSION_LATEST) as writer:
+        conn = writer.add_connection('/stereo/left/image_rect', 'sensor_msgs/msg/Image', typestore=TYPESTORE)
+        writer.write(conn, 42, b'\x00\x01\x00\x00\x05\x00garbage')
     with pytest.raises(
         BagError, match=r'/stereo/left/image_rect: message at 42 ns: cannot deserialise 13 bytes'
     ):

@@ -64,7 +64,8 @@ class RunSummary:
     out_bag: str
     nodes: list[str]
     messages_in: dict[str, int] = field(default_factory=dict)  # bag topic -> messages fed
-    skipped: dict[str, int] = field(default_factory=dict)  # bag topic no node subscribes to -> count
+    skipped: dict[str, int] = field(default_factory=dict)  # bag topic not fed (no rclpy class) -> count
+    unsubscribed: list[str] = field(default_factory=list)  # fed topics no node subscribed to
     messages_out: dict[str, int] = field(default_factory=dict)  # recorded topic -> messages
     lost: dict[str, int] = field(default_factory=dict)  # subscribed topic -> publications never received
     wall_s: float = 0.0
@@ -87,8 +88,10 @@ class RunSummary:
         lines = [f'run {state}: {self.bag} -> {self.out_bag} (nodes: {", ".join(self.nodes)})']
         lines.append(f'  in : {self.total_in} messages')
         lines += [f'       {topic:<40} {n}' for topic, n in sorted(self.messages_in.items())]
+        if self.unsubscribed:
+            lines.append(f'  no node subscribed to: {", ".join(sorted(self.unsubscribed))}')
         if self.skipped:
-            lines.append(f'  not subscribed by any node (not fed): {sum(self.skipped.values())} messages')
+            lines.append(f'  not fed (no rclpy message class): {sum(self.skipped.values())} messages')
             lines += [f'       {topic:<40} {n}' for topic, n in sorted(self.skipped.items())]
         lines.append(f'  out: {sum(self.messages_out.values())} messages')
         lines += [f'       {topic:<40} {n}' for topic, n in sorted(self.messages_out.items())]
@@ -137,27 +140,59 @@ class LockstepGraph:
         self.lost: Counter[str] = Counter()
         self.unexpected: Counter[str] = Counter()
         self._warn = warn or (lambda text: print(text, file=sys.stderr))
+        self._compatible = lambda pub, sub: (
+            qos_check_compatible(pub.qos_profile, sub.qos_profile)[0] != QoSCompatibility.ERROR
+        )
+        self._nodes = list(nodes)
         self._seq = 0
         self._activity = 0
         self._inbound: list[_Inbound] = []
-        for node in nodes:
-            for sub in node.subscriptions:
-                self._wrap_subscription(_Inbound(sub, node.get_fully_qualified_name(), len(self._inbound)))
-            for timer in node.timers:
-                self._wrap_timer(timer)
-        for node in nodes:
-            for pub in node.publishers:
-                routes = [
-                    ib
-                    for ib in self._inbound
-                    if ib.topic == pub.topic_name
-                    and ib.sub.msg_type is pub.msg_type
-                    and qos_check_compatible(pub.qos_profile, ib.sub.qos_profile)[0] != QoSCompatibility.ERROR
-                ]
-                self._wrap_publisher(pub, routes)
+        self._routes: dict[int, tuple[Any, list[_Inbound]]] = {}  # id(publisher) -> (publisher, routes)
+        self._timers: dict[int, Any] = {}
+        self._shape: tuple[int, ...] = ()
         self.executor = SingleThreadedExecutor(context=context)
-        for node in nodes:
+        for node in self._nodes:
             self.executor.add_node(node)
+        self.refresh()
+
+    def _routed(self, pub: Any, ib: _Inbound) -> bool:
+        return (
+            ib.topic == pub.topic_name and ib.sub.msg_type is pub.msg_type and self._compatible(pub, ib.sub)
+        )
+
+    def refresh(self) -> None:
+        """Wrap subscriptions, timers and publishers created since the last call; forget destroyed ones.
+
+        Nodes may create entities late (e.g. ``lazy_subscription``); the ones created during a
+        step take part in the lockstep from the next bag message on.
+        """
+        shape = tuple(_count(n.subscriptions) + _count(n.publishers) + _count(n.timers) for n in self._nodes)
+        if shape == self._shape:
+            return
+        self._shape = shape
+        subs = {id(sub): (node, sub) for node in self._nodes for sub in node.subscriptions}
+        if any(id(ib.sub) not in subs for ib in self._inbound):
+            self._inbound = [ib for ib in self._inbound if id(ib.sub) in subs]
+            for _, routes in self._routes.values():
+                routes[:] = [ib for ib in routes if id(ib.sub) in subs]
+        known = {id(ib.sub) for ib in self._inbound}
+        for key, (node, sub) in subs.items():
+            if key not in known:
+                ib = _Inbound(sub, node.get_fully_qualified_name(), len(self._inbound))
+                self._wrap_subscription(ib)
+                for pub, routes in self._routes.values():
+                    if self._routed(pub, ib):
+                        routes.append(ib)
+        for node in self._nodes:
+            for timer in node.timers:
+                if id(timer) not in self._timers:
+                    self._timers[id(timer)] = timer
+                    self._wrap_timer(timer)
+            for pub in node.publishers:
+                if id(pub) not in self._routes:
+                    routes = [ib for ib in self._inbound if self._routed(pub, ib)]
+                    self._routes[id(pub)] = (pub, routes)
+                    self._wrap_publisher(pub, routes)
 
     def _wrap_subscription(self, ib: _Inbound) -> None:
         self._inbound.append(ib)
@@ -195,16 +230,13 @@ class LockstepGraph:
             publish(msg)
 
         pub.publish = counted_publish
-        pub._lockstep_routes = routes
 
     def wait_matched(self) -> None:
         """Wait (bounded) until every publisher sees every subscription routed to it."""
         deadline = time.monotonic() + self.delivery_timeout_s
-        for node in self.executor.get_nodes():
-            for pub in node.publishers:
-                need = len(getattr(pub, '_lockstep_routes', ()))
-                while pub.get_subscription_count() < need and time.monotonic() < deadline:
-                    self.executor.spin_once(timeout_sec=0.01)
+        for pub, routes in self._routes.values():
+            while pub.get_subscription_count() < len(routes) and time.monotonic() < deadline:
+                self.executor.spin_once(timeout_sec=0.01)
 
     def _outstanding(self) -> int:
         return sum(len(ib.expected) for ib in self._inbound)
@@ -240,6 +272,7 @@ class LockstepGraph:
     def drain(self) -> None:
         """Run every queued callback in sequence order until the graph is idle."""
         while True:
+            self.refresh()
             self._settle()
             best: _Inbound | None = None
             for ib in self._inbound:
@@ -346,7 +379,8 @@ class GraphRunner:
         self.writer = writer
         self.now_ns = 0
         self.node_names = list(nodes)
-        self.fed: dict[str, Any] = {}
+        self.fed: dict[str, Any] = {}  # bag topic -> feeder publisher
+        self.unfed: list[str] = []  # bag topics without an rclpy message class
         self._nodes: list[Any] = []
         self.graph: LockstepGraph | None = None
         default_to_loopback()
@@ -385,7 +419,8 @@ class GraphRunner:
         recorder = rclpy.create_node('mvg_ros_bag_recorder', context=self.context)
         self._nodes.append(recorder)
 
-        # Feed the bag topics some node subscribes to; check the types agree.
+        # Feed every bag topic (a lazily subscribing node may want it later); check the types
+        # of the topics the nodes subscribe to now.
         subscribed: dict[str, Any] = {}
         for node in graph_nodes:
             for sub in node.subscriptions:
@@ -394,20 +429,38 @@ class GraphRunner:
             history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE
         )
         for topic, msgtype in sorted(bag_types.items()):
-            if topic not in subscribed or topic == CLOCK_TOPIC:
+            if topic == CLOCK_TOPIC:
                 continue
-            cls = message_class(msgtype)
-            if cls is not subscribed[topic]:
+            try:
+                cls = message_class(msgtype)
+            except BagError:
+                if topic in subscribed:
+                    raise
+                self.unfed.append(topic)
+                continue
+            if topic in subscribed and cls is not subscribed[topic]:
                 wanted = msgtype_of(subscribed[topic])
                 raise BagError(f'topic {topic}: the bag holds {msgtype}, a node subscribes {wanted}')
             self.fed[topic] = feeder.create_publisher(cls, topic, reliable)
         self._clock_pub = feeder.create_publisher(Clock, CLOCK_TOPIC, reliable)
         self._clock_cls = Clock
 
-        for topic, (cls, qos) in sorted(recorded_topics(graph_nodes, exclude).items()):
-            recorder.create_subscription(
-                cls, topic, self._recorder_callback(topic, msgtype_of(cls)), qos, raw=True
-            )
+        self._graph_nodes, self._recorder, self._exclude = graph_nodes, recorder, list(exclude)
+        self._recorded: set[str] = set()
+        self._publisher_count = -1
+        self._update_recorder()
+
+    def _update_recorder(self) -> None:
+        """Record every topic the nodes publish, including publishers created after start."""
+        count = sum(_count(node.publishers) for node in self._graph_nodes)
+        if count == self._publisher_count:
+            return
+        self._publisher_count = count
+        for topic, (cls, qos) in sorted(recorded_topics(self._graph_nodes, self._exclude).items()):
+            if topic not in self._recorded:
+                self._recorded.add(topic)
+                callback = self._recorder_callback(topic, msgtype_of(cls))
+                self._recorder.create_subscription(cls, topic, callback, qos, raw=True)
 
     def _recorder_callback(self, topic: str, msgtype: str) -> Callable[[bytes], None]:
         def record(data: bytes) -> None:
@@ -422,6 +475,7 @@ class GraphRunner:
         message is a BagError naming topic and stamp instead of a silent loss inside DDS.
         """
         _check_cdr(topic, data, self.fed[topic].msg_type, stamp_ns)
+        self._update_recorder()
         self.now_ns = stamp_ns
         self._clock_pub.publish(self._clock_cls(clock=_to_time(stamp_ns)))
         self.fed[topic].publish(data)
@@ -430,6 +484,11 @@ class GraphRunner:
             self.graph.drain()
         except RuntimeError as exc:  # rclpy could not take (deserialise) the message
             raise BagError(f'{topic} at {stamp_ns} ns: message could not be delivered: {exc}') from exc
+
+    def unsubscribed(self) -> list[str]:
+        """Fed topics that no node subscribes to (now)."""
+        subscribed = {sub.topic_name for node in self._graph_nodes for sub in node.subscriptions}
+        return sorted(t for t in self.fed if t not in subscribed)
 
     def close(self) -> None:
         """Destroy every node and shut the context down (idempotent)."""
@@ -492,7 +551,7 @@ def run_bag(
                 warn=lambda text: tqdm.write(text, file=sys.stderr),
                 exclude=exclude,
             )
-            summary.skipped = {t: n for t, (_, n) in types_counts.items() if t not in runner.fed and n}
+            summary.skipped = {t: types_counts[t][1] for t in runner.unfed}
             total = sum(types_counts[t][1] for t in runner.fed)
             bar = tqdm(
                 total=total, unit='msg', desc='run', file=sys.stderr, disable=not progress, leave=False
@@ -510,6 +569,8 @@ def run_bag(
                 bar.close()
             if runner is not None:
                 summary.lost = dict(runner.graph.lost) if runner.graph is not None else {}
+                if runner.graph is not None:
+                    summary.unsubscribed = runner.unsubscribed()
                 runner.close()
             summary.messages_out = dict(writer.counts)
             summary.wall_s = time.monotonic() - start
@@ -615,14 +676,14 @@ def play_live(
     Output log times are the sim time at reception. Not deterministic (real DDS timing).
     """
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
     from tqdm import tqdm
 
     from mvg_ros.errors import ParameterError
     from mvg_ros.ros.dds import default_to_loopback
-    from mvg_ros.ros.up import create_nodes, parse_node_list
+    from mvg_ros.ros.up import create_nodes, parse_node_list, spin_until
 
     if not rate > 0:
         raise ParameterError(f'--rate {rate}: must be > 0')
@@ -641,8 +702,9 @@ def play_live(
     context = rclpy.Context()
     rclpy.init(args=[], context=context)
     graph_nodes: list[Any] = []
-    executor: Any = None
-    spinner: threading.Thread | None = None
+    executors: list[Any] = []
+    spinners: list[threading.Thread] = []
+    stop_spinning = threading.Event()
     bar = None
     start = time.monotonic()
     try:
@@ -669,11 +731,19 @@ def play_live(
                 )
                 pubs = {t: feeder.create_publisher(cls, t, qos) for t, cls in classes.items()}
                 clock_pub = feeder.create_publisher(Clock, CLOCK_TOPIC, qos)
-                executor = MultiThreadedExecutor(context=context)
-                for node in graph_nodes:
-                    executor.add_node(node)
-                spinner = threading.Thread(target=executor.spin, daemon=True)
-                spinner.start()
+                # The nodes on a MultiThreadedExecutor (as in `mvg-ros up`); player and recorder
+                # on their own single-threaded one, so they never compete with the nodes.
+                executors = [MultiThreadedExecutor(context=context), SingleThreadedExecutor(context=context)]
+                for node in graph_nodes[:-2]:
+                    executors[0].add_node(node)
+                for node in graph_nodes[-2:]:
+                    executors[1].add_node(node)
+                spinners = [
+                    threading.Thread(target=spin_until, args=(ex, stop_spinning), daemon=True)
+                    for ex in executors
+                ]
+                for spinner in spinners:
+                    spinner.start()
                 deadline = time.monotonic() + wait_s
                 while wanted and time.monotonic() < deadline:  # explicit topics: wait for publishers
                     for topic in recorder.discover(only=wanted):
@@ -710,10 +780,11 @@ def play_live(
             finally:
                 if bar is not None:
                     bar.close()
-                if executor is not None:
-                    executor.shutdown(timeout_sec=1.0)
-                if spinner is not None:
+                stop_spinning.set()
+                for spinner in spinners:
                     spinner.join(timeout=2.0)
+                for ex in executors:
+                    ex.shutdown(timeout_sec=1.0)
                 summary.messages_out = dict(writer.counts)
     finally:
         for node in graph_nodes:
@@ -732,6 +803,10 @@ def _all_matched(feeder: Any, pubs: Mapping[str, Any], recorder: LiveRecorder) -
     return all(
         sub.get_publisher_count() >= recorder.node.count_publishers(t) for t, sub in recorder.subs.items()
     )
+
+
+def _count(items: Iterable[Any]) -> int:
+    return sum(1 for _ in items)
 
 
 def _check_cdr(topic: str, data: bytes, cls: Any, stamp_ns: int) -> None:

@@ -11,14 +11,26 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import signal
 import sys
-from collections.abc import Iterable, Mapping, Sequence
+import threading
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from mvg_ros.errors import ParameterError
 
-__all__ = ['DEFAULT_NODES', 'parse_node_list', 'node_cli_args', 'create_nodes', 'add_arguments', 'run']
+__all__ = [
+    'DEFAULT_NODES',
+    'parse_node_list',
+    'node_cli_args',
+    'create_nodes',
+    'stop_on_signals',
+    'spin_until',
+    'add_arguments',
+    'run',
+]
 
 DEFAULT_NODES = 'disparity,point_cloud'
 _REMAP = re.compile(r'^[^:=\s]+(:[^:=\s]+)?:=\S+$')
@@ -113,10 +125,44 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--threads', type=int, default=None, help='executor threads (default: CPU count)')
 
 
+@contextmanager
+def stop_on_signals() -> Iterator[threading.Event]:
+    """Within the block SIGINT and SIGTERM set the returned event (main thread only).
+
+    Used instead of rclpy's own handlers: with those, a MultiThreadedExecutor blocked in its
+    wait set sometimes missed the shutdown and never returned (seen in test_multiprocess.py);
+    spinning with a short timeout and checking this event always ends.
+    """
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    previous = {
+        sig: signal.signal(sig, lambda signum, frame: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
+    }
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def spin_until(executor: Any, stop: threading.Event, period_s: float = 0.1) -> None:
+    """Spin ``executor`` until ``stop`` is set or its context shuts down (checked every period_s)."""
+    from rclpy.executors import ExternalShutdownException
+
+    try:
+        while not stop.is_set() and executor.context.ok():
+            executor.spin_once(timeout_sec=period_s)
+    except ExternalShutdownException:
+        pass
+
+
 def run(args: argparse.Namespace) -> int:
     """Start the nodes and spin until SIGINT / SIGTERM; return 0 on a clean shutdown."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
     from mvg_ros.ros.dds import default_to_loopback
     from mvg_ros.ros.registry import load_node_class
@@ -126,27 +172,26 @@ def run(args: argparse.Namespace) -> int:
         load_node_class(name)
     node_cli_args(args.params, args.remap)
     default_to_loopback()
-    rclpy.init(args=[])  # the default context: rclpy turns SIGINT / SIGTERM into a shutdown
-    context = rclpy.get_default_context()
-    nodes: list[Any] = []
-    executor = None
-    try:
-        nodes = create_nodes(
-            names, context, args.namespace, args.params, args.remap, use_sim_time=args.use_sim_time
-        )
-        executor = MultiThreadedExecutor(num_threads=args.threads, context=context)
-        for node in nodes:
-            executor.add_node(node)
-        listing = ', '.join(node.get_fully_qualified_name() for node in nodes)
-        print(f'mvg-ros up: running {listing} (Ctrl-C to stop)', file=sys.stderr, flush=True)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if executor is not None:
-            executor.shutdown()
-        for node in nodes:
-            node.destroy_node()
-        context.try_shutdown()
+    with stop_on_signals() as stop:
+        context = rclpy.Context()
+        rclpy.init(args=[], context=context, signal_handler_options=SignalHandlerOptions.NO)
+        nodes: list[Any] = []
+        executor = None
+        try:
+            nodes = create_nodes(
+                names, context, args.namespace, args.params, args.remap, use_sim_time=args.use_sim_time
+            )
+            executor = MultiThreadedExecutor(num_threads=args.threads, context=context)
+            for node in nodes:
+                executor.add_node(node)
+            listing = ', '.join(node.get_fully_qualified_name() for node in nodes)
+            print(f'mvg-ros up: running {listing} (Ctrl-C to stop)', file=sys.stderr, flush=True)
+            spin_until(executor, stop)
+        finally:
+            if executor is not None:
+                executor.shutdown(timeout_sec=2.0)
+            for node in nodes:
+                node.destroy_node()
+            context.try_shutdown()
     print('mvg-ros up: stopped', file=sys.stderr, flush=True)
     return 0
