@@ -716,3 +716,43 @@ def test_preset_at_start_with_the_full_config_file(context, tmp_path):
         )
     finally:
         node.destroy_node()
+
+
+# ------------------------------------------------------------------------------ diagnostics helper
+def test_node_diagnostics_levels_messages_and_publish_on_change(context):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+
+    from mvg_ros.ros.diagnostics import OK, NodeDiagnostics
+
+    node = rclpy.create_node('diag_demo', namespace='/ns', context=context)
+    got = []
+    node.create_subscription(DiagnosticArray, '/diagnostics', got.append, 10)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        diag = NodeDiagnostics(node, period_s=3600.0)  # no periodic tick in this test: changes only
+        diag.count('frames', 3)
+        diag.set_value('last_ms', 1.5)
+        diag.set_condition('sync', WARN, 'stamps differ')
+        diag.set_condition('calibration', ERROR, 'baseline 0')
+        diag.set_condition('calibration', ERROR, 'baseline 0')  # unchanged: not published again
+        diag.clear_condition('sync')
+        for _ in range(200):  # bounded
+            if len(got) >= 3:
+                break
+            executor.spin_once(timeout_sec=0.02)
+        assert len(got) == 3
+        statuses = [arr.status[0] for arr in got]
+        assert [status_level(s) for s in statuses] == [WARN, ERROR, ERROR]
+        assert statuses[1].message == 'calibration: baseline 0; sync: stamps differ'
+        last = statuses[-1]
+        assert last.name == '/ns/diag_demo' and last.message == 'calibration: baseline 0'
+        values = {kv.key: kv.value for kv in last.values}
+        assert values == {'frames': '3', 'last_ms': '1.5', 'calibration_state': 'ERROR', 'sync_state': 'OK'}
+        assert diag.condition('sync') == (OK, '') and diag.level == ERROR
+        with pytest.raises(ValueError, match='diagnostic level 7'):
+            diag.set_condition('x', 7, 'bad')
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
