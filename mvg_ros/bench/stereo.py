@@ -9,8 +9,9 @@ For 640x480 / 64 disparities and 1241x376 / 128 disparities (synthetic street fr
   (:meth:`StereoMatcher.compute`);
 - *node*: a :class:`~mvg_ros.ros.disparity_node.DisparityNode` in this process, fed by a
   publisher node with sensor_msgs/Image and CameraInfo messages (DDS, loopback only, reliable
-  input QoS) and read by a subscriber of ``disparity``; one pair in flight at a time, so each
-  pair pays serialisation, delivery, sync, matching, conversion and publication.
+  input QoS; serialised once, stamps patched per pair) and read by a raw subscriber of
+  ``disparity``; one pair in flight at a time, so each pair pays delivery, deserialisation,
+  sync, matching, conversion, serialisation and publication in the node.
 
 Raw and node pairs alternate (so both see the same machine load); pairs/s are 1 / median time
 per pair. Each line gives pairs/s of both and ends with ``ratio=<node/raw>``. A last line times
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import struct
 import sys
 import time
 from collections.abc import Callable
@@ -106,6 +108,7 @@ class _NodeRig:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.parameter import Parameter
         from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from rclpy.serialization import serialize_message
         from sensor_msgs.msg import CameraInfo, Image
         from stereo_msgs.msg import DisparityImage
 
@@ -135,7 +138,8 @@ class _NodeRig:
             self.feeder.create_publisher(CameraInfo, 'right/camera_info', qos),
         ]
         self.received = 0
-        self.feeder.create_subscription(DisparityImage, 'disparity', self._on_disparity, qos)
+        # raw: the sink does not deserialise (a consumer's cost is not the node's)
+        self.feeder.create_subscription(DisparityImage, 'disparity', self._on_disparity, qos, raw=True)
         if executor == 'events':
             from rclpy.experimental import EventsExecutor
 
@@ -144,19 +148,18 @@ class _NodeRig:
             self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.executor.add_node(self.feeder)
-        # messages built once per frame: the bench times the node, not message construction
-        self.messages = []
-        for i, (left, right) in enumerate(frames):
-            stamp_ns = 1_000_000_000 + i * 100_000_000
-            li, ri = convert.model_to_camera_infos(model, stamp_ns)
-            self.messages.append(
-                (
-                    convert.array_to_image(left, 'mono8', stamp_ns, model.left.frame_id),
-                    convert.array_to_image(right, 'mono8', stamp_ns, model.right.frame_id),
-                    li,
-                    ri,
-                )
-            )
+        # messages serialised once per frame (CDR; the header stamp is patched per pair): the bench
+        # times the node, not how a driver builds its messages
+        self.messages: list[list[bytearray]] = []
+        for left, right in frames:
+            li, ri = convert.model_to_camera_infos(model, 0)
+            msgs = [
+                convert.array_to_image(left, 'mono8', 0, model.left.frame_id),
+                convert.array_to_image(right, 'mono8', 0, model.right.frame_id),
+                li,
+                ri,
+            ]
+            self.messages.append([bytearray(serialize_message(m)) for m in msgs])
         deadline = time.monotonic() + timeout_s
         while any(p.get_subscription_count() == 0 for p in self.pubs) and time.monotonic() < deadline:
             self.executor.spin_once(timeout_sec=0.01)
@@ -166,13 +169,12 @@ class _NodeRig:
 
     def one_pair(self, index: int) -> None:
         """Publish pair `index` (stamped anew) and spin until its disparity arrives."""
-        from mvg_ros.ros.convert import ns_to_stamp
-
         want = self.received + 1
-        stamp = ns_to_stamp(1_000_000_000 + index * 1_000_000)
-        for pub, msg in zip(self.pubs, self.messages[index % len(self.messages)], strict=True):
-            msg.header.stamp = stamp
-            pub.publish(msg)
+        stamp_ns = 1_000_000_000 + index * 1_000_000
+        for pub, data in zip(self.pubs, self.messages[index % len(self.messages)], strict=True):
+            # CDR: 4-byte encapsulation header, then header.stamp (int32 sec, uint32 nanosec)
+            struct.pack_into('<iI', data, 4, stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
+            pub.publish(bytes(data))
         deadline = time.monotonic() + self._timeout_s
         while self.received < want:
             self.executor.spin_once(timeout_sec=0.05)
