@@ -222,6 +222,7 @@ def run(args: argparse.Namespace) -> int:
     for name in presets:
         if name not in PRESET_NAMES:
             raise ParameterError(f'--presets: unknown preset {name!r}; accepted: {", ".join(PRESET_NAMES)}')
+    cloud_ms, xyz_ms = _cloud_ms()  # first, before any DDS participant of this run exists
     ratios = []
     bar = tqdm(
         total=len(CASES) * len(presets), desc='bench stereo', unit='case', file=sys.stderr, leave=False
@@ -251,7 +252,6 @@ def run(args: argparse.Namespace) -> int:
             )
             bar.update()
     bar.close()
-    cloud_ms, xyz_ms = _cloud_ms()
     print(
         f'point cloud 640x480 (xyz+rgb, padded 32-byte points): {cloud_ms:.2f} ms per cloud, '
         f'{xyz_ms:.2f} ms of it disparity->xyz  ms={cloud_ms:.3f} xyz_ms={xyz_ms:.3f} '
