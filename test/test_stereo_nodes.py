@@ -756,3 +756,18 @@ def test_node_diagnostics_levels_messages_and_publish_on_change(context):
     finally:
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
+
+
+def test_calibration_recovers_when_a_good_camera_info_arrives(synth, tmp_path):
+    first = sorted(synth[1])[0]
+
+    def edit(topic, msg, stamp_ns):  # only the first right camera_info has a zero baseline
+        if topic == '/stereo/right/camera_info' and stamp_ns == first:
+            _set(msg, 'p', 3, 0.0)
+        return [(topic, msg, stamp_ns)]
+
+    out = replay(rewrite_bag(synth[0], tmp_path / 'bad_first', edit), tmp_path / 'out', ['disparity'])
+    stamps = [convert.stamp_to_ns(m.header.stamp) for _, m in out['/stereo/disparity']]
+    assert stamps == sorted(synth[1])[1:]
+    levels = [status_level(s) for s in node_statuses(out, '/stereo/disparity_node')]
+    assert ERROR in levels and levels[-1] == 0  # reported, then OK again with the good camera_info
