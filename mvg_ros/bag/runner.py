@@ -10,10 +10,12 @@ Determinism (same bag -> byte-identical output bag) comes from running the graph
 every publisher of the graph is wrapped to give each message a global sequence number, and every
 subscription callback (the nodes', their TimeSource's ``/clock`` one, the recorder's) is wrapped
 so that a received message is queued instead of handled. After each bag message the runner
-spins the executor until every subscription holds everything published to it, then runs the
-queued callback with the lowest sequence number (ties: subscription creation order), waits
-again for whatever that callback published, and so on until the graph is idle. The order in
-which callbacks run thus depends only on the bag and the nodes' code, never on DDS timing.
+takes from every subscription until it holds everything published to it (in-process delivery
+is immediate; the executor is a bounded wait for stragglers), fires the timers that are due on
+the sim clock (creation order), then runs the queued callback with the lowest sequence number
+(ties: subscription creation order), waits again for whatever that callback published, and so
+on until the graph is idle. The order in which callbacks run thus depends only on the bag and
+the nodes' code, never on DDS timing.
 A message that does not arrive within ``delivery_timeout_s`` is counted as lost (and warned
 about). The context uses ``ROS_AUTOMATIC_DISCOVERY_RANGE=OFF`` while it is created, so no other
 process can inject messages into the run (it works entirely inside this process).
@@ -111,12 +113,15 @@ class RunSummary:
 class _Inbound:
     """One wrapped subscription: seq numbers published to it, and messages received, in order."""
 
-    __slots__ = ('sub', 'owner', 'order', 'topic', 'callback', 'expected', 'inbox')
+    __slots__ = ('sub', 'owner', 'order', 'topic', 'callback', 'message_only', 'expected', 'inbox')
 
     def __init__(self, sub: Any, owner: str, order: int) -> None:
+        from rclpy.subscription import Subscription
+
         self.sub = sub
         self.owner = owner
         self.order = order
+        self.message_only = sub._callback_type is Subscription.CallbackType.MessageOnly
         self.topic: str = sub.topic_name
         self.callback: Callable[..., Any] = sub.callback
         self.expected: deque[int] = deque()
@@ -145,7 +150,6 @@ class LockstepGraph:
         )
         self._nodes = list(nodes)
         self._seq = 0
-        self._activity = 0
         self._inbound: list[_Inbound] = []
         self._routes: dict[int, tuple[Any, list[_Inbound]]] = {}  # id(publisher) -> (publisher, routes)
         self._timers: dict[int, Any] = {}
@@ -185,9 +189,7 @@ class LockstepGraph:
                         routes.append(ib)
         for node in self._nodes:
             for timer in node.timers:
-                if id(timer) not in self._timers:
-                    self._timers[id(timer)] = timer
-                    self._wrap_timer(timer)
+                self._timers.setdefault(id(timer), timer)
             for pub in node.publishers:
                 if id(pub) not in self._routes:
                     routes = [ib for ib in self._inbound if self._routed(pub, ib)]
@@ -198,27 +200,15 @@ class LockstepGraph:
         self._inbound.append(ib)
 
         def receive(*args: Any) -> None:
-            self._activity += 1
             if not ib.expected:
                 self.unexpected[ib.topic] += 1  # not published by this graph: ignored
                 return
             ib.inbox.append((ib.expected.popleft(), args))
 
-        from rclpy.subscription import Subscription
-
-        if ib.sub._callback_type is Subscription.CallbackType.WithMessageInfo:
-            ib.sub.callback = lambda msg, info: receive(msg, info)
-        else:
+        if ib.message_only:
             ib.sub.callback = lambda msg: receive(msg)
-
-    def _wrap_timer(self, timer: Any) -> None:
-        callback = timer.callback
-
-        def fire(*args: Any) -> Any:
-            self._activity += 1
-            return callback(*args)
-
-        timer.callback = fire
+        else:
+            ib.sub.callback = lambda msg, info: receive(msg, info)
 
     def _wrap_publisher(self, pub: Any, routes: list[_Inbound]) -> None:
         publish = pub.publish
@@ -241,22 +231,45 @@ class LockstepGraph:
     def _outstanding(self) -> int:
         return sum(len(ib.expected) for ib in self._inbound)
 
+    def _take_available(self) -> None:
+        """Take, straight from the subscriptions, every message still expected that has arrived."""
+        for ib in self._inbound:
+            while ib.expected:
+                with ib.sub.handle:
+                    got = ib.sub.handle.take_message(ib.sub.msg_type, ib.sub.raw)
+                if got is None:
+                    break
+                ib.inbox.append((ib.expected.popleft(), (got[0],) if ib.message_only else tuple(got)))
+
+    def _fire_ready_timers(self) -> bool:
+        """Run, in creation order, every timer that is due on its (sim) clock; True if any ran."""
+        ready = [timer for timer in self._timers.values() if not timer.is_canceled() and timer.is_ready()]
+        for timer in ready:
+            with timer.handle:
+                timer.handle.call_timer()
+            timer.callback()
+        return bool(ready)
+
     def _settle(self) -> None:
-        """Spin until everything published has arrived and no timer is ready."""
+        """Wait until everything published has arrived and no timer is due.
+
+        In-process delivery is normally immediate, so messages are taken directly; the executor
+        only serves as a bounded wait for late ones (its subscription callbacks queue them too).
+        """
         while True:
+            self._take_available()
             waiting = self._outstanding()
             deadline = time.monotonic() + self.delivery_timeout_s
             while waiting:
                 self.executor.spin_once(timeout_sec=0.005)
+                self._take_available()
                 now_waiting = self._outstanding()
                 if now_waiting < waiting:
                     waiting, deadline = now_waiting, time.monotonic() + self.delivery_timeout_s
                 elif time.monotonic() > deadline:
                     self._give_up()
                     break
-            before = self._activity
-            self.executor.spin_once(timeout_sec=0)
-            if self._activity == before and not self._outstanding():
+            if not self._fire_ready_timers():
                 return
 
     def _give_up(self) -> None:
