@@ -6,10 +6,12 @@ and records the relayed topics), then stops process 1 with SIGTERM.
 """
 
 import json
+import signal
+import subprocess
 import textwrap
 
 import numpy as np
-from netns import python_cmd, run_in_netns
+from netns import popen_in_netns, python_cmd, run_in_netns
 from test_runner import HEADER_OFFSET_NS, NODE, PERIOD_NS, T0_NS, _pixels, _stamp_ns, make_bag, outputs
 
 from mvg_ros.bag.io import read_messages
@@ -107,3 +109,26 @@ def test_live_with_in_process_nodes(tmp_path):
         got = np.frombuffer(img.data, np.uint8).reshape(img.height, img.width)
         np.testing.assert_array_equal(got, 255 - _pixels(i))
         assert log_ns >= T0_NS + i * PERIOD_NS  # recorded at (or after) the sim time of its input
+
+
+def test_up_stops_cleanly_on_sigint(tmp_path):
+    proc = popen_in_netns(
+        python_cmd('-m', 'mvg_ros.cli', 'up', '--nodes', NODE),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        lines = []
+        for line in proc.stderr:  # until the node exists (or the process ended)
+            lines.append(line)
+            if 'running /stereo/invert' in line:
+                break
+        assert 'running /stereo/invert' in lines[-1], lines
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0 and 'mvg-ros up: stopped' in err, err
