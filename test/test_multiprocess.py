@@ -124,7 +124,7 @@ def test_up_stops_cleanly_on_sigint(tmp_path):
             lines.append(line)
             if 'running /stereo/invert' in line:
                 break
-        assert 'running /stereo/invert' in lines[-1], lines
+        assert lines and 'running /stereo/invert' in lines[-1], lines
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=20)
     finally:
