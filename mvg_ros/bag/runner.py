@@ -218,6 +218,7 @@ class LockstepGraph:
             for ib in routes:
                 ib.expected.append(self._seq)
             publish(msg)
+            self._take_available(routes)  # at once: a shallow keep-last queue cannot overflow
 
         pub.publish = counted_publish
 
@@ -231,9 +232,9 @@ class LockstepGraph:
     def _outstanding(self) -> int:
         return sum(len(ib.expected) for ib in self._inbound)
 
-    def _take_available(self) -> None:
+    def _take_available(self, inbound: Iterable[_Inbound] | None = None) -> None:
         """Take, straight from the subscriptions, every message still expected that has arrived."""
-        for ib in self._inbound:
+        for ib in self._inbound if inbound is None else inbound:
             while ib.expected:
                 with ib.sub.handle:
                     got = ib.sub.handle.take_message(ib.sub.msg_type, ib.sub.raw)
