@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import yaml
 from nav_msgs.msg import Odometry
+from rclpy.serialization import serialize_message
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from sensor_msgs.msg import CameraInfo, Image
@@ -14,6 +15,8 @@ from mvg_ros.bag.io import (
     BagWriter,
     bag_topics,
     deserialize,
+    has_header,
+    header_stamp_ns,
     message_class,
     msgtype_of,
     read_messages,
@@ -317,3 +320,20 @@ def test_compressed_mcap_round_trip(tmp_path):
     with pytest.raises(BagError, match='cannot create bag: .*does not support storage-side compression'):
         BagWriter(tmp_path / 'db', storage='sqlite3', compress=True).open()
     assert not (tmp_path / 'db').exists()
+
+
+def test_header_stamp_ns_reads_cdr_without_deserialising():
+    from mvg_ros.bag.io import TYPESTORE
+
+    msg = make_image(3)
+    want = (100 + 3) * 1_000_000_000 + 3007
+    little = serialize_message(msg)
+    assert header_stamp_ns(little) == want
+    image = 'sensor_msgs/msg/Image'
+    big = TYPESTORE.serialize_cdr(TYPESTORE.deserialize_cdr(little, image), image, little_endian=False)
+    assert big[1] & 1 == 0
+    assert header_stamp_ns(big) == want
+    with pytest.raises(BagError, match='8 bytes are too short for a CDR sensor_msgs/msg/Image'):
+        header_stamp_ns(little[:8], image)
+    assert has_header('sensor_msgs/msg/Image') and has_header('nav_msgs/msg/Path')
+    assert not has_header('rosgraph_msgs/msg/Clock') and not has_header('no_such/msg/Type')

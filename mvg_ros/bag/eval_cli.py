@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import struct
 import sys
 from collections import defaultdict
 from collections.abc import Iterable
@@ -28,10 +27,11 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from mvg_ros.bag.io import BagMessage, bag_topics, deserialize, read_messages
+from mvg_ros.bag.io import BagMessage, bag_topics, deserialize, has_header, header_stamp_ns, read_messages
 from mvg_ros.core import metrics as M
 from mvg_ros.core.disparity_metrics import bad_pixel_pct, score_disparity
 from mvg_ros.errors import BagError, MvgError
+from mvg_ros.ros.convert import image_to_array, msg_to_disparity, odometry_to_pose, stamp_to_ns
 
 __all__ = ['add_arguments', 'run', 'read_trajectory_topic', 'find_trajectory_topic', 'TRAJECTORY_TYPES']
 
@@ -96,12 +96,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _pose_T(pose: Any) -> np.ndarray:
+    """4x4 T of a geometry_msgs/Pose (metres; quaternion normalised)."""
     p, q = pose.position, pose.orientation
     return M.T_from_quat((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
-
-
-def _stamp(header: Any) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
 def find_trajectory_topic(bag: Path, topic: str | None) -> tuple[str, str]:
@@ -139,15 +136,16 @@ def read_trajectory_topic(
     for m in read_messages(bag, [topic]):
         msg = deserialize(m.data, m.msgtype)
         if m.msgtype == 'nav_msgs/msg/Odometry':
-            stamps.append(_stamp(msg.header))
-            poses.append(_pose_T(msg.pose.pose))
+            stamp_ns, T = odometry_to_pose(msg, topic)
+            stamps.append(stamp_ns)
+            poses.append(T)
             frame, child = msg.header.frame_id, msg.child_frame_id
         elif m.msgtype == 'geometry_msgs/msg/PoseStamped':
-            stamps.append(_stamp(msg.header))
+            stamps.append(stamp_to_ns(msg.header.stamp))
             poses.append(_pose_T(msg.pose))
             frame = msg.header.frame_id
         elif m.msgtype == 'nav_msgs/msg/Path':
-            stamps = [_stamp(ps.header) for ps in msg.poses]
+            stamps = [stamp_to_ns(ps.header.stamp) for ps in msg.poses]
             poses = [_pose_T(ps.pose) for ps in msg.poses]
             frame = msg.header.frame_id
         else:
@@ -162,15 +160,6 @@ def read_trajectory_topic(
 
 def _is_bag(path: Path) -> bool:
     return path.is_dir() or path.suffix in BAG_SUFFIXES
-
-
-def _header_stamp_ns(data: bytes) -> int | None:
-    """Header stamp of a CDR message whose first field is std_msgs/Header (no deserialisation)."""
-    if len(data) < 12:
-        return None
-    fmt = '<iI' if data[1] == 1 else '>iI'
-    sec, nsec = struct.unpack_from(fmt, data, 4)
-    return sec * 1_000_000_000 + nsec
 
 
 # ----------------------------------------------------------------------------------------- trajectory
@@ -263,8 +252,6 @@ def evaluate_trajectory(
 
 
 def _disparities(bag: Path, topic: str) -> dict[int, np.ndarray]:
-    from mvg_ros.ros.convert import msg_to_disparity
-
     out = {}
     for m in read_messages(bag, [topic]):
         d, meta = msg_to_disparity(deserialize(m.data, m.msgtype), topic)
@@ -273,13 +260,11 @@ def _disparities(bag: Path, topic: str) -> dict[int, np.ndarray]:
 
 
 def _masks(bag: Path, name: str) -> dict[int, np.ndarray]:
-    from mvg_ros.ros.convert import image_to_array
-
     out = {}
     topic = GT_MASK + name
     for m in read_messages(bag, [topic]):
         msg = deserialize(m.data, m.msgtype)
-        out[_stamp(msg.header)] = image_to_array(msg, topic) > 0
+        out[stamp_to_ns(msg.header.stamp)] = image_to_array(msg, topic) > 0
     return out
 
 
@@ -359,12 +344,10 @@ def evaluate_disparity(
 
 def evaluate_timing(result: Path, input_bag: Path | None, progress: bool = False) -> dict[str, Any]:
     """Per-topic count / rate / latency (log time - header stamp) and /diagnostics numeric statistics."""
-    from mvg_ros.bag.io import TYPESTORE
-
     log_times: dict[str, list[int]] = defaultdict(list)
     latency: dict[str, list[int]] = defaultdict(list)
     diag: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
-    has_header: dict[str, bool] = {}
+    header: dict[str, bool] = {}
     total = sum(count for _, count in bag_topics(result).values())
     msgs: Iterable[BagMessage] = tqdm(
         read_messages(result),
@@ -376,13 +359,10 @@ def evaluate_timing(result: Path, input_bag: Path | None, progress: bool = False
     )
     for m in msgs:
         log_times[m.topic].append(m.stamp_ns)
-        if m.msgtype not in has_header:
-            fields = TYPESTORE.fielddefs.get(m.msgtype, (None, []))[1]
-            has_header[m.msgtype] = bool(fields) and fields[0][0] == 'header'
-        if has_header[m.msgtype]:
-            stamp = _header_stamp_ns(m.data)
-            if stamp is not None:
-                latency[m.topic].append(m.stamp_ns - stamp)
+        if m.msgtype not in header:
+            header[m.msgtype] = has_header(m.msgtype)
+        if header[m.msgtype]:
+            latency[m.topic].append(m.stamp_ns - header_stamp_ns(m.data, m.msgtype))
         if m.msgtype == 'diagnostic_msgs/msg/DiagnosticArray':
             for status in deserialize(m.data, m.msgtype).status:
                 for kv in status.values:

@@ -51,6 +51,8 @@ __all__ = [
     'message_class',
     'msgtype_of',
     'bag_topics',
+    'has_header',
+    'header_stamp_ns',
 ]
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -87,6 +89,25 @@ def msgtype_of(msg_or_class: Any) -> str:
     cls = msg_or_class if isinstance(msg_or_class, type) else type(msg_or_class)
     package, kind = cls.__module__.split('.')[:2]
     return f'{package}/{kind}/{cls.__name__}'
+
+
+def has_header(msgtype: str) -> bool:
+    """True if the first field of ``msgtype`` is a std_msgs/Header (False for types JAZZY lacks)."""
+    fields = TYPESTORE.fielddefs.get(msgtype, (None, []))[1]
+    return bool(fields) and fields[0][0] == 'header' and fields[0][1][1] == 'std_msgs/msg/Header'
+
+
+def header_stamp_ns(data: bytes | memoryview, msgtype: str = '') -> int:
+    """header.stamp (int ns) of a CDR message whose first field is std_msgs/Header, without deserialising.
+
+    CDR: a 4-byte encapsulation header (byte 1 bit 0 = little endian), then int32 sec, uint32 nanosec.
+    BagError if the bytes are too short to hold it.
+    """
+    if len(data) < 12:
+        what = msgtype or 'message'
+        raise BagError(f'{len(data)} bytes are too short for a CDR {what} with a header stamp')
+    sec, nanosec = struct.unpack_from('<iI' if data[1] & 1 else '>iI', data, 4)
+    return int(sec) * 1_000_000_000 + int(nanosec)
 
 
 def message_class(msgtype: str) -> Any:

@@ -14,7 +14,6 @@ import html
 import os
 import re
 import shutil
-import struct
 import sys
 import tempfile
 import time
@@ -123,24 +122,6 @@ class Report:
 # Bag traversal
 
 
-def _has_header(msgtype: str) -> bool:
-    from mvg_ros.bag.io import message_class
-
-    try:
-        fields = message_class(msgtype).get_fields_and_field_types()
-    except BagError:
-        return False
-    first = next(iter(fields.items()), ('', ''))
-    return first == ('header', 'std_msgs/Header')
-
-
-def _peek_stamp_ns(data: bytes) -> int:
-    """header.stamp of a CDR message whose first field is std_msgs/Header (after the 4-byte encapsulation)."""
-    endian = '<' if data[1] & 1 else '>'
-    sec, nsec = struct.unpack_from(endian + 'iI', data, 4)
-    return sec * 1_000_000_000 + nsec
-
-
 def _slug(topic: str) -> str:
     return re.sub(r'[^A-Za-z0-9]+', '_', topic).strip('_') or 'topic'
 
@@ -176,7 +157,7 @@ def _messages(sources: dict[str, Path], topics: Iterable[str] | None = None) -> 
 
 
 def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
-    from mvg_ros.bag.io import deserialize
+    from mvg_ros.bag.io import deserialize, has_header, header_stamp_ns
     from mvg_ros.ros.convert import odometry_to_pose, stamp_to_ns
 
     scan = _Scan()
@@ -186,11 +167,11 @@ def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
             bar.update(1)
             if m.topic not in scan.types:
                 scan.types[m.topic] = m.msgtype
-                scan.header[m.topic] = _has_header(m.msgtype)
+                scan.header[m.topic] = has_header(m.msgtype)
                 scan.log_ns[m.topic], scan.stamps_ns[m.topic] = [], []
             scan.log_ns[m.topic].append(m.stamp_ns)
             if scan.header[m.topic]:
-                scan.stamps_ns[m.topic].append(_peek_stamp_ns(m.data))
+                scan.stamps_ns[m.topic].append(header_stamp_ns(m.data, m.msgtype))
             first = m.topic not in scan.first_msg
             if m.msgtype == PATH:
                 last_path[m.topic] = m.data
