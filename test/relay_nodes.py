@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
+from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
@@ -47,6 +47,28 @@ class InvertNode(Node):
             print(f'handled {self.handled}', flush=True)
         if self.delay_s:
             time.sleep(self.delay_s)
+
+
+class BurstNode(Node):
+    """Publishes 3 std_msgs/Header on ``burst`` per ``left/image_rect`` (frame_id 'i-k')."""
+
+    def __init__(self, **kwargs):
+        super().__init__('burst', **kwargs)
+        self.pub = self.create_publisher(Header, 'burst', 10)
+        self.create_subscription(Image, 'left/image_rect', self.on_image, 10)
+
+    def on_image(self, msg):
+        for k in range(3):
+            self.pub.publish(Header(stamp=msg.header.stamp, frame_id=f'{msg.header.frame_id}-{k}'))
+
+
+class ShallowEchoNode(Node):
+    """Republishes ``burst`` on ``burst_seen`` from a keep-last depth-1 subscription."""
+
+    def __init__(self, **kwargs):
+        super().__init__('shallow_echo', **kwargs)
+        self.pub = self.create_publisher(Header, 'burst_seen', 10)
+        self.create_subscription(Header, 'burst', self.pub.publish, QoSProfile(depth=1))
 
 
 def main(args=None):

@@ -93,6 +93,15 @@ def test_exclude_topic(bag, tmp_path):
     assert summary.messages_out == {'/stereo/inverted': 6}
 
 
+def test_several_messages_per_callback_reach_a_depth_1_subscriber(bag, tmp_path):
+    summary = run_bag(
+        bag, tmp_path / 'out', 'relay_nodes:BurstNode,relay_nodes:ShallowEchoNode', progress=False
+    )
+    assert summary.lost == {}
+    seen = [(log_ns, h.frame_id) for log_ns, h in outputs(tmp_path / 'out')['/stereo/burst_seen']]
+    assert seen == [(T0_NS + i * PERIOD_NS, f'cam_left-{k}') for i in range(6) for k in range(3)]
+
+
 def test_namespace_and_remaps(tmp_path):
     bag = make_bag(tmp_path / 'in', topic='/cam/left/image_rect')
     run_bag(

@@ -128,6 +128,34 @@ class _Inbound:
         self.inbox: deque[tuple[int, tuple[Any, ...]]] = deque()
 
 
+class _CountingHandle:
+    """Stands in for an rclpy publisher handle; calls ``before`` / ``after`` around each publish."""
+
+    def __init__(self, inner: Any, before: Callable[[], None], after: Callable[[], None]) -> None:
+        self._inner = inner
+        self._before = before
+        self._after = after
+
+    def __enter__(self) -> Any:
+        return self._inner.__enter__()
+
+    def __exit__(self, *exc: Any) -> Any:
+        return self._inner.__exit__(*exc)
+
+    def publish(self, msg: Any) -> None:
+        self._before()
+        self._inner.publish(msg)
+        self._after()
+
+    def publish_raw(self, data: bytes) -> None:
+        self._before()
+        self._inner.publish_raw(data)
+        self._after()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+
 class LockstepGraph:
     """Deterministic execution of a set of rclpy nodes sharing one context (see module doc)."""
 
@@ -211,16 +239,17 @@ class LockstepGraph:
             ib.sub.callback = lambda msg, info: receive(msg, info)
 
     def _wrap_publisher(self, pub: Any, routes: list[_Inbound]) -> None:
-        publish = pub.publish
-
-        def counted_publish(msg: Any) -> None:
+        # Wrap the rcl handle inside the Publisher (rclpy 7.1.6: ``Publisher.__publisher``), not
+        # ``pub.publish``: a node may have bound ``pub.publish`` before the graph was built.
+        def before() -> None:
             self._seq += 1
             for ib in routes:
                 ib.expected.append(self._seq)
-            publish(msg)
+
+        def after() -> None:
             self._take_available(routes)  # at once: a shallow keep-last queue cannot overflow
 
-        pub.publish = counted_publish
+        pub._Publisher__publisher = _CountingHandle(pub._Publisher__publisher, before, after)
 
     def wait_matched(self) -> None:
         """Wait (bounded) until every publisher sees every subscription routed to it."""
