@@ -31,23 +31,38 @@ from tqdm import tqdm
 
 from mvg_ros.bag.io import BagWriter
 from mvg_ros.core.camera import StereoCameraModel
-from mvg_ros.core.datasets import LEFT_FRAME, StereoSequence, load_euroc, load_kitti, read_image
+from mvg_ros.core.datasets import StereoSequence, load_euroc, load_kitti, read_image
 from mvg_ros.errors import DatasetError
+from mvg_ros.topics import (
+    GT_DISPARITY,
+    GT_MASK_PREFIX,
+    GT_ODOM,
+    IMU,
+    LEFT_CAMERA_INFO,
+    LEFT_FRAME,
+    LEFT_IMAGE_RAW,
+    LEFT_IMAGE_RECT,
+    LEFT_IMAGE_RECT_COLOR,
+    RIGHT_CAMERA_INFO,
+    RIGHT_IMAGE_RAW,
+    RIGHT_IMAGE_RECT,
+    RIGHT_IMAGE_RECT_COLOR,
+)
 
 __all__ = ['add_arguments', 'run', 'TOPICS']
 
 TOPICS = {
-    'left_rect': '/stereo/left/image_rect',
-    'right_rect': '/stereo/right/image_rect',
-    'left_raw': '/stereo/left/image_raw',
-    'right_raw': '/stereo/right/image_raw',
-    'left_color': '/stereo/left/image_rect_color',
-    'right_color': '/stereo/right/image_rect_color',
-    'left_info': '/stereo/left/camera_info',
-    'right_info': '/stereo/right/camera_info',
-    'odom': '/ground_truth/odom',
-    'disparity': '/ground_truth/disparity',
-    'imu': '/imu',
+    'left_rect': LEFT_IMAGE_RECT,
+    'right_rect': RIGHT_IMAGE_RECT,
+    'left_raw': LEFT_IMAGE_RAW,
+    'right_raw': RIGHT_IMAGE_RAW,
+    'left_color': LEFT_IMAGE_RECT_COLOR,
+    'right_color': RIGHT_IMAGE_RECT_COLOR,
+    'left_info': LEFT_CAMERA_INFO,
+    'right_info': RIGHT_CAMERA_INFO,
+    'odom': GT_ODOM,
+    'disparity': GT_DISPARITY,
+    'imu': IMU,
 }
 
 
@@ -299,7 +314,7 @@ def _convert_middlebury(args: argparse.Namespace) -> tuple[BagWriter, int]:
             writer.write(TOPICS['disparity'], gt, stamp)
             for name, mask in sc.masks.items():
                 img = np.where(mask, 255, 0).astype(np.uint8)
-                writer.write(f'/ground_truth/mask/{name}', array_to_image(img, 'mono8', stamp, lf), stamp)
+                writer.write(GT_MASK_PREFIX + name, array_to_image(img, 'mono8', stamp, lf), stamp)
     return writer, len(scenes)
 
 

@@ -32,14 +32,19 @@ from mvg_ros.core import metrics as M
 from mvg_ros.core.disparity_metrics import bad_pixel_pct, score_disparity
 from mvg_ros.errors import BagError, MvgError
 from mvg_ros.ros.convert import image_to_array, msg_to_disparity, odometry_to_pose, stamp_to_ns
+from mvg_ros.topics import (
+    DISPARITY,
+    GT_DISPARITY,
+    GT_MASK_PREFIX,
+    GT_ODOM,
+    LEFT_CAMERA_INFO,
+    LEFT_IMAGE_RAW,
+    LEFT_IMAGE_RECT,
+)
 
 __all__ = ['add_arguments', 'run', 'read_trajectory_topic', 'find_trajectory_topic', 'TRAJECTORY_TYPES']
 
 TRAJECTORY_TYPES = ('nav_msgs/msg/Odometry', 'nav_msgs/msg/Path', 'geometry_msgs/msg/PoseStamped')
-GT_ODOM = '/ground_truth/odom'
-GT_DISPARITY = '/ground_truth/disparity'
-DEFAULT_DISPARITY = '/stereo/disparity'
-GT_MASK = '/ground_truth/mask/'
 BAG_SUFFIXES = ('.mcap', '.db3', '.bag')
 
 
@@ -62,7 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--disparity-topic',
         default=None,
-        help='estimated stereo_msgs/DisparityImage topic (default /stereo/disparity)',
+        help=f'estimated stereo_msgs/DisparityImage topic (default {DISPARITY})',
     )
     parser.add_argument(
         '--mask',
@@ -261,7 +266,7 @@ def _disparities(bag: Path, topic: str) -> dict[int, np.ndarray]:
 
 def _masks(bag: Path, name: str) -> dict[int, np.ndarray]:
     out = {}
-    topic = GT_MASK + name
+    topic = GT_MASK_PREFIX + name
     for m in read_messages(bag, [topic]):
         msg = deserialize(m.data, m.msgtype)
         out[stamp_to_ns(msg.header.stamp)] = image_to_array(msg, topic) > 0
@@ -279,9 +284,11 @@ def evaluate_disparity(
             f'bag has {", ".join(sorted(gt_topics))}'
         )
     if mask_name is None:
-        mask_name = 'nonocc' if GT_MASK + 'nonocc' in gt_topics else 'gt-valid'
-    if mask_name != 'gt-valid' and GT_MASK + mask_name not in gt_topics:
-        raise BagError(f'{gt_bag}: --mask {mask_name} needs topic {GT_MASK + mask_name}, which is absent')
+        mask_name = 'nonocc' if GT_MASK_PREFIX + 'nonocc' in gt_topics else 'gt-valid'
+    if mask_name != 'gt-valid' and GT_MASK_PREFIX + mask_name not in gt_topics:
+        raise BagError(
+            f'{gt_bag}: --mask {mask_name} needs topic {GT_MASK_PREFIX + mask_name}, which is absent'
+        )
     est = _disparities(result, est_topic)
     gt = _disparities(gt_bag, GT_DISPARITY)
     masks = _masks(gt_bag, mask_name) if mask_name != 'gt-valid' else {}
@@ -303,7 +310,7 @@ def evaluate_disparity(
             )
         mask = masks.get(int(g_st[b])) if mask_name != 'gt-valid' else None
         if mask_name != 'gt-valid' and mask is None:
-            raise MvgError(f'{gt_bag}: no {GT_MASK + mask_name} at stamp {g_st[b]} ns')
+            raise MvgError(f'{gt_bag}: no {GT_MASK_PREFIX + mask_name} at stamp {g_st[b]} ns')
         s = score_disparity(d, g, mask)
         rows.append(
             (s.bad1_pct, s.bad2_pct, bad_pixel_pct(d, g, 3.0, mask), s.epe_px, s.density_pct, s.n_pixels)
@@ -316,7 +323,7 @@ def evaluate_disparity(
         'mask': mask_name,
         'mask_definition': 'pixels with finite ground truth'
         if mask_name == 'gt-valid'
-        else f'{GT_MASK + mask_name} nonzero and finite ground truth',
+        else f'{GT_MASK_PREFIX + mask_name} nonzero and finite ground truth',
         'bad1_pct': float(mean[0]),
         'bad2_pct': float(mean[1]),
         'bad3_pct': float(mean[2]),
@@ -403,7 +410,7 @@ def evaluate_timing(result: Path, input_bag: Path | None, progress: bool = False
         frames_in = next(
             (
                 inp[t][1]
-                for t in ('/stereo/left/camera_info', '/stereo/left/image_rect', '/stereo/left/image_raw')
+                for t in (LEFT_CAMERA_INFO, LEFT_IMAGE_RECT, LEFT_IMAGE_RAW)
                 if t in inp
             ),
             None,
@@ -474,7 +481,7 @@ def run(args: argparse.Namespace) -> int:
     est_cands = [
         t for t, (ty, _) in topics.items() if ty in TRAJECTORY_TYPES and not t.startswith('/ground_truth/')
     ]
-    disp_topic = args.disparity_topic or DEFAULT_DISPARITY
+    disp_topic = args.disparity_topic or DISPARITY
     if args.disparity_topic is not None and disp_topic not in topics:
         raise BagError(f'{bag}: topic {disp_topic} absent; bag has {", ".join(sorted(topics))}')
     want_traj = args.topic is not None or bool(est_cands)

@@ -32,18 +32,26 @@ from mvg_ros.bag.io import BagWriter
 from mvg_ros.core.synth import ENCODINGS, SCENES, TRAJECTORIES, Sequence_, StereoFrame, SynthConfig
 from mvg_ros.errors import SynthError
 from mvg_ros.ros.convert import array_to_image, disparity_to_msg, model_to_camera_infos, pose_to_odometry
+from mvg_ros.topics import (
+    GT_DISPARITY,
+    GT_ODOM,
+    LEFT_CAMERA_INFO,
+    LEFT_IMAGE_RECT,
+    ODOM_FRAME,
+    RIGHT_CAMERA_INFO,
+    RIGHT_IMAGE_RECT,
+)
 
 __all__ = ['TOPICS', 'ODOM_FRAME', 'add_arguments', 'run', 'write_bag']
 
 TOPICS = {
-    'left_image': '/stereo/left/image_rect',
-    'right_image': '/stereo/right/image_rect',
-    'left_info': '/stereo/left/camera_info',
-    'right_info': '/stereo/right/camera_info',
-    'odom': '/ground_truth/odom',
-    'disparity': '/ground_truth/disparity',
+    'left_image': LEFT_IMAGE_RECT,
+    'right_image': RIGHT_IMAGE_RECT,
+    'left_info': LEFT_CAMERA_INFO,
+    'right_info': RIGHT_CAMERA_INFO,
+    'odom': GT_ODOM,
+    'disparity': GT_DISPARITY,
 }
-ODOM_FRAME = 'odom'
 GT_STEP_PX = 1.0 / 256.0  # resolution of the ground-truth disparity stored in the bag
 
 

@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from mvg_ros.errors import CalibrationError
+from mvg_ros.topics import LEFT_FRAME, RIGHT_FRAME
 
 __all__ = ['CameraModel', 'StereoCameraModel', 'DISTORTION_MODELS']
 
@@ -296,8 +297,8 @@ class StereoCameraModel:
         cy: float,
         baseline_m: float,
         fy: float | None = None,
-        left_frame: str = 'stereo_left_optical',
-        right_frame: str = 'stereo_right_optical',
+        left_frame: str = LEFT_FRAME,
+        right_frame: str = RIGHT_FRAME,
     ) -> StereoCameraModel:
         """An ideal rectified pair: D = 0 (plumb_bob), R = I, right P[0,3] = -fx * baseline_m."""
         fy = fx if fy is None else fy

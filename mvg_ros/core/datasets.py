@@ -26,6 +26,7 @@ import yaml
 from mvg_ros.core.camera import CameraModel, StereoCameraModel
 from mvg_ros.core.metrics import T_from_quat
 from mvg_ros.errors import DatasetError
+from mvg_ros.topics import LEFT_FRAME, ODOM_FRAME, RIGHT_FRAME
 
 __all__ = [
     'R_ODOM_OPTICAL',
@@ -43,8 +44,6 @@ __all__ = [
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
-LEFT_FRAME = 'stereo_left_optical'
-RIGHT_FRAME = 'stereo_right_optical'
 
 #: Rotation taking optical-frame vectors (z fwd, x right, y down) to REP-103 body axes (x fwd, y left, z up).
 R_ODOM_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -271,7 +270,7 @@ def load_kitti(seq_dir: Path, poses: Path | None = None) -> StereoSequence:
         left_paths=left,
         right_paths=right,
         rectified=True,
-        world_frame='odom',
+        world_frame=ODOM_FRAME,
         gt_stamps_ns=gt_stamps,
         T_world_cam=T_world_cam,
         colour_paths=colour_paths,
