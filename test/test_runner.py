@@ -30,9 +30,9 @@ def _stamp_ns(stamp):
     return stamp.sec * 10**9 + stamp.nanosec
 
 
-def make_bag(path, n=6, topic='/stereo/left/image_rect'):
+def make_bag(path, n=6, topic='/stereo/left/image_rect', storage='mcap'):
     """n mono8 images on ``topic`` + camera_info + an unrelated String topic."""
-    with BagWriter(path, keep_partial=False) as writer:
+    with BagWriter(path, storage=storage, keep_partial=False) as writer:
         for i in range(n):
             log_ns = T0_NS + i * PERIOD_NS
             img = Image(height=HEIGHT, width=WIDTH, encoding='mono8', step=WIDTH)
@@ -85,6 +85,13 @@ def test_output_content_stamps_and_sim_time(bag, tmp_path):
     assert summary.messages_out == {'/stereo/inverted': 6, '/stereo/seen': 6}
     assert summary.lost == {}
     assert 'messages_in=18 messages_out=12 lost=0' in summary.format()
+
+
+def test_sqlite3_input_and_output(tmp_path):
+    bag = make_bag(tmp_path / 'in', storage='sqlite3')
+    run_bag(bag, tmp_path / 'out', NODE, storage='sqlite3', progress=False)
+    assert (tmp_path / 'out' / 'out.db3').is_file()
+    check_inverted(outputs(tmp_path / 'out')['/stereo/inverted'])
 
 
 def test_exclude_topic(bag, tmp_path):
