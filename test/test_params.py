@@ -6,9 +6,7 @@ import dataclasses
 import re
 
 import pytest
-import rclpy
 import yaml
-from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -41,14 +39,6 @@ ALL_DIFFERENT = DemoParams(
     window=31, disparity_range=128, ratio=7.5, gain=0.75, p1=10.0, p2=3999.5, enabled=True, mode='slow',
     frame_id='right',
 )
-
-
-@pytest.fixture
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
 
 
 @pytest.fixture

@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 import rclpy
 import yaml
-from rclpy.context import Context
 from rclpy.parameter import Parameter
 
 from mvg_ros.bag.io import BagWriter, deserialize, read_messages
@@ -43,14 +42,6 @@ CLOUD_REMAP = 'point_cloud_node:left/image_rect_color:=left/image_rect'
 
 
 # --------------------------------------------------------------------------------------- helpers
-@pytest.fixture
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
-
-
 def read_bag(path):
     """topic -> list of (log stamp_ns, message)."""
     out = {}
