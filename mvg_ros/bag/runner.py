@@ -113,14 +113,13 @@ class RunSummary:
 class _Inbound:
     """One wrapped subscription: seq numbers published to it, and messages received, in order."""
 
-    __slots__ = ('sub', 'owner', 'order', 'topic', 'callback', 'message_only', 'expected', 'inbox')
+    __slots__ = ('sub', 'owner', 'topic', 'callback', 'message_only', 'expected', 'inbox')
 
-    def __init__(self, sub: Any, owner: str, order: int) -> None:
+    def __init__(self, sub: Any, owner: str) -> None:
         from rclpy.subscription import Subscription
 
         self.sub = sub
         self.owner = owner
-        self.order = order
         self.message_only = sub._callback_type is Subscription.CallbackType.MessageOnly
         self.topic: str = sub.topic_name
         self.callback: Callable[..., Any] = sub.callback
@@ -210,7 +209,7 @@ class LockstepGraph:
         known = {id(ib.sub) for ib in self._inbound}
         for key, (node, sub) in subs.items():
             if key not in known:
-                ib = _Inbound(sub, node.get_fully_qualified_name(), len(self._inbound))
+                ib = _Inbound(sub, node.get_fully_qualified_name())
                 self._wrap_subscription(ib)
                 for pub, routes in self._routes.values():
                     if self._routed(pub, ib):
@@ -683,11 +682,6 @@ class LiveRecorder:
         """Sim time stamped on recorded messages from now on."""
         with self._lock:
             self.now_ns = stamp_ns
-
-    def counts(self) -> dict[str, int]:
-        """Messages recorded per topic so far."""
-        with self._lock:
-            return dict(self.writer.counts)
 
 
 def play_live(
