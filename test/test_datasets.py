@@ -408,7 +408,8 @@ def test_middlebury_and_output_bad_inputs(tmp_path, capsys):
     out = tmp_path / 'out'
     scene = make_middlebury(tmp_path / 'mb')
     (scene / 'groundtruth.png').unlink()
-    assert 'missing file' in bad(capsys, 'middlebury', scene, out) and no_leftovers(tmp_path, 'out')
+    assert 'groundtruth.png: image file missing' in bad(capsys, 'middlebury', scene, out)
+    assert no_leftovers(tmp_path, 'out')
     seq = make_kitti(tmp_path / 'k')
     assert convert('kitti', seq, out) == 0
     capsys.readouterr()

@@ -339,7 +339,7 @@ def test_middlebury_loader(tmp_path):
     assert scene.masks['disc'].sum() == 4 * 60 and scene.masks['all'].all()
     assert find_scenes(tmp_path) == [tmp_path / 'boxes']
     (tmp_path / 'boxes' / 'nonocc.png').unlink()
-    with pytest.raises(DatasetError, match=r'missing file .*boxes/nonocc\.png'):
+    with pytest.raises(DatasetError, match=r'boxes/nonocc\.png: image file missing'):
         load_scene(tmp_path / 'boxes')
     (tmp_path / 'boxes' / 'info.txt').write_text('scale?\n')
     with pytest.raises(DatasetError, match=r'info\.txt line 1 must be the disparity scale'):

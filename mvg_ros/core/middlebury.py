@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from mvg_ros.core.datasets import read_image
 from mvg_ros.errors import DatasetError
 
 __all__ = ['MiddleburyScene', 'load_scene', 'find_scenes', 'MASKS']
@@ -36,15 +37,6 @@ class MiddleburyScene(NamedTuple):
     scale: float
 
 
-def _read(path: Path, flags: int) -> np.ndarray:
-    if not path.is_file():
-        raise DatasetError(f'Middlebury scene: missing file {path}')
-    img = cv2.imread(str(path), flags)
-    if img is None:
-        raise DatasetError(f'Middlebury scene: cannot decode image {path}')
-    return img
-
-
 def load_scene(scene_dir: str | Path) -> MiddleburyScene:
     """Load a Middlebury v2 scene folder; DatasetError naming the file if one is missing or bad."""
     d = Path(scene_dir)
@@ -62,11 +54,11 @@ def load_scene(scene_dir: str | Path) -> MiddleburyScene:
         ) from exc
     if not scale > 0:
         raise DatasetError(f'Middlebury scene: {info} scale = {scale} must be > 0')
-    left = _read(d / 'imL.png', cv2.IMREAD_COLOR)
-    right = _read(d / 'imR.png', cv2.IMREAD_COLOR)
+    left = read_image(d / 'imL.png', cv2.IMREAD_COLOR)
+    right = read_image(d / 'imR.png', cv2.IMREAD_COLOR)
     if left.shape != right.shape:
         raise DatasetError(f'Middlebury scene: {d}: imL.png {left.shape} and imR.png {right.shape} differ')
-    gt_raw = _read(d / 'groundtruth.png', cv2.IMREAD_GRAYSCALE)
+    gt_raw = read_image(d / 'groundtruth.png', cv2.IMREAD_GRAYSCALE)
     shape = left.shape[:2]
     if gt_raw.shape != shape:
         raise DatasetError(f'Middlebury scene: {d / "groundtruth.png"} is {gt_raw.shape}, images are {shape}')
@@ -74,7 +66,7 @@ def load_scene(scene_dir: str | Path) -> MiddleburyScene:
     gt[gt_raw == 0] = np.nan
     masks: dict[str, npt.NDArray[np.bool_]] = {}
     for name, file in MASKS.items():
-        m = _read(d / file, cv2.IMREAD_GRAYSCALE)
+        m = read_image(d / file, cv2.IMREAD_GRAYSCALE)
         if m.shape != shape:
             raise DatasetError(f'Middlebury scene: {d / file} is {m.shape}, images are {shape}')
         masks[name] = (m == 255) if name == 'disc' else (m > 0)
