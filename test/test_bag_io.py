@@ -337,3 +337,9 @@ def test_header_stamp_ns_reads_cdr_without_deserialising():
         header_stamp_ns(little[:8], image)
     assert has_header('sensor_msgs/msg/Image') and has_header('nav_msgs/msg/Path')
     assert not has_header('rosgraph_msgs/msg/Clock') and not has_header('no_such/msg/Type')
+
+
+def test_write_raw_rejects_bytes_of_another_type(tmp_path):
+    with BagWriter(tmp_path / 'bad') as writer:
+        with pytest.raises(BagError, match=r'topic /x: bytes are not a valid sensor_msgs/msg/Image'):
+            writer.write_raw('/x', 'sensor_msgs/msg/Image', b'\x00\x01\x00\x00\x05', 1)

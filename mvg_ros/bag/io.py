@@ -233,7 +233,10 @@ class BagWriter:
             if self._writer is None:
                 raise BagError(f'{self.path}: bag is not open for writing (topic {topic})')
             conn = self._connection(topic, msgtype)
-            canonical = TYPESTORE.serialize_cdr(TYPESTORE.deserialize_cdr(bytes(data), msgtype), msgtype)
+            try:
+                canonical = TYPESTORE.serialize_cdr(TYPESTORE.deserialize_cdr(bytes(data), msgtype), msgtype)
+            except (SerdeError, ValueError, IndexError, struct.error) as exc:
+                raise BagError(f'{self.path}: topic {topic}: bytes are not a valid {msgtype}: {exc}') from exc
             self._writer.write(conn, int(stamp_ns), canonical)
             self.counts[topic] += 1
 
