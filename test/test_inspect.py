@@ -227,6 +227,8 @@ def test_several_bags_merge_by_topic(full_bag: tuple[Path, dict], tmp_path: Path
     assert report.notes == [f'/stereo/odom is also in {extra}: taken from {bag}']
     assert set(report.errors) == {'/stereo/odom', '/vo/odom', '/vo/path'}
     np.testing.assert_array_equal(report.trajectories['/vo/path'][1], report.trajectories['/vo/odom'][1])
+    topics = ('/ground_truth/odom', '/stereo/odom', '/vo/odom', '/vo/path')
+    assert report.trajectory_frames == dict.fromkeys(topics, 'odom')  # axis labels of trajectory.png
     assert max(e.max() for _, e in report.errors.values()) < 1e-6
     offset = report.trajectories['/vo/odom'][1] - np.asarray(truth['xyz'])
     np.testing.assert_allclose(offset, np.tile(shift[:3, 3], (FRAMES, 1)), atol=1e-9)

@@ -109,6 +109,7 @@ class Report:
     strip_stamps_ns: list[int] = field(default_factory=list)
     strip_ref: str = ''
     trajectories: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    trajectory_frames: dict[str, str] = field(default_factory=dict)  # topic -> frame_id of its poses
     gt_label: str = ''
     errors: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     error_note: str = ''
@@ -142,6 +143,7 @@ class _Scan:
     header: dict[str, bool] = field(default_factory=dict)
     first_msg: dict[str, Any] = field(default_factory=dict)
     poses: dict[str, tuple[list[int], list[np.ndarray]]] = field(default_factory=dict)
+    pose_frames: dict[str, str] = field(default_factory=dict)  # trajectory topic -> header.frame_id
     diagnostics: dict[str, DiagSeries] = field(default_factory=dict)
 
 
@@ -185,11 +187,13 @@ def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
                 ts, xyz = scan.poses.setdefault(m.topic, ([], []))
                 ts.append(stamp_ns)
                 xyz.append(np.asarray(T, dtype=np.float64)[:3, 3])
+                scan.pose_frames[m.topic] = msg.header.frame_id
             elif m.msgtype == POSE_STAMPED:
                 ts, xyz = scan.poses.setdefault(m.topic, ([], []))
                 ts.append(stamp_to_ns(msg.header.stamp))
                 p = msg.pose.position
                 xyz.append(np.array([p.x, p.y, p.z]))
+                scan.pose_frames[m.topic] = msg.header.frame_id
             elif m.msgtype == DIAGNOSTICS:
                 stamp_ns = stamp_to_ns(msg.header.stamp) or m.stamp_ns
                 for status in msg.status:
@@ -205,7 +209,9 @@ def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
                         ts_v.append(stamp_ns)
                         vs.append(value)
     for topic, data in last_path.items():
-        poses = deserialize(data, PATH).poses
+        path_msg = deserialize(data, PATH)
+        poses = path_msg.poses
+        scan.pose_frames[topic] = path_msg.header.frame_id
         if poses:
             scan.poses[topic] = (
                 [stamp_to_ns(ps.header.stamp) for ps in poses],
@@ -482,6 +488,7 @@ def _fill_trajectories(report: Report, scan: _Scan, max_dt_ns: int) -> None:
         stamps = np.asarray(scan.poses[topic][0], dtype=np.int64)
         order = np.argsort(stamps, kind='stable')
         report.trajectories[topic] = (stamps[order], np.asarray(scan.poses[topic][1])[order])
+        report.trajectory_frames[topic] = scan.pose_frames.get(topic, '')
     gts = [t for t in report.trajectories if _is_gt(t)]
     if not gts:
         if report.trajectories:
@@ -687,7 +694,8 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
     parts.append('<h2 id="trajectory">Trajectory</h2>')
     if report.trajectories:
         traj = {t: ((ts - t0) * 1e-9, xyz) for t, (ts, xyz) in report.trajectories.items()}
-        size = plots.plot_trajectories(traj, out / 'trajectory.png')
+        frame = ', '.join(sorted({f for f in report.trajectory_frames.values() if f})) or 'frame_id unset'
+        size = plots.plot_trajectories(traj, out / 'trajectory.png', frame=frame)
         files.append('trajectory.png')
         bar.update(1)
         parts.append(_img('trajectory.png', size, 'trajectory from above and height over time'))

@@ -2,7 +2,7 @@
 
 Timeline ``time``: seconds since the first stamp of the bag (header stamps), as in the HTML
 report. Entity paths: ``report/*`` (text tables), ``frames/<topic>``, ``trajectory/<topic>``
-(3-D line strips, metres, odom frame), ``plots/height|error/<topic>`` (scalars, m),
+(3-D line strips, metres, in their frame_id), ``plots/height|error/<topic>`` (scalars, m),
 ``clouds/<topic>`` (points, metres, the cloud's frame), ``diagnostics/<status>/<key>``.
 """
 
