@@ -8,6 +8,7 @@ __all__ = [
     'BagError',
     'DatasetError',
     'SynthError',
+    'MetricsError',
 ]
 
 
@@ -37,3 +38,7 @@ class DatasetError(MvgError):
 
 class SynthError(MvgError):
     """A synthetic-world request names an unknown scene/trajectory or an invalid size."""
+
+
+class MetricsError(MvgError):
+    """Trajectories cannot be compared (too few poses, no matching stamps, degenerate path)."""

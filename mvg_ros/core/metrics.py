@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from mvg_ros.errors import DatasetError, MvgError
+from mvg_ros.errors import DatasetError, MetricsError, MvgError
 
 __all__ = [
     'T_from_quat',
@@ -41,6 +41,7 @@ __all__ = [
     'write_tum',
     'write_kitti',
     'KITTI_LENGTHS_M',
+    'MetricsError',
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -48,10 +49,6 @@ IntArray = npt.NDArray[np.int64]
 
 #: Segment lengths of the KITTI odometry benchmark (metres), used when the reference path is long enough.
 KITTI_LENGTHS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
-
-
-class MetricsError(MvgError):
-    """Trajectories cannot be compared (too few poses, no matching stamps, degenerate path)."""
 
 
 def T_from_quat(t_xyz: npt.ArrayLike, q_xyzw: npt.ArrayLike) -> FloatArray:
