@@ -37,6 +37,7 @@ __all__ = [
     'StereoParams',
     'StereoMatcher',
     'valid_window',
+    'fixed_to_px',
     'disparity_to_depth',
     'disparity_to_points',
     'colorize_disparity',
@@ -241,6 +242,12 @@ class StereoMatcher:
         if self.params.lr_check:
             self._right = _make_opencv_matcher(self.params)
 
+    @property
+    def fixed_point_only(self) -> bool:
+        """True when :meth:`compute` is exactly ``fixed_to_px(compute_raw(...))`` (no post-processing)."""
+        p = self.params
+        return not (p.lr_check or p.fill_holes or p.edge_filter)
+
     def compute_raw(self, left_gray8: Gray8, right_gray8: Gray8) -> npt.NDArray[np.int16]:
         """OpenCV's fixed-point disparity (x16, int16; (min_disparity - 1) * 16 = invalid)."""
         _check_pair(left_gray8, right_gray8)
@@ -264,12 +271,12 @@ class StereoMatcher:
         """Disparity x_left - x_right in pixels, float32 (H,W), NaN where there is no estimate."""
         p = self.params
         raw = self.compute_raw(left_gray8, right_gray8)
-        disparity = _fixed_to_px(raw, p.min_disparity)
+        disparity = fixed_to_px(raw, p.min_disparity)
         if self._right is not None:
             # right-view disparity from the mirrored pair: mirror(R) as left, mirror(L) as right
             raw_r = self._match(self._right, np.ascontiguousarray(right_gray8[:, ::-1]),
                                 np.ascontiguousarray(left_gray8[:, ::-1]))[:, ::-1]
-            _lr_check(disparity, _fixed_to_px(raw_r, p.min_disparity), p.lr_max_diff_px)
+            _lr_check(disparity, fixed_to_px(raw_r, p.min_disparity), p.lr_max_diff_px)
         if p.fill_holes:
             disparity = fill_holes(disparity)
         if p.edge_filter:
@@ -278,11 +285,17 @@ class StereoMatcher:
         return disparity
 
 
-def _fixed_to_px(raw: np.ndarray, min_disparity: int) -> Float32:
-    """OpenCV int16 x16 disparity -> float32 pixels with NaN below min_disparity (OpenCV's invalid)."""
-    disparity = raw.astype(np.float32)
-    disparity *= 1.0 / _DPP
-    disparity[raw < min_disparity * _DPP] = np.nan
+def fixed_to_px(
+    raw: npt.NDArray[np.int16], min_disparity: int, invalid: float = np.nan, out: Float32 | None = None
+) -> Float32:
+    """OpenCV int16 x16 disparity -> float32 pixels, `invalid` (NaN) below min_disparity (OpenCV's invalid).
+
+    Written into `out` (float32, the shape of `raw`, e.g. a message buffer) when given. Exact:
+    raw / 16 is representable in float32.
+    """
+    disparity = np.empty(raw.shape, np.float32) if out is None else out
+    np.multiply(raw, np.float32(1.0 / _DPP), out=disparity)
+    np.copyto(disparity, np.float32(invalid), where=raw < min_disparity * _DPP)
     return disparity
 
 

@@ -27,6 +27,7 @@ from std_msgs.msg import Header
 from stereo_msgs.msg import DisparityImage
 
 from mvg_ros.core.camera import CameraModel, StereoCameraModel
+from mvg_ros.core.stereo import fixed_to_px
 from mvg_ros.errors import CalibrationError, ConversionError
 
 __all__ = [
@@ -45,6 +46,7 @@ __all__ = [
     'points_to_cloud',
     'cloud_to_points',
     'disparity_to_msg',
+    'fixed_disparity_to_msg',
     'msg_to_disparity',
     'pose_to_odometry',
     'odometry_to_pose',
@@ -450,6 +452,45 @@ class DisparityMeta(NamedTuple):
     valid_window: tuple[int, int, int, int]  # x_offset, y_offset, width, height in pixels
 
 
+def _disparity_message(
+    shape: tuple[int, ...],
+    stamp_ns: int,
+    frame_id: str,
+    scalars: dict[str, float],
+    valid_window: tuple[int, int, int, int] | None,
+    out: DisparityImage | None,
+) -> tuple[DisparityImage, np.ndarray]:
+    """(message with every field but the pixels set, float32 (H,W) view of its pixel buffer).
+
+    `out` is refilled when given; a pixel buffer of the right length is reused, otherwise it is
+    resized in place (no setter copy).
+    """
+    for name, value in scalars.items():
+        if not math.isfinite(value):
+            raise ConversionError(f'disparity_to_msg: {name} = {value} is not finite')
+    if len(shape) != 2 or shape[0] == 0 or shape[1] == 0:
+        raise ConversionError(f'disparity_to_msg: disparity image shape {shape} must be (H,W), not empty')
+    h, w = int(shape[0]), int(shape[1])
+    msg = out if out is not None else DisparityImage()
+    msg.header = make_header(stamp_ns, frame_id)
+    image = msg.image
+    image.header = msg.header  # the image and the message share the header
+    image.height, image.width, image.step = h, w, w * 4
+    image.encoding = '32FC1'
+    image.is_bigendian = _HOST_BIG
+    data = image.data
+    if len(data) != h * w * 4:
+        del data[:]
+        data.append(0)
+        data *= h * w * 4
+    x, y, ww, hh = valid_window if valid_window is not None else (0, 0, w, h)
+    msg.f, msg.t = float(scalars['f']), float(scalars['T'])
+    msg.valid_window = RegionOfInterest(x_offset=int(x), y_offset=int(y), width=int(ww), height=int(hh))
+    msg.min_disparity, msg.max_disparity = float(scalars['min_disparity']), float(scalars['max_disparity'])
+    msg.delta_d = float(scalars['delta_d'])
+    return msg, np.frombuffer(data, np.float32).reshape(h, w)
+
+
 def disparity_to_msg(
     disparity_px: npt.ArrayLike,
     stamp_ns: int,
@@ -460,34 +501,60 @@ def disparity_to_msg(
     max_disparity: float,
     delta_d: float = 1.0 / 16.0,
     valid_window: tuple[int, int, int, int] | None = None,
+    out: DisparityImage | None = None,
 ) -> DisparityImage:
     """float32 (H,W) disparity in pixels (NaN / inf invalid) -> stereo_msgs/DisparityImage.
 
     Invalid pixels are written as min_disparity - 1 (stereo_image_proc's convention: consumers
     treat d < min_disparity as invalid). `valid_window` (x, y, w, h) defaults to the whole image.
-    The image and the message share the header.
+    The image and the message share the header. The pixels are copied once, straight into the
+    message's buffer, and patched there. `out`: a message to refill and return instead of a new
+    one (every field is overwritten; a pixel buffer of the same size is reused without allocating),
+    e.g. the one a node published last: rclpy's ``publish`` copies the message, so it is free again.
     """
     d = np.asarray(disparity_px)
     if d.ndim != 2 or d.dtype != np.float32:
         raise ConversionError(f'disparity_to_msg: disparity_px must be float32 (H,W): {d.dtype} {d.shape}')
     scalars = dict(f=f, T=T, min_disparity=min_disparity, max_disparity=max_disparity, delta_d=delta_d)
-    for name, value in scalars.items():
-        if not math.isfinite(value):
-            raise ConversionError(f'disparity_to_msg: {name} = {value} is not finite')
-    out = np.where(np.isfinite(d), d, np.float32(min_disparity - 1)).astype(np.float32, copy=False)
-    image = array_to_image(out, '32FC1', stamp_ns, frame_id)
-    h, w = d.shape
-    x, y, ww, hh = valid_window if valid_window is not None else (0, 0, w, h)
-    return DisparityImage(
-        header=image.header,
-        image=image,
-        f=float(f),
-        t=float(T),
-        valid_window=RegionOfInterest(x_offset=int(x), y_offset=int(y), width=int(ww), height=int(hh)),
-        min_disparity=float(min_disparity),
-        max_disparity=float(max_disparity),
-        delta_d=float(delta_d),
-    )
+    msg, pixels = _disparity_message(d.shape, stamp_ns, frame_id, scalars, valid_window, out)
+    invalid = np.float32(min_disparity - 1)
+    np.copyto(pixels, d)
+    cv2.patchNaNs(pixels, float(invalid))
+    low, high, _, _ = cv2.minMaxLoc(pixels)  # one pass, no mask: are there infinities left?
+    if math.isinf(low) or math.isinf(high):
+        pixels[np.isinf(pixels)] = invalid
+    del pixels  # release the buffer export so the message's array stays resizable
+    return msg
+
+
+def fixed_disparity_to_msg(
+    disparity_x16: npt.NDArray[np.int16],
+    stamp_ns: int,
+    frame_id: str,
+    f: float,
+    T: float,  # noqa: N803 - the message's field name
+    min_disparity: int,
+    max_disparity: float,
+    valid_window: tuple[int, int, int, int] | None = None,
+    out: DisparityImage | None = None,
+) -> DisparityImage:
+    """OpenCV's fixed-point disparity (int16, 1/16 px) -> DisparityImage, delta_d = 1/16.
+
+    The same message as ``disparity_to_msg(fixed_to_px(disparity_x16, min_disparity), ...)``
+    (values below min_disparity * 16 are invalid, written as min_disparity - 1), converted in
+    one pass straight into the message's buffer (no float image with NaN in between). `out` as
+    for :func:`disparity_to_msg`.
+    """
+    raw = np.asarray(disparity_x16)
+    if raw.ndim != 2 or raw.dtype != np.int16:
+        raise ConversionError(
+            f'fixed_disparity_to_msg: disparity_x16 must be int16 (H,W): {raw.dtype} {raw.shape}'
+        )
+    scalars = dict(f=f, T=T, min_disparity=min_disparity, max_disparity=max_disparity, delta_d=1.0 / 16.0)
+    msg, pixels = _disparity_message(raw.shape, stamp_ns, frame_id, scalars, valid_window, out)
+    fixed_to_px(raw, int(min_disparity), invalid=min_disparity - 1, out=pixels)
+    del pixels
+    return msg
 
 
 def msg_to_disparity(msg: DisparityImage, topic: str = '') -> tuple[np.ndarray, DisparityMeta]:

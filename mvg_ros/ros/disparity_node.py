@@ -31,6 +31,7 @@ from mvg_ros.core.stereo import (
     StereoParams,
     colorize_disparity,
     disparity_to_depth,
+    fixed_to_px,
     valid_window,
 )
 from mvg_ros.ros import convert
@@ -78,6 +79,8 @@ class DisparityNode(StereoNodeBase):
         self.pub_disparity = self.create_output(DisparityImage, 'disparity')
         self.pub_depth = self.create_output(Image, 'depth')
         self.pub_disparity_image = self.create_output(Image, 'disparity/image')
+        # refilled in place for every pair (publish copies it): no per-pair image-size allocation
+        self._disparity_msg = DisparityImage()
         if subscribe:
             self.start(STEREO_INPUTS)
 
@@ -111,36 +114,71 @@ class DisparityNode(StereoNodeBase):
         frame = self.stereo_frame(*msgs[:4])
         if frame is None:
             return False
-        self.publish_disparity(frame, self.match(frame))
+        if self.matcher.fixed_point_only:  # OpenCV's int16 result goes straight into the message
+            self.publish_disparity(
+                frame, disparity_x16=self.matcher.compute_raw(frame.left_gray, frame.right_gray)
+            )
+        else:
+            self.publish_disparity(frame, self.match(frame))
         return True
 
     def match(self, frame: StereoFrame) -> np.ndarray:
         """Disparity in pixels (float32 HxW, NaN invalid) of a rectified grey pair."""
         return self.matcher.compute(frame.left_gray, frame.right_gray)
 
-    def publish_disparity(self, frame: StereoFrame, disparity_px: np.ndarray) -> None:
-        """Publish ``disparity`` always, ``depth`` and ``disparity/image`` when subscribed."""
+    def publish_disparity(
+        self,
+        frame: StereoFrame,
+        disparity_px: np.ndarray | None = None,
+        disparity_x16: np.ndarray | None = None,
+    ) -> None:
+        """Publish ``disparity`` always, ``depth`` and ``disparity/image`` when subscribed.
+
+        Give the disparity in pixels (float32, NaN invalid) or, from a ``fixed_point_only``
+        matcher, OpenCV's int16 fixed point (1/16 px), which is written into the message in one
+        pass; the float image is then made only if depth or the colour view is subscribed.
+        """
         p = self.params
         min_d, max_d = float(p.min_disparity), float(p.max_disparity)
-        h, w = disparity_px.shape
-        self.pub_disparity.publish(
-            convert.disparity_to_msg(
+        m = frame.model
+        if disparity_x16 is not None:
+            h, w = disparity_x16.shape
+            msg = convert.fixed_disparity_to_msg(
+                disparity_x16,
+                frame.stamp_ns,
+                frame.frame_id,
+                f=m.right.fx,
+                T=m.baseline_m,
+                min_disparity=p.min_disparity,
+                max_disparity=max_d,
+                valid_window=valid_window(p, w, h),
+                out=self._disparity_msg,
+            )
+        elif disparity_px is not None:
+            h, w = disparity_px.shape
+            msg = convert.disparity_to_msg(
                 disparity_px,
                 frame.stamp_ns,
                 frame.frame_id,
-                f=frame.model.right.fx,
-                T=frame.model.baseline_m,
+                f=m.right.fx,
+                T=m.baseline_m,
                 min_disparity=min_d,
                 max_disparity=max_d,
                 delta_d=1.0 / 16.0,
                 valid_window=valid_window(p, w, h),
+                out=self._disparity_msg,
             )
-        )
-        if self.wanted(self.pub_depth):
-            m = frame.model
+        else:
+            raise TypeError('publish_disparity needs disparity_px or disparity_x16')
+        self.pub_disparity.publish(msg)
+        want_depth, want_image = self.wanted(self.pub_depth), self.wanted(self.pub_disparity_image)
+        if disparity_px is None and (want_depth or want_image):
+            assert disparity_x16 is not None
+            disparity_px = fixed_to_px(disparity_x16, p.min_disparity)
+        if want_depth:
             depth_m = disparity_to_depth(disparity_px, m.fx, m.baseline_m, m.delta_cx)
             self.pub_depth.publish(convert.array_to_image(depth_m, '32FC1', frame.stamp_ns, frame.frame_id))
-        if self.wanted(self.pub_disparity_image):
+        if want_image:
             bgr = colorize_disparity(disparity_px, min_d, max_d)
             self.pub_disparity_image.publish(
                 convert.array_to_image(bgr, 'bgr8', frame.stamp_ns, frame.frame_id)
