@@ -115,8 +115,7 @@ def test_calibration_problems(pair, side, change, match):
     cam = getattr(pair, side)
     broken = dataclasses.replace(pair, **{side: _with(cam, **change(cam))})
     problems = broken.calibration_problems()
-    assert len(problems) >= 1
-    assert any(re.search(match, p) for p in problems), problems
+    assert len(problems) == 1 and re.search(match, problems[0]), problems  # one change, one problem
 
 
 def test_calibration_problems_cx_may_differ(pair):

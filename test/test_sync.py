@@ -179,8 +179,8 @@ def test_approximate_handles_reordered_arrivals():
 
 def test_approximate_late_message_is_unmatched():
     sync = ApproximateTimeSync(['a', 'b'], queue_size=10)
-    feed(sync, [(0, 10), (1, 10), (0, 20), (1, 20), (0, 30)])  # (10, 10) emitted
-    assert sync.matched >= 1
+    assert feed(sync, [(0, 10), (1, 10), (0, 20), (1, 20), (0, 30)]) == [(10, 10), (20, 20)]
+    assert sync.matched == 2
     before = sync.unmatched_per_input[1]
     feed(sync, [(1, 5)])  # older than b's last emitted message
     assert sync.unmatched_per_input[1] == before + 1
