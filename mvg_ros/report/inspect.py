@@ -131,10 +131,6 @@ def _is_gt(topic: str) -> bool:
     return 'ground_truth' in topic or '/gt/' in topic or topic.endswith('/gt')
 
 
-def _level(value: Any) -> int:
-    return int.from_bytes(value, 'little') if isinstance(value, bytes) else int(value)
-
-
 @dataclass
 class _Scan:
     types: dict[str, str] = field(default_factory=dict)
@@ -161,6 +157,7 @@ def _messages(sources: dict[str, Path], topics: Iterable[str] | None = None) -> 
 def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
     from mvg_ros.bag.io import deserialize, has_header, header_stamp_ns
     from mvg_ros.ros.convert import odometry_to_pose, stamp_to_ns
+    from mvg_ros.ros.diagnostics import status_level
 
     scan = _Scan()
     last_path: dict[str, bytes] = {}  # a Path topic's trajectory is its last message
@@ -199,7 +196,7 @@ def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
                 for status in msg.status:
                     series = scan.diagnostics.setdefault(status.name or '(unnamed)', DiagSeries())
                     series.levels[0].append(stamp_ns)
-                    series.levels[1].append(_level(status.level))
+                    series.levels[1].append(status_level(status))
                     for kv in status.values:
                         try:
                             value = float(kv.value)
