@@ -19,11 +19,16 @@ import numpy.typing as npt
 from mvg_ros.errors import CalibrationError
 from mvg_ros.topics import LEFT_FRAME, RIGHT_FRAME
 
-__all__ = ['CameraModel', 'StereoCameraModel', 'DISTORTION_MODELS']
+__all__ = ['CameraModel', 'StereoCameraModel', 'DISTORTION_MODELS', 'R_BODY_OPTICAL']
 
 FloatArray = npt.NDArray[np.float64]
 Map = npt.NDArray[np.float32]
 Maps = tuple[Map, Map, Map, Map]
+
+#: Rotation taking camera optical axes (z forward, x right, y down) to REP-103 body axes (x forward,
+#: y left, z up): x_body = z_opt, y_body = -x_opt, z_body = -y_opt.
+R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+R_BODY_OPTICAL.setflags(write=False)
 
 #: distortion_model -> accepted lengths of D (cv2 semantics; equidistant is cv2.fisheye's k1..k4)
 DISTORTION_MODELS: dict[str, tuple[int, ...]] = {

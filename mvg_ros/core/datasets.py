@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 import yaml
 
-from mvg_ros.core.camera import CameraModel, StereoCameraModel
+from mvg_ros.core.camera import R_BODY_OPTICAL, CameraModel, StereoCameraModel
 from mvg_ros.core.metrics import T_from_quat
 from mvg_ros.errors import DatasetError
 from mvg_ros.topics import LEFT_FRAME, ODOM_FRAME, RIGHT_FRAME
@@ -46,7 +46,7 @@ IntArray = npt.NDArray[np.int64]
 
 
 #: Rotation taking optical-frame vectors (z fwd, x right, y down) to REP-103 body axes (x fwd, y left, z up).
-R_ODOM_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+R_ODOM_OPTICAL = R_BODY_OPTICAL
 
 
 @dataclasses.dataclass(frozen=True)

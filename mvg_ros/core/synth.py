@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from mvg_ros.core.camera import StereoCameraModel
+from mvg_ros.core.camera import R_BODY_OPTICAL, StereoCameraModel
 from mvg_ros.errors import SynthError
 
 __all__ = [
@@ -62,9 +62,8 @@ ENCODINGS = ('mono8', 'bgr8')
 STAMP0_NS = 1_700_000_000_000_000_000  # stamp of frame 0 (2023-11-14T22:13:20Z), fixed for determinism
 
 # Optical axes expressed in the body (x fwd, y left, z up): x_opt = -y, y_opt = -z, z_opt = x.
-T_BODY_CAM = np.array(
-    [[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
-)
+T_BODY_CAM = np.eye(4)
+T_BODY_CAM[:3, :3] = R_BODY_OPTICAL
 
 _TILE = 512  # texels per texture tile side (periodic)
 _GUTTER = 64  # wrap-around border of each tile in the atlas (keeps bilinear taps inside up to level 6)
