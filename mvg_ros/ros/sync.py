@@ -137,6 +137,13 @@ class _Sync:
     def _policy_hint(self, rows: list[tuple[str, float, float]]) -> str:
         raise NotImplementedError
 
+    def _differences(self, rows: list[tuple[str, float, float]]) -> str:
+        """'A and B stamps differ by ...' for rows of (input name, mean ms, max ms) against input 0."""
+        return '; '.join(
+            f'{self.names[0]} and {name} stamps differ by {mean:.1f} ms on average (max {mx:.1f} ms)'
+            for name, mean, mx in rows
+        )
+
     def explain(self) -> str:
         """One or more human sentences on the sync state: what is missing and what to change."""
         missing = [name for name, count in zip(self.names, self.received, strict=True) if count == 0]
@@ -208,10 +215,7 @@ class ExactTimeSync(_Sync):
         if not rows:
             return ''
         worst = max(r[2] for r in rows)
-        differ = '; '.join(
-            f'{self.names[0]} and {name} stamps differ by {mean:.1f} ms on average (max {mx:.1f} ms)'
-            for name, mean, mx in rows
-        )
+        differ = self._differences(rows)
         return (
             f'{differ}; exact sync needs equal stamps: set approximate_sync:=true and '
             f'approximate_sync_tolerance_seconds >= {_ceil_s(worst)}'
@@ -256,10 +260,7 @@ class ApproximateEpsilonSync(_Sync):
         if not wide:
             return ''
         worst = max(r[2] for r in wide)
-        differ = '; '.join(
-            f'{self.names[0]} and {name} stamps differ by {mean:.1f} ms on average (max {mx:.1f} ms)'
-            for name, mean, mx in wide
-        )
+        differ = self._differences(wide)
         return (
             f'{differ}, more than the tolerance approximate_sync_tolerance_seconds='
             f'{self.epsilon_ns / 1e9:g}: set approximate_sync_tolerance_seconds >= {_ceil_s(worst)}'
@@ -429,10 +430,7 @@ class ApproximateTimeSync(_Sync):
         if not wide:
             return ''
         worst = max(r[2] for r in wide)
-        differ = '; '.join(
-            f'{self.names[0]} and {name} stamps differ by {mean:.1f} ms on average (max {mx:.1f} ms)'
-            for name, mean, mx in wide
-        )
+        differ = self._differences(wide)
         return f'{differ}, more than the max interval {tol_ms:g} ms: raise it to >= {_ceil_s(worst)} s'
 
 
