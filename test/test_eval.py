@@ -235,6 +235,15 @@ def test_bad_inputs(tmp_path, capsys, traj):
         w.write('/ground_truth/disparity', disparity_to_msg(g, T0_NS, 'l', 500.0, 0.1, 0.0, 63.0), T0_NS)
     msg = bad(capsys, 'eval', tmp_path / 'd2', '--mask', 'nonocc')
     assert '--mask nonocc needs topic /ground_truth/mask/nonocc' in msg
+    from geometry_msgs.msg import PoseStamped
+
+    zero_q = tmp_path / 'zero_q'
+    with BagWriter(zero_q) as w:
+        pose = PoseStamped()
+        pose.pose.orientation.w = 0.0
+        w.write('/vo/pose', pose, T0_NS)
+    msg = bad(capsys, 'export', zero_q, '--format', 'tum', '--out', out)
+    assert f'{zero_q}: /vo/pose message logged at {T0_NS} ns: quaternion (x,y,z,w) = (' in msg
 
 
 def test_auto_detected_metric_without_ground_truth_is_skipped(tmp_path, capsys, traj):

@@ -139,24 +139,27 @@ def read_trajectory_topic(
     poses: list[np.ndarray] = []
     frame = child = ''
     for m in read_messages(bag, [topic]):
-        msg = deserialize(m.data, m.msgtype)
-        if m.msgtype == 'nav_msgs/msg/Odometry':
-            stamp_ns, T = odometry_to_pose(msg, topic)
-            stamps.append(stamp_ns)
-            poses.append(T)
-            frame, child = msg.header.frame_id, msg.child_frame_id
-        elif m.msgtype == 'geometry_msgs/msg/PoseStamped':
-            stamps.append(stamp_to_ns(msg.header.stamp))
-            poses.append(_pose_T(msg.pose))
-            frame = msg.header.frame_id
-        elif m.msgtype == 'nav_msgs/msg/Path':
-            stamps = [stamp_to_ns(ps.header.stamp) for ps in msg.poses]
-            poses = [_pose_T(ps.pose) for ps in msg.poses]
-            frame = msg.header.frame_id
-        else:
+        if m.msgtype not in TRAJECTORY_TYPES:
             raise BagError(
                 f'{bag}: topic {topic} is {m.msgtype}, expected one of {", ".join(TRAJECTORY_TYPES)}'
             )
+        msg = deserialize(m.data, m.msgtype)
+        try:
+            if m.msgtype == 'nav_msgs/msg/Odometry':
+                stamp_ns, T = odometry_to_pose(msg, topic)
+                stamps.append(stamp_ns)
+                poses.append(T)
+                frame, child = msg.header.frame_id, msg.child_frame_id
+            elif m.msgtype == 'geometry_msgs/msg/PoseStamped':
+                stamps.append(stamp_to_ns(msg.header.stamp))
+                poses.append(_pose_T(msg.pose))
+                frame = msg.header.frame_id
+            else:  # nav_msgs/Path: the poses of its last message
+                stamps = [stamp_to_ns(ps.header.stamp) for ps in msg.poses]
+                poses = [_pose_T(ps.pose) for ps in msg.poses]
+                frame = msg.header.frame_id
+        except MvgError as exc:  # NaN position, zero quaternion
+            raise BagError(f'{bag}: {topic} message logged at {m.stamp_ns} ns: {exc}') from exc
     if not poses:
         raise BagError(f'{bag}: topic {topic} has no poses')
     order = np.argsort(np.array(stamps, dtype=np.int64), kind='stable')
