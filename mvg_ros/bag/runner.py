@@ -39,6 +39,7 @@ from typing import Any
 
 from mvg_ros.bag.io import BagWriter, bag_topics, deserialize, message_class, msgtype_of, read_messages
 from mvg_ros.errors import BagError
+from mvg_ros.ros.convert import ns_to_stamp
 
 __all__ = [
     'RunSummary',
@@ -519,7 +520,7 @@ class GraphRunner:
         _check_cdr(topic, data, self.fed[topic].msg_type, stamp_ns)
         self._update_recorder()
         self.now_ns = stamp_ns
-        self._clock_pub.publish(self._clock_cls(clock=_to_time(stamp_ns)))
+        self._clock_pub.publish(self._clock_cls(clock=ns_to_stamp(stamp_ns)))
         self.fed[topic].publish(data)
         assert self.graph is not None
         try:
@@ -806,7 +807,7 @@ def play_live(
                         time.sleep(delay)
                     _check_cdr(msg.topic, msg.data, classes[msg.topic], msg.stamp_ns)
                     recorder.set_time(msg.stamp_ns)
-                    clock_pub.publish(Clock(clock=_to_time(msg.stamp_ns)))
+                    clock_pub.publish(Clock(clock=ns_to_stamp(msg.stamp_ns)))
                     pubs[msg.topic].publish(msg.data)
                     summary.messages_in[msg.topic] = summary.messages_in.get(msg.topic, 0) + 1
                     bar.update()
@@ -851,9 +852,3 @@ def _check_cdr(topic: str, data: bytes, cls: Any, stamp_ns: int) -> None:
         deserialize(data, msgtype_of(cls))
     except BagError as exc:
         raise BagError(f'{topic}: message at {stamp_ns} ns: {exc}') from exc
-
-
-def _to_time(stamp_ns: int) -> Any:
-    from builtin_interfaces.msg import Time
-
-    return Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
