@@ -9,6 +9,7 @@ import threading
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -111,7 +112,10 @@ def write_bag(path: Path, cloud: bool = True, diagnostics: bool = True) -> dict:
 def png_size(path: Path) -> tuple[int, int]:
     head = path.read_bytes()[:24]
     assert head[:8] == b'\x89PNG\r\n\x1a\n' and head[12:16] == b'IHDR', f'{path} is not a PNG'
-    return struct.unpack('>II', head[16:24])
+    width, height = struct.unpack('>II', head[16:24])
+    pixels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)  # the whole file decodes (not truncated)
+    assert pixels is not None and pixels.shape[:2] == (height, width), f'{path} does not decode'
+    return width, height
 
 
 def check_links(out: Path) -> tuple[list[str], list[str]]:
