@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
+import math
 import sys
+from typing import Any
 
 from mvg_ros.errors import MvgError
 
@@ -26,6 +29,21 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'eval-stereo': ('mvg_ros.core.stereo_eval_cli', 'disparity accuracy on Middlebury pairs for a preset'),
     'bench': ('mvg_ros.bench.cli', 'benchmarks: convert | synth | stereo (print ratios)'),
 }
+
+
+def json_text(value: Any) -> str:
+    """``value`` as strict JSON text (indent 2) for ``--json`` output: NaN and inf become null."""
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+
+    return json.dumps(clean(value), indent=2, allow_nan=False)
 
 
 def _usage() -> str:

@@ -322,3 +322,13 @@ def test_real_kitti_ground_truth_round_trip(tmp_path, capsys):
     _, mine = read_trajectory(out)
     _, theirs = read_trajectory(KITTI_POSES)
     assert np.allclose(mine, theirs, atol=2e-6)  # 7-digit source text
+
+
+def test_json_text_is_strict_json():
+    import json
+
+    from mvg_ros.cli import json_text
+
+    text = json_text({'a': [float('nan'), 1.5], 'b': (float('inf'), 2), 'c': {'d': -float('inf')}})
+    assert json.loads(text) == {'a': [None, 1.5], 'b': [None, 2], 'c': {'d': None}}
+    assert 'NaN' not in text and 'Infinity' not in text

@@ -16,7 +16,6 @@ log time - header stamp; numeric ``/diagnostics`` key/values (last, mean, max) p
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from collections import defaultdict
@@ -28,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mvg_ros.bag.io import BagMessage, bag_topics, deserialize, has_header, header_stamp_ns, read_messages
+from mvg_ros.cli import json_text
 from mvg_ros.core import metrics as M
 from mvg_ros.core.disparity_metrics import bad_pixel_pct, score_disparity
 from mvg_ros.errors import BagError, MvgError
@@ -433,17 +433,6 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def _json_clean(v: Any) -> Any:
-    """NaN / inf -> None (strict JSON), recursively."""
-    if isinstance(v, dict):
-        return {k: _json_clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_json_clean(x) for x in v]
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
-
-
 def _line(title: str, d: dict[str, Any], keys: Iterable[str]) -> str:
     return f'{title}: ' + ' '.join(f'{k}={_fmt(d[k])}' for k in keys if k in d)
 
@@ -523,7 +512,7 @@ def run(args: argparse.Namespace) -> int:
     report['skipped'] = skipped
     report['timing'] = evaluate_timing(bag, gt_path if gt_is_bag else None, progress=not args.no_progress)
     if args.json:
-        print(json.dumps(_json_clean(report), indent=2, allow_nan=False))
+        print(json_text(report))
         return 0
     if 'trajectory' in report:
         t = report['trajectory']

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import time
 from typing import Any
 
 import numpy as np
 
+from mvg_ros.cli import json_text
 from mvg_ros.core.disparity_metrics import score_disparity
 from mvg_ros.core.middlebury import MASKS, find_scenes, load_scene
 from mvg_ros.core.stereo import PRESETS, StereoMatcher, StereoParams
@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     if overrides:
         result['overrides'] = overrides
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(json_text(result))  # strict JSON: NaN (no estimate at all) as null
         return 0
     extra = ' ' + ' '.join(f'{k}={v}' for k, v in overrides.items()) if overrides else ''
     print(f'Middlebury v2 {args.dir}: preset {params.preset}{extra}; mask {args.mask}; '
