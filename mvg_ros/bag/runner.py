@@ -40,6 +40,7 @@ from typing import Any
 from mvg_ros.bag.io import BagWriter, bag_topics, deserialize, message_class, msgtype_of, read_messages
 from mvg_ros.errors import BagError
 from mvg_ros.ros.convert import ns_to_stamp
+from mvg_ros.topics import NAMESPACE
 
 __all__ = [
     'RunSummary',
@@ -408,7 +409,7 @@ class GraphRunner:
         nodes: Sequence[str],
         bag_types: Mapping[str, str],
         params_file: str | Path | None = None,
-        namespace: str = '/stereo',
+        namespace: str = NAMESPACE,
         remaps: Sequence[str] = (),
         extra_parameters: Mapping[str, Any] | None = None,
         delivery_timeout_s: float = 2.0,
@@ -549,7 +550,7 @@ def run_bag(
     out_bag: str | Path,
     nodes: str | Sequence[str],
     params_file: str | Path | None = None,
-    namespace: str = '/stereo',
+    namespace: str = NAMESPACE,
     remaps: Sequence[str] = (),
     progress: bool = True,
     extra_parameters: Mapping[str, Any] | None = None,
@@ -692,7 +693,7 @@ def play_live(
     rate: float = 1.0,
     record: Sequence[str] | None = None,
     params_file: str | Path | None = None,
-    namespace: str = '/stereo',
+    namespace: str = NAMESPACE,
     remaps: Sequence[str] = (),
     progress: bool = True,
     extra_parameters: Mapping[str, Any] | None = None,

@@ -12,6 +12,7 @@ import argparse
 import sys
 
 from mvg_ros.ros.up import DEFAULT_NODES
+from mvg_ros.topics import NAMESPACE
 
 __all__ = ['add_arguments', 'run']
 
@@ -26,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help=f'comma-separated registry names or module:Class (default {DEFAULT_NODES}; --live: none)',
     )
-    parser.add_argument('--namespace', default='/stereo', help='namespace of the nodes (default /stereo)')
+    parser.add_argument('--namespace', default=NAMESPACE, help='namespace of the nodes (default %(default)s)')
     parser.add_argument('--remap', action='append', default=[], metavar='FROM:=TO', help='topic remapping')
     parser.add_argument(
         '--exclude', action='append', default=[], metavar='TOPIC', help='node output topic not to record'

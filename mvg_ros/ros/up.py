@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from mvg_ros.errors import ParameterError
+from mvg_ros.topics import NAMESPACE
 
 __all__ = [
     'DEFAULT_NODES',
@@ -87,7 +88,7 @@ def _check_params_file(path: Path) -> Path:
 def create_nodes(
     names: Iterable[str],
     context: Any,
-    namespace: str = '/stereo',
+    namespace: str = NAMESPACE,
     params_file: str | Path | None = None,
     remaps: Sequence[str] = (),
     extra_parameters: Mapping[str, Any] | None = None,
@@ -119,7 +120,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `mvg-ros up`."""
     parser.add_argument('--nodes', default=DEFAULT_NODES, help=f'comma-separated (default {DEFAULT_NODES})')
     parser.add_argument('--params', metavar='FILE.yaml', help='ROS 2 parameter file for the nodes')
-    parser.add_argument('--namespace', default='/stereo', help='namespace of the nodes (default /stereo)')
+    parser.add_argument('--namespace', default=NAMESPACE, help='namespace of the nodes (default %(default)s)')
     parser.add_argument('--remap', action='append', default=[], metavar='FROM:=TO', help='topic remapping')
     parser.add_argument('--use-sim-time', action='store_true', help='nodes follow /clock')
     parser.add_argument('--threads', type=int, default=None, help='executor threads (default: CPU count)')
