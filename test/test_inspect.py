@@ -178,6 +178,7 @@ def test_report_files_clouds_and_error(full_bag: tuple[Path, dict], tmp_path: Pa
         assert not rrd.exists()
     else:
         assert rrd.is_file() and rrd.stat().st_size > 1000
+        assert rrd.read_bytes()[:4] == b'RRF2'  # a Rerun recording file, not an empty or partial one
     assert not list(tmp_path.glob('.*partial*')), 'temporary output left behind'
 
 
