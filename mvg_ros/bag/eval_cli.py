@@ -106,6 +106,13 @@ def _pose_T(pose: Any) -> np.ndarray:
     return M.T_from_quat((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
 
 
+def _estimate_topics(topics: dict[str, tuple[str, int]]) -> list[str]:
+    """Trajectory topics (Odometry / Path / PoseStamped) outside /ground_truth/: estimate candidates."""
+    return [
+        t for t, (ty, _) in topics.items() if ty in TRAJECTORY_TYPES and not t.startswith('/ground_truth/')
+    ]
+
+
 def find_trajectory_topic(bag: Path, topic: str | None) -> tuple[str, str]:
     """(topic, msgtype) of the estimate in `bag`; BagError naming what is there when none or several fit."""
     topics = bag_topics(bag)
@@ -117,9 +124,7 @@ def find_trajectory_topic(bag: Path, topic: str | None) -> tuple[str, str]:
                 f'{bag}: topic {topic} is {topics[topic][0]}, expected one of {", ".join(TRAJECTORY_TYPES)}'
             )
         return topic, topics[topic][0]
-    cands = [
-        t for t, (ty, _) in topics.items() if ty in TRAJECTORY_TYPES and not t.startswith('/ground_truth/')
-    ]
+    cands = _estimate_topics(topics)
     if len(cands) != 1:
         what = f'several ({", ".join(sorted(cands))}): give --topic' if cands else 'none'
         raise BagError(f'{bag}: trajectory topic (Odometry/Path/PoseStamped outside /ground_truth/): {what}')
@@ -470,9 +475,7 @@ def run(args: argparse.Namespace) -> int:
     if not tol_ns >= 0:
         raise MvgError(f'--tolerance-ms {args.tolerance_ms} must be >= 0')
     report: dict[str, Any] = {'bag': str(bag), 'ground_truth': str(gt_path)}
-    est_cands = [
-        t for t, (ty, _) in topics.items() if ty in TRAJECTORY_TYPES and not t.startswith('/ground_truth/')
-    ]
+    est_cands = _estimate_topics(topics)
     disp_topic = args.disparity_topic or DISPARITY
     if args.disparity_topic is not None and disp_topic not in topics:
         raise BagError(f'{bag}: topic {disp_topic} absent; bag has {", ".join(sorted(topics))}')
