@@ -359,15 +359,27 @@ def _weighted_median_pass(
     code = 0 means no estimate (weight 0); otherwise (disparity - offset) * 16 + 1. Keys pack
     code << 14 | weight so one integer sort orders codes and carries their weights.
     """
-    idx = centre[:, None] + (np.arange(-radius, radius + 1) * stride)[None, :]
-    taps = code[idx]
-    weights = weight_lut[np.abs(guide[idx] - guide[centre][:, None])]
-    weights[taps == 0] = 0
-    keys = np.sort((taps << _WEIGHT_BITS) | weights, axis=1)
-    csum = np.cumsum(keys & ((1 << _WEIGHT_BITS) - 1), axis=1, dtype=np.int32)
-    total = csum[:, -1]
-    k = np.count_nonzero(2 * csum < total[:, None], axis=1)
-    median = keys[np.arange(len(k)), k] >> _WEIGHT_BITS
+    # arrays are (taps, pixels) so numpy's inner loops run over the pixels, not over 2r+1 taps
+    idx = (np.arange(-radius, radius + 1) * stride)[:, None] + centre[None, :]
+    keys = code[idx]
+    diff = guide[idx]
+    diff -= guide[centre]
+    np.abs(diff, out=diff)
+    weights = weight_lut[diff]
+    weights[keys == 0] = 0
+    keys <<= _WEIGHT_BITS
+    keys |= weights
+    sorted_t = np.ascontiguousarray(keys.T)  # (pixels, taps): one contiguous sort per pixel
+    sorted_t.sort(axis=1)
+    keys = np.ascontiguousarray(sorted_t.T)
+    weights = keys & ((1 << _WEIGHT_BITS) - 1)
+    total = weights.sum(axis=0, dtype=np.int32)
+    running = np.zeros(len(centre), np.int32)
+    k = np.zeros(len(centre), np.intp)  # taps whose cumulative weight is below half the total
+    for row in weights:
+        running += row
+        k += 2 * running < total
+    median = keys[k, np.arange(len(centre))] >> _WEIGHT_BITS
     code[centre] = np.where(total > 0, median, code[centre])
 
 
