@@ -13,10 +13,18 @@ For 640x480 / 64 disparities and 1241x376 / 128 disparities (synthetic street fr
   ``disparity``; one pair in flight at a time, so each pair pays delivery, deserialisation,
   sync, matching, conversion, serialisation and publication in the node.
 
-Raw and node pairs alternate (so both see the same machine load); pairs/s are 1 / median time
-per pair. Each line gives pairs/s of both and ends with ``ratio=<node/raw>``. A last line times
-point-cloud creation (disparity -> xyz + rgb PointCloud2) for a 640x480 frame against the 5 ms
-goal (``ratio=<ms/goal>``).
+Raw and node pairs alternate on the same frames (so both see the same machine load), after
+three untimed warm-up steps; the node's input messages are stamped and serialised before timing
+(a driver's cost, not the node's). pairs/s are 1 / median time per pair. Each line gives
+pairs/s of both and ends with ``ratio=<node/raw>``. A last line times point-cloud creation
+(disparity -> xyz + rgb PointCloud2) for a 640x480 frame against the 5 ms goal
+(``ratio=<ms/goal>``).
+
+For the compatible preset a *transport floor* line times a passthrough node the same way: the
+same four inputs, QoS, OpenCV call and output message size, but no sync policy, calibration
+check, conversion or diagnostics (a prebuilt DisparityImage is published). Its ratio is the
+best any rclpy node can reach in this measurement; the gap to the disparity node's ratio is
+what our Python costs.
 """
 
 from __future__ import annotations
@@ -40,6 +48,7 @@ __all__ = ['add_arguments', 'run']
 CASES = ((640, 480, 64), (1241, 376, 128))
 PRESET_NAMES = ('compatible', 'accuracy')
 CLOUD_GOAL_MS = 5.0
+WARMUP = 3  # untimed raw / node steps before the timed ones
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,6 +59,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '--presets',
         default=','.join(PRESET_NAMES),
         help='comma-separated presets (default: compatible,accuracy)',
+    )
+    parser.add_argument(
+        '--no-floor',
+        dest='floor',
+        action='store_false',
+        help='skip the transport-floor lines (a passthrough node: the best ratio any node reaches here)',
     )
     parser.add_argument('--timeout', type=float, default=10.0, help='seconds to wait for one node output')
     parser.add_argument(
@@ -69,15 +84,21 @@ def _frames(width: int, height: int, count: int) -> tuple[Any, list[tuple[np.nda
 def _interleaved(
     raw_compute: Callable[[np.ndarray, np.ndarray], Any], rig: _NodeRig, frames: list[Any], pairs: int
 ) -> tuple[float, float]:
-    """(raw pairs/s, node pairs/s) from the medians of alternating raw / node pairs (same load)."""
-    raw_compute(*frames[0])  # warm-up
-    rig.one_pair(0)
+    """(raw pairs/s, node pairs/s) from the medians of alternating raw / node pairs (same load).
+
+    Both see the same frame in each step; WARMUP untimed steps first. The node's input
+    messages of every step are stamped and serialised before the timing starts.
+    """
+    payloads = [rig.payload(i) for i in range(WARMUP + pairs)]
+    for i in range(WARMUP):
+        raw_compute(*frames[i % len(frames)])
+        rig.one_pair(payloads[i])
     raw_s, node_s = [], []
-    for i in range(1, pairs + 1):
+    for i in range(WARMUP, WARMUP + pairs):
         t0 = time.perf_counter()
         raw_compute(*frames[i % len(frames)])
         t1 = time.perf_counter()
-        rig.one_pair(i)
+        rig.one_pair(payloads[i])
         t2 = time.perf_counter()
         raw_s.append(t1 - t0)
         node_s.append(t2 - t1)
@@ -98,11 +119,57 @@ def _isolated_dds() -> Any:
             os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = old
 
 
+def _passthrough_node(context: Any, params: StereoParams, width: int, height: int) -> Any:
+    """The transport floor: the disparity node's inputs, QoS and output, nothing but the OpenCV call.
+
+    It runs the same OpenCV call on the two images and publishes a prebuilt DisparityImage of the
+    frame size (no sync policy, no calibration check, no conversion, no diagnostics).
+    """
+    from functools import partial
+
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from stereo_msgs.msg import DisparityImage
+
+    from mvg_ros.ros import convert
+    from mvg_ros.ros.disparity_node import STEREO_INPUTS
+
+    class Passthrough(Node):
+        def __init__(self) -> None:
+            super().__init__('bench_passthrough', namespace='/bench', context=context)
+            self.matcher = StereoMatcher(params)
+            self.msg = convert.disparity_to_msg(
+                np.zeros((height, width), np.float32), 0, '', 1.0, 1.0, 0.0, float(params.max_disparity)
+            )
+            out_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)  # the node's default
+            self.pub = self.create_publisher(DisparityImage, 'disparity', out_qos)
+            in_qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)  # as the bench sets it
+            self.got: dict[int, Any] = {}
+            for i, (topic, msg_type) in enumerate(STEREO_INPUTS):
+                self.create_subscription(msg_type, topic, partial(self.on_input, i), in_qos)
+
+        def on_input(self, index: int, msg: Any) -> None:
+            self.got[index] = msg
+            if len(self.got) == len(STEREO_INPUTS):
+                left, right = self.got[0], self.got[1]
+                self.got = {}
+                self.matcher.compute_raw(convert.image_to_array(left), convert.image_to_array(right))
+                self.pub.publish(self.msg)
+
+    return Passthrough()
+
+
 class _NodeRig:
-    """A DisparityNode with a feeder and a sink in one private context."""
+    """A DisparityNode (or the passthrough floor node) with a feeder and a sink in one private context."""
 
     def __init__(
-        self, params: StereoParams, model: Any, frames: list[Any], timeout_s: float, executor: str = 'single'
+        self,
+        params: StereoParams,
+        model: Any,
+        frames: list[Any],
+        timeout_s: float,
+        executor: str = 'single',
+        passthrough: bool = False,
     ) -> None:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
@@ -124,8 +191,11 @@ class _NodeRig:
             Parameter('disparity_range', value=params.disparity_range),
             Parameter('input_qos_reliability', value='reliable'),
         ]
-        self.node = DisparityNode(context=self.context, namespace='/bench', parameter_overrides=overrides)
-        if self.node.params != params:
+        if passthrough:
+            self.node = _passthrough_node(self.context, params, model.left.width, model.left.height)
+        else:
+            self.node = DisparityNode(context=self.context, namespace='/bench', parameter_overrides=overrides)
+        if not passthrough and self.node.params != params:
             raise RuntimeError(f'bench: node parameters {self.node.params} differ from {params}')
         self.feeder = rclpy.create_node(
             'bench_feeder', namespace='/bench', context=self.context, start_parameter_services=False
@@ -167,19 +237,26 @@ class _NodeRig:
     def _on_disparity(self, msg: Any) -> None:
         self.received += 1
 
-    def one_pair(self, index: int) -> None:
-        """Publish pair `index` (stamped anew) and spin until its disparity arrives."""
-        want = self.received + 1
+    def payload(self, index: int) -> list[bytes]:
+        """The four serialised input messages of pair `index` (frame index % frames, own stamp)."""
         stamp_ns = 1_000_000_000 + index * 1_000_000
-        for pub, data in zip(self.pubs, self.messages[index % len(self.messages)], strict=True):
+        out = []
+        for data in self.messages[index % len(self.messages)]:
             # CDR: 4-byte encapsulation header, then header.stamp (int32 sec, uint32 nanosec)
             struct.pack_into('<iI', data, 4, stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
-            pub.publish(bytes(data))
+            out.append(bytes(data))
+        return out
+
+    def one_pair(self, payload: list[bytes]) -> None:
+        """Publish one pair (from :meth:`payload`) and spin until its disparity arrives."""
+        want = self.received + 1
+        for pub, data in zip(self.pubs, payload, strict=True):
+            pub.publish(data)
         deadline = time.monotonic() + self._timeout_s
         while self.received < want:
             self.executor.spin_once(timeout_sec=0.05)
             if time.monotonic() > deadline:
-                raise RuntimeError(f'bench: no disparity for pair {index} within {self._timeout_s} s')
+                raise RuntimeError(f'bench: no disparity within {self._timeout_s} s')
 
     def close(self) -> None:
         """Destroy the nodes and the context."""
@@ -250,6 +327,21 @@ def run(args: argparse.Namespace) -> int:
                 f'ratio={ratio:.3f}',
                 file=sys.stdout,
             )
+            if name == 'compatible' and args.floor:
+                rig = _NodeRig(params, model, frames, args.timeout, args.executor, passthrough=True)
+                try:
+                    floor_raw_pps, floor_pps = _interleaved(raw_compute, rig, frames, args.pairs)
+                finally:
+                    rig.close()
+                tqdm.write(
+                    f'transport floor {width}x{height}/{ndisp}: passthrough node {floor_pps:6.1f} pairs/s '
+                    f'(same inputs, OpenCV call and output size; no sync, checks or conversion), raw opencv '
+                    f'{floor_raw_pps:6.1f} pairs/s  case=floor width={width} height={height} '
+                    f'disparities={ndisp} executor={args.executor} node_pps={floor_pps:.2f} '
+                    f'raw_pps={floor_raw_pps:.2f} '
+                    f'ratio={floor_pps / floor_raw_pps:.3f}',
+                    file=sys.stdout,
+                )
             bar.update()
     bar.close()
     print(
