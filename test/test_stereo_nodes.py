@@ -350,6 +350,14 @@ def test_diagnostics_ok_for_a_good_bag(split_run):
         assert values['calibration'] == 'OK'
 
 
+def test_last_diagnostics_count_every_pair_of_the_bag(split_run, synth):
+    # the runner advances sim time past the last message, so the 1 Hz status covers the whole bag
+    last = node_statuses(split_run, '/stereo/disparity_node')[-1]
+    values = {kv.key: kv.value for kv in last.values}
+    assert int(values['pairs_matched']) == len(synth[1])
+    assert int(values['pairs_processed']) == len(synth[1])
+
+
 # ---------------------------------------------------------------------- calibration / bad input
 def _set(msg, field, index, value=None, scale=None):
     values = np.array(getattr(msg, field), dtype=np.float64)

@@ -529,6 +529,17 @@ class GraphRunner:
         except RuntimeError as exc:  # rclpy could not take (deserialise) the message
             raise BagError(f'{topic} at {stamp_ns} ns: message could not be delivered: {exc}') from exc
 
+    def advance_clock(self, stamp_ns: int) -> None:
+        """Publish /clock = stamp_ns with no message and run the graph until idle.
+
+        Timers due by then fire (e.g. a node's 1 Hz /diagnostics), so periodic outputs that
+        summarise the last messages are recorded too.
+        """
+        self.now_ns = stamp_ns
+        self._clock_pub.publish(self._clock_cls(clock=ns_to_stamp(stamp_ns)))
+        assert self.graph is not None
+        self.graph.drain()
+
     def unsubscribed(self) -> list[str]:
         """Fed topics that no node subscribes to (now)."""
         subscribed = {sub.topic_name for node in self._graph_nodes for sub in node.subscriptions}
@@ -558,13 +569,16 @@ def run_bag(
     storage: str = 'mcap',
     delivery_timeout_s: float = 2.0,
     exclude: Sequence[str] = (),
+    tail_s: float = 1.0,
 ) -> RunSummary:
     """Feed ``bag`` through ``nodes`` in lockstep with sim time; record their outputs in ``out_bag``.
 
     ``nodes``: registry names or ``module:Class`` (list or ``'a,b'``). ``remaps``: ``from:=to``.
     ``extra_parameters``: ``{name: value}`` given to every node (overrides ``params_file``).
     ``exclude``: node output topics not to record (e.g. ``/diagnostics``, whose processing times
-    are wall-clock measurements and so differ between runs).
+    are wall-clock measurements and so differ between runs). ``tail_s``: after the last message
+    the sim clock advances this many seconds more, so periodic outputs (the nodes' 1 Hz
+    /diagnostics) report the whole bag; 0 stops at the last message.
     The output bag is closed and readable after an error, SIGINT or SIGTERM (KeyboardInterrupt
     is re-raised after closing). Raises BagError / ParameterError on bad input.
     """
@@ -601,10 +615,14 @@ def run_bag(
                 total=total, unit='msg', desc='run', file=sys.stderr, disable=not progress, leave=False
             )
             if runner.fed:
+                last_ns = None
                 for msg in read_messages(bag, topics=sorted(runner.fed)):
                     runner.feed(msg.topic, msg.data, msg.stamp_ns)
                     summary.messages_in[msg.topic] = summary.messages_in.get(msg.topic, 0) + 1
                     bar.update()
+                    last_ns = msg.stamp_ns
+                if last_ns is not None and tail_s > 0:
+                    runner.advance_clock(last_ns + round(tail_s * 1e9))
         except KeyboardInterrupt:
             summary.interrupted = True
             raise

@@ -34,6 +34,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument('--overwrite', action='store_true', help='replace an existing output bag')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+    parser.add_argument(
+        '--linger',
+        type=float,
+        default=1.0,
+        help='seconds recorded after the last message (lockstep: sim time advanced so periodic '
+        'outputs such as /diagnostics cover the whole bag; --live: wall time); default 1.0',
+    )
     live = parser.add_argument_group('live mode')
     live.add_argument('--live', action='store_true', help='publish over DDS in real time (no lockstep)')
     live.add_argument('--rate', type=float, default=1.0, help='--live: playback rate factor (default 1.0)')
@@ -50,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1.0,
         help='--live: discovery seconds before playing (with --record: at most, until those are matched)',
     )
-    live.add_argument('--linger', type=float, default=1.0, help='--live: seconds recorded after the end')
+
 
 
 def run(args: argparse.Namespace) -> int:
@@ -79,6 +86,6 @@ def run(args: argparse.Namespace) -> int:
     else:
         if args.record or args.rate != 1.0:
             print('mvg-ros run: --rate/--record only apply with --live; ignored', file=sys.stderr)
-        summary = run_bag(args.bag, args.out, args.nodes or DEFAULT_NODES, **common)
+        summary = run_bag(args.bag, args.out, args.nodes or DEFAULT_NODES, tail_s=args.linger, **common)
     print(summary.format())
     return 0
