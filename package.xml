@@ -3,7 +3,7 @@
 <package format="3">
   <name>mvg_ros</name>
   <version>0.1.0</version>
-  <description>Stereo disparity, depth and point-cloud nodes (a superset of stereo_image_proc), stereo visual odometry and a GTSAM smart-factor backend, with bag replay, dataset converters, evaluation and headless reports.</description>
+  <description>Stereo disparity, depth and point-cloud nodes for ROS 2 Jazzy (a drop-in superset of stereo_image_proc), with a lockstep bag replay runner, a synthetic stereo world with exact ground truth, dataset converters (KITTI, EuRoC, Middlebury), evaluation and headless reports.</description>
   <maintainer email="mvg_ros@example.com">mvg_ros developers</maintainer>
   <license>Apache-2.0</license>
 
