@@ -27,6 +27,7 @@ from std_msgs.msg import Header
 from stereo_msgs.msg import DisparityImage
 
 from mvg_ros.core.camera import CameraModel, StereoCameraModel
+from mvg_ros.core.metrics import T_from_quat, quat_from_R
 from mvg_ros.core.stereo import fixed_to_px
 from mvg_ros.errors import CalibrationError, ConversionError
 
@@ -583,37 +584,6 @@ def msg_to_disparity(msg: DisparityImage, topic: str = '') -> tuple[np.ndarray, 
 
 
 # ---------------------------------------------------------------------------------------- Odometry
-def _quat_xyzw_from_rotation(R: np.ndarray) -> tuple[float, float, float, float]:  # noqa: N803
-    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix (Shepperd's method)."""
-    m = R
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s)
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = (0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = ((m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
-    else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s)
-    v = np.array(q, dtype=np.float64)
-    v /= np.linalg.norm(v)
-    if v[3] < 0:
-        v = -v
-    return float(v[0]), float(v[1]), float(v[2]), float(v[3])
-
-
-def _rotation_from_quat_xyzw(x: float, y: float, z: float, w: float) -> np.ndarray:
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def pose_to_odometry(
     T_odom_cam: npt.ArrayLike,  # noqa: N803
     stamp_ns: int,
@@ -637,7 +607,7 @@ def pose_to_odometry(
             f'det R = {np.linalg.det(R):.6g}, last row {T[3].tolist()})'
         )
     msg = Odometry(header=make_header(stamp_ns, frame_id), child_frame_id=child_frame_id)
-    qx, qy, qz, qw = _quat_xyzw_from_rotation(R)
+    qx, qy, qz, qw = (float(v) for v in quat_from_R(R))
     pose = Pose()
     pose.position.x, pose.position.y, pose.position.z = (float(v) for v in T[:3, 3])
     pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = qx, qy, qz, qw
@@ -658,7 +628,4 @@ def odometry_to_pose(msg: Odometry, topic: str = '') -> tuple[int, np.ndarray]:
     pos = np.array([p.x, p.y, p.z], dtype=np.float64)
     if not np.isfinite(pos).all():
         raise ConversionError(f'{_where(topic)}field pose.pose.position = {pos.tolist()} is not finite')
-    T = np.eye(4)
-    T[:3, :3] = _rotation_from_quat_xyzw(*(quat / norm))
-    T[:3, 3] = pos
-    return stamp_to_ns(msg.header.stamp), T
+    return stamp_to_ns(msg.header.stamp), T_from_quat(pos, quat)
