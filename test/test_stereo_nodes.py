@@ -770,3 +770,14 @@ def test_calibration_recovers_when_a_good_camera_info_arrives(synth, tmp_path):
     assert stamps == sorted(synth[1])[1:]
     levels = [status_level(s) for s in node_statuses(out, '/stereo/disparity_node')]
     assert ERROR in levels and levels[-1] == 0  # reported, then OK again with the good camera_info
+
+
+def test_replay_through_the_stereo_nodes_is_byte_identical(synth, tmp_path):
+    # /diagnostics carries wall-clock processing times; every other output must be reproducible
+    outs = []
+    for run in ('a', 'b'):
+        out = tmp_path / run / 'out'
+        run_bag(synth[0], out, ['disparity', 'point_cloud'], remaps=[CLOUD_REMAP], progress=False,
+                exclude=['/diagnostics'])
+        outs.append(sorted(p.read_bytes() for p in out.iterdir()))
+    assert outs[0] == outs[1]
