@@ -21,7 +21,7 @@ from rclpy.parameter import Parameter
 from mvg_ros.bag.io import BagWriter, deserialize, read_messages
 from mvg_ros.bag.runner import run_bag
 from mvg_ros.bag.synth_bag import write_bag
-from mvg_ros.core.stereo import PRESETS, StereoParams, valid_window
+from mvg_ros.core.stereo import PRESETS, StereoParams, colorize_disparity, valid_window
 from mvg_ros.core.synth import SynthConfig
 from mvg_ros.errors import ParameterError
 from mvg_ros.ros import convert, disparity_node, point_cloud_node, stereo_node
@@ -342,6 +342,58 @@ def test_stereo_node_equals_disparity_plus_point_cloud(split_run, combined_run):
             assert ma == mb, topic
 
 
+def test_disparity_image_is_the_colour_map_of_the_disparity(split_run):
+    # the bgr8 view: OpenCV's TURBO map of [min_disparity, max_disparity], black where invalid
+    disparities = {convert.stamp_to_ns(m.header.stamp): m for _, m in split_run['/stereo/disparity']}
+    assert len(split_run['/stereo/disparity/image']) == len(disparities) == SYNTH.frames
+    for _, msg in split_run['/stereo/disparity/image']:
+        stamp_ns = convert.stamp_to_ns(msg.header.stamp)
+        assert (msg.encoding, msg.width, msg.height) == ('bgr8', W, H)
+        assert msg.header == disparities[stamp_ns].header
+        disparity_px, meta = convert.msg_to_disparity(disparities[stamp_ns])
+        bgr = convert.image_to_array(msg)
+        want = colorize_disparity(disparity_px, meta.min_disparity, meta.max_disparity)
+        np.testing.assert_array_equal(bgr, want)
+        invalid = ~np.isfinite(disparity_px)
+        assert invalid.any() and not bgr[invalid].any()  # invalid pixels black
+        assert bgr[~invalid].any(axis=-1).all()  # every valid pixel coloured (TURBO has no black)
+
+
+def test_accuracy_preset_through_the_node_is_dense_over_the_full_width(synth, tmp_path):
+    # accuracy preset switched on with one parameter: on textured pixels of the *whole* image
+    # (compatible leaves the left min+range columns empty: ~25 % missing there), bad-1 with missing
+    # counted bad <= 1 % (measured ~0.04 %) and every pixel has an estimate (hole filling)
+    _, frames, _ = synth
+    out = replay(synth[0], tmp_path / 'out', ['disparity'], extra_parameters={'preset': 'accuracy'})
+    assert len(out['/stereo/disparity']) == SYNTH.frames
+    for _, msg in out['/stereo/disparity']:
+        frame = frames[convert.stamp_to_ns(msg.header.stamp)]
+        disparity_px, _ = convert.msg_to_disparity(msg)
+        mask = textured(frame, (0, 0, W, H))
+        err = np.abs(disparity_px - frame.disparity_px)[mask]
+        assert np.isfinite(err).all()
+        assert (err > 1.0).mean() <= 0.01
+
+
+def test_cloud_without_padding_or_colour_keeps_the_points(synth, split_run, tmp_path):
+    # avoid_point_cloud_padding:=true, use_color:=false -> packed x, y, z (12 bytes), same points
+    out = replay(
+        synth[0],
+        tmp_path / 'out',
+        ['disparity', 'point_cloud'],
+        remaps=[CLOUD_REMAP],
+        extra_parameters={'avoid_point_cloud_padding': True, 'use_color': False},
+    )
+    assert len(out['/stereo/points2']) == SYNTH.frames
+    for (_, msg), (_, ref) in zip(out['/stereo/points2'], split_run['/stereo/points2'], strict=True):
+        assert (msg.height, msg.width, msg.point_step, msg.row_step) == (H, W, 12, 12 * W)
+        assert [(f.name, f.offset) for f in msg.fields] == [('x', 0), ('y', 4), ('z', 8)]
+        assert msg.header == ref.header
+        xyz, rgb = convert.cloud_to_points(msg)
+        assert rgb is None
+        np.testing.assert_array_equal(xyz, convert.cloud_to_points(ref)[0])
+
+
 def test_diagnostics_ok_for_a_good_bag(split_run):
     for name in ('/stereo/disparity_node', '/stereo/point_cloud_node'):
         last = node_statuses(split_run, name)[-1]
@@ -352,10 +404,16 @@ def test_diagnostics_ok_for_a_good_bag(split_run):
 
 def test_last_diagnostics_count_every_pair_of_the_bag(split_run, synth):
     # the runner advances sim time past the last message, so the 1 Hz status covers the whole bag
-    last = node_statuses(split_run, '/stereo/disparity_node')[-1]
-    values = {kv.key: kv.value for kv in last.values}
-    assert int(values['pairs_matched']) == len(synth[1])
-    assert int(values['pairs_processed']) == len(synth[1])
+    for name in ('/stereo/disparity_node', '/stereo/point_cloud_node'):
+        last = node_statuses(split_run, name)[-1]
+        values = {kv.key: kv.value for kv in last.values}
+        assert int(values['pairs_matched']) == len(synth[1]), name
+        assert int(values['pairs_processed']) == len(synth[1]), name
+        assert values['messages_dropped'] == '0' and values['messages_bad'] == '0', name
+        # wall-clock processing time of the last pair: a positive finite number of milliseconds
+        assert 0.0 < float(values['last_processing_ms']) < 60_000.0, name
+        # pairs per second of sim time: positive, never above the bag's 10 Hz input rate
+        assert 0.0 < float(values['rate_hz']) <= SYNTH.rate_hz, name
 
 
 # ---------------------------------------------------------------------- calibration / bad input
@@ -502,6 +560,15 @@ def test_sync_warning_gives_stamp_offsets_and_the_parameter_to_change(offset_bag
     assert '/stereo/disparity' not in out
     warnings = [s for s in node_statuses(out, '/stereo/disparity_node') if 'sync:' in s.message]
     assert warnings and all(status_level(s) == WARN for s in warnings)
+    # not before 5 s (sync_warn_after_s default) of sim time without a synchronised set
+    first_ns = min(m.stamp_ns for m in read_messages(offset_bag))
+    warned_ns = [
+        log_ns
+        for log_ns, arr in out['/diagnostics']
+        for s in arr.status
+        if s.name == '/stereo/disparity_node' and 'sync:' in s.message
+    ]
+    assert min(warned_ns) - first_ns >= 5_000_000_000
     text = warnings[-1].message
     assert 'no synchronised input set for' in text
     assert 'left/image_rect and right/image_rect stamps differ by 3.0 ms' in text
