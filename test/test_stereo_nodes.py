@@ -188,6 +188,23 @@ def test_bad_runtime_value_is_rejected_with_reason_and_old_value_stays(disparity
     assert disparity.params == before and disparity.matcher.params == before
 
 
+def test_disparity_node_declares_stereo_image_proc_descriptors(disparity):
+    # the node's own ParameterDescriptors: stereo_image_proc's defaults, ranges and steps, a
+    # description each; algorithm parameters changeable, sync/QoS parameters read-only
+    from test_stereo_core import SIP_DEFAULTS
+
+    for name, (default, low, high, step) in SIP_DEFAULTS.items():
+        desc = disparity.describe_parameter(name)
+        value = disparity.get_parameter(name).value
+        assert value == default and type(value) is type(default), name
+        assert desc.description and not desc.read_only, name
+        (r,) = desc.integer_range if isinstance(default, int) else desc.floating_point_range
+        assert (r.from_value, r.to_value, r.step) == (low, high, step), name
+    sync = ('queue_size', 'approximate_sync', 'approximate_sync_tolerance_seconds', 'use_system_default_qos')
+    for name in sync:
+        assert disparity.describe_parameter(name).read_only, name
+
+
 def test_runtime_change_rebuilds_matcher_and_preset_applies_its_values(disparity):
     result = disparity.set_parameters([Parameter('correlation_window_size', value=21)])[0]
     assert result.successful, result.reason
