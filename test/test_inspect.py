@@ -165,6 +165,7 @@ def test_report_files_clouds_and_error(full_bag: tuple[Path, dict], tmp_path: Pa
     # default frames: 4 evenly spaced of 8 -> indices 0, 2, 5, 7; one PLY per chosen cloud, in that order
     plys = sorted(n for n in links if n.endswith('.ply'))
     assert len(plys) == 4
+    assert {n[: -len('.ply')] + '.png' for n in plys} <= set(images)  # each chosen cloud rendered too
     for name, index in zip(plys, (0, 2, 5, 7), strict=True):
         xyz, rgb = read_ply(out / name)
         want_xyz, want_rgb = cloud_points(index)
