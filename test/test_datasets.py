@@ -372,6 +372,8 @@ def test_kitti_bad_inputs(tmp_path, capsys):
     calib = (seq / 'calib.txt').read_text()
     (seq / 'calib.txt').write_text('\n'.join(ln for ln in calib.splitlines() if not ln.startswith('P1')))
     assert 'calib.txt: no P1 line' in bad(capsys, 'kitti', seq, out)
+    (seq / 'calib.txt').write_text('\n'.join(ln for ln in calib.splitlines() if not ln.startswith('P0')))
+    assert 'calib.txt: no P0 line' in bad(capsys, 'kitti', seq, out)
     (seq / 'calib.txt').write_text(calib)
     poses = tmp_path / 'k' / 'poses' / '07.txt'
     lines = poses.read_text().splitlines()
