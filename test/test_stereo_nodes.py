@@ -865,3 +865,37 @@ def test_replay_through_the_stereo_nodes_is_byte_identical(synth, tmp_path):
                 exclude=['/diagnostics'])
         outs.append(sorted(p.read_bytes() for p in out.iterdir()))
     assert outs[0] == outs[1]
+
+
+def test_bench_stereo_prints_every_case_with_a_ratio(capsys):
+    # format only (no timing asserted on a shared machine): both sizes, both presets (accuracy
+    # lines say so), node vs raw pairs/s with ratio=<float> at the end, the point-cloud line
+    import argparse
+    import re
+
+    from mvg_ros.bench import stereo as bench
+
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    assert bench.run(parser.parse_args(['--pairs', '1', '--frames', '1', '--no-floor'])) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    cases = [ln for ln in lines if ln.startswith('disparity ')]
+    got = [
+        (m.group(1), m.group(2), m.group(3))
+        for m in (re.search(r'preset=(\w+) width=(\d+) height=\d+ disparities=(\d+) ', ln) for ln in cases)
+    ]
+    assert got == [
+        ('compatible', '640', '64'),
+        ('accuracy', '640', '64'),
+        ('compatible', '1241', '128'),
+        ('accuracy', '1241', '128'),
+    ]
+    for line in cases:
+        assert ('accuracy' in line.split(':')[0]) == ('preset=accuracy' in line), line
+        m = re.search(r' node_pps=(\d+\.\d+) raw_pps=(\d+\.\d+) raw=\w+ ratio=(\d+\.\d+)$', line)
+        assert m, line
+        node, raw, ratio = (float(g) for g in m.groups())
+        rounding = node / raw * (0.005 / node + 0.005 / raw) + 0.0005  # of the printed decimals
+        assert abs(ratio - node / raw) <= rounding, line
+    (cloud,) = [ln for ln in lines if ln.startswith('point cloud 640x480')]
+    assert re.search(r' ms=\d+\.\d+ xyz_ms=\d+\.\d+ goal_ms=5\.0 ratio=\d+\.\d+$', cloud), cloud

@@ -408,6 +408,27 @@ def test_synth_refuses_to_overwrite(tmp_path, capsys):
     assert (out / 'bag.mcap').read_bytes() == before
 
 
+def test_bench_synth_prints_one_line_per_scene_ending_in_ratio(capsys):
+    # format only (no timing asserted on a shared machine): a 640x480 stereo frame with ground
+    # truth per scene, then a summary line; each line human-readable, key=value pairs at its end
+    import argparse
+    import re
+
+    from mvg_ros.bench import synth as bench
+
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    assert bench.run(parser.parse_args(['--repeat', '1'])) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == len(synth.SCENES) + 1
+    for scene, line in zip(synth.SCENES, lines, strict=False):
+        assert line.startswith(f'synth {scene} 640x480 mono8: ') and f' scene={scene} ' in line, line
+    assert lines[-1].startswith('synth all scenes: slowest ')
+    for line in lines:
+        m = re.search(r' ms=(\d+\.\d+) .* ratio=(\d+\.\d+)( ratio_numpy=\d+\.\d+)?$', line)
+        assert m and float(m.group(1)) > 0 and float(m.group(2)) > 0, line
+
+
 # ------------------------------------------------------------------------------ sample bags
 
 
