@@ -70,6 +70,7 @@ class RunSummary:
     messages_in: dict[str, int] = field(default_factory=dict)  # bag topic -> messages fed
     skipped: dict[str, int] = field(default_factory=dict)  # bag topic not fed (no rclpy class) -> count
     unsubscribed: list[str] = field(default_factory=list)  # fed topics no node subscribed to
+    missing: list[str] = field(default_factory=list)  # topics nodes subscribe to that nothing publishes
     messages_out: dict[str, int] = field(default_factory=dict)  # recorded topic -> messages
     lost: dict[str, int] = field(default_factory=dict)  # subscribed topic -> publications never received
     wall_s: float = 0.0
@@ -94,6 +95,10 @@ class RunSummary:
         lines += [f'       {topic:<40} {n}' for topic, n in sorted(self.messages_in.items())]
         if self.unsubscribed:
             lines.append(f'  no node subscribed to: {", ".join(sorted(self.unsubscribed))}')
+        if self.missing:
+            lines.append(
+                f'  not in the bag, nothing published (check topic names, --remap): {", ".join(self.missing)}'
+            )
         if self.skipped:
             lines.append(f'  not fed (no rclpy message class): {sum(self.skipped.values())} messages')
             lines += [f'       {topic:<40} {n}' for topic, n in sorted(self.skipped.items())]
@@ -545,6 +550,12 @@ class GraphRunner:
         subscribed = {sub.topic_name for node in self._graph_nodes for sub in node.subscriptions}
         return sorted(t for t in self.fed if t not in subscribed)
 
+    def missing(self) -> list[str]:
+        """Topics the nodes subscribe to that neither the bag nor any node publishes (now)."""
+        published = set(self.fed) | {pub.topic_name for node in self._graph_nodes for pub in node.publishers}
+        subscribed = {sub.topic_name for node in self._graph_nodes for sub in node.subscriptions}
+        return sorted(subscribed - published - {CLOCK_TOPIC, '/parameter_events'})
+
     def close(self) -> None:
         """Destroy every node and shut the context down (idempotent)."""
         if self.graph is not None:
@@ -633,6 +644,7 @@ def run_bag(
                 summary.lost = dict(runner.graph.lost) if runner.graph is not None else {}
                 if runner.graph is not None:
                     summary.unsubscribed = runner.unsubscribed()
+                    summary.missing = runner.missing()
                 runner.close()
             summary.messages_out = dict(writer.counts)
             summary.wall_s = time.monotonic() - start
