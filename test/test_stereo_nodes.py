@@ -453,16 +453,44 @@ def _frame_id(msg):
     msg.header.frame_id = 'some_other_frame'
 
 
+# (edit, expected text): each names the values (fx 224, baseline 0.12 m, 320x240 in the bag)
 CALIBRATION_ERRORS = {
-    'zero_baseline': (_edit_info('right', lambda m: _set(m, 'p', 3, 0.0)), 'zero baseline'),
-    'negative_baseline': (_edit_info('right', lambda m: _set(m, 'p', 3, scale=-1.0)), 'negative baseline'),
-    'left_P03_nonzero': (_edit_info('left', lambda m: _set(m, 'p', 3, -12.5)), 'left P[0,3] = -12.5'),
-    'size_mismatch': (_edit_info('right', lambda m: setattr(m, 'width', W + 10)), 'size mismatch'),
-    'fx_mismatch': (_edit_info('right', lambda m: _set(m, 'p', [0, 3], scale=1.05)), 'fx differs'),
-    'fy_mismatch': (_edit_info('right', lambda m: _set(m, 'p', 5, scale=1.05)), 'fy differs'),
-    'cy_mismatch': (_edit_info('right', lambda m: _set(m, 'p', 6, value=H / 2 + 7)), 'cy differs'),
-    'frame_id_mismatch': (_edit_info('left', _frame_id), 'frame_id mismatch'),
-    'nan_in_K': (_edit_info('right', lambda m: _set(m, 'k', 0, float('nan'))), 'k[0] = nan is not finite'),
+    'zero_baseline': (
+        _edit_info('right', lambda m: _set(m, 'p', 3, 0.0)),
+        'zero baseline: right P[0,3] = 0.0 (fx = 224.0) gives 0 m',
+    ),
+    'negative_baseline': (
+        _edit_info('right', lambda m: _set(m, 'p', 3, scale=-1.0)),
+        'negative baseline -0.12 m: right P[0,3] = 26.88',
+    ),
+    'left_P03_nonzero': (
+        _edit_info('left', lambda m: _set(m, 'p', 3, -12.5)),
+        'left P[0,3] = -12.5 must be 0',
+    ),
+    'size_mismatch': (
+        _edit_info('right', lambda m: setattr(m, 'width', W + 10)),
+        'size mismatch: left 320x240 != right 330x240',
+    ),
+    'fx_mismatch': (
+        _edit_info('right', lambda m: _set(m, 'p', [0, 3], scale=1.05)),
+        'fx differs between the projections: left P 224.0 != right P 235.2',
+    ),
+    'fy_mismatch': (
+        _edit_info('right', lambda m: _set(m, 'p', 5, scale=1.05)),
+        'fy differs between the projections: left P 224.0 != right P 235.2',
+    ),
+    'cy_mismatch': (
+        _edit_info('right', lambda m: _set(m, 'p', 6, value=H / 2 + 7)),
+        'cy differs between the projections: left P 119.5 != right P 127.0',
+    ),
+    'frame_id_mismatch': (
+        _edit_info('left', _frame_id),
+        "frame_id mismatch: left image 'stereo_left_optical' != left camera_info 'some_other_frame'",
+    ),
+    'nan_in_K': (
+        _edit_info('right', lambda m: _set(m, 'k', 0, float('nan'))),
+        '/stereo/right/camera_info: right camera_info: field k[0] = nan is not finite',
+    ),
 }
 
 
