@@ -171,10 +171,15 @@ def check_kitti_bag(bag: Path, seq: Path, poses_file: Path, n: int, fx: float, b
     assert odom[-1].pose.pose.position.x == pytest.approx(src_poses[-1][2, 3], abs=1e-6)
 
 
-def test_kitti_generated(tmp_path):
+def test_kitti_generated(tmp_path, capsys):
     seq = make_kitti(tmp_path / 'kitti', colour=True)
     out = tmp_path / 'kitti_bag'
-    assert convert('kitti', seq, out, '--colour') == 0
+    assert main(['convert', 'kitti', str(seq), str(out), '--colour']) == 0  # with the progress bar
+    captured = capsys.readouterr()
+    assert '6/6' in captured.err  # the progress bar (stderr) reached every frame
+    summary = captured.out.strip().splitlines()[-1]  # ends with one summary line
+    assert summary.startswith(f'convert kitti: 6 frames -> {out} ') and ' frames=6 ' in summary
+    assert ' /stereo/left/image_rect=6 ' in summary and ' /ground_truth/odom=6 ' in summary
     check_kitti_bag(out, seq, tmp_path / 'kitti' / 'poses' / '07.txt', 6, FX, BASELINE)
     # colour pair from P2/P3, made relative to the left colour camera
     cl = messages(out, '/stereo_color/left/camera_info')[0]
