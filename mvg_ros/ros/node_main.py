@@ -3,8 +3,8 @@
 :func:`spin_node` keeps DDS on loopback unless the user chose otherwise, initialises rclpy with
 its SIGINT *and* SIGTERM handlers (both shut the context down, so ``spin`` ends), builds the node,
 spins it, and always destroys the node and shuts rclpy down (GUIDE §2.8). A node that cannot be
-built because of bad input (an MvgError, e.g. a parameter out of range) prints one line and the
-process exits 1.
+built because of bad input (an MvgError, e.g. a parameter out of range) or whose ``--ros-args``
+rclpy refuses (e.g. an unreadable ``--params-file``) prints one line and the process exits 1.
 """
 
 from __future__ import annotations
@@ -28,8 +28,15 @@ def spin_node(node_cls: Any, args: list[str] | None = None, **node_kwargs: Any) 
     ``args`` is the full argv (``sys.argv`` when None), so ``--ros-args -p x:=1 -r a:=b
     --params-file f.yaml`` work as with any ROS node; ``node_kwargs`` go to the node class.
     """
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
     default_to_loopback()
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.ALL)
+    name = getattr(node_cls, '__name__', str(node_cls))
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.ALL)
+    except _rclpy.RCLError as exc:  # bad --ros-args, e.g. a --params-file that cannot be read
+        print(f'{name}: error: {exc}', file=sys.stderr)
+        raise SystemExit(1) from exc
     node = None
     try:
         node = node_cls(**node_kwargs)
@@ -37,7 +44,6 @@ def spin_node(node_cls: Any, args: list[str] | None = None, **node_kwargs: Any) 
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except MvgError as exc:
-        name = getattr(node_cls, '__name__', str(node_cls))
         print(f'{name}: error: {exc}', file=sys.stderr)
         raise SystemExit(1) from exc
     finally:
