@@ -281,6 +281,8 @@ def _convert_middlebury(args: argparse.Namespace) -> tuple[BagWriter, int]:
     scenes = find_scenes(args.src)
     if not args.baseline_m > 0:
         raise DatasetError(f'--baseline-m {args.baseline_m} must be > 0')
+    if args.fx is not None and not args.fx > 0:
+        raise DatasetError(f'--fx {args.fx} must be > 0')
     writer = BagWriter(args.out, keep_partial=False, overwrite=args.overwrite)
     with writer:
         for k, scene_dir in enumerate(
@@ -342,6 +344,8 @@ def run(args: argparse.Namespace) -> int:
         seq = load_kitti(args.src, args.poses)
         clip = False
     else:
+        if not (0.0 <= args.alpha <= 1.0 or args.alpha == -1.0):  # cv2.stereoRectify's accepted values
+            raise DatasetError(f'--alpha {args.alpha}: must be in 0..1 (or -1, OpenCV default scaling)')
         seq = load_euroc(args.src, args.alpha)
         clip = not args.all_samples
     writer = _convert_sequence(args, seq, clip)
