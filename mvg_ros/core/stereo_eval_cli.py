@@ -31,7 +31,9 @@ _KEYS = ('bad1_pct', 'bad2_pct', 'epe_px', 'density_pct')
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `mvg-ros eval-stereo`."""
     parser.add_argument('dir', help='Middlebury v2 folder (scene folders with imL.png ...) or one scene')
-    parser.add_argument('--preset', default='accuracy', choices=sorted(PRESETS), help='parameter preset')
+    parser.add_argument(
+        '--preset', default='accuracy', choices=sorted(PRESETS), help='parameter preset (default %(default)s)'
+    )
     parser.add_argument(
         '--set', dest='overrides', action='append', default=[], metavar='FIELD=VALUE',
         help='override one StereoParams field after the preset, e.g. --set stereo_algorithm=1 (repeatable)',
