@@ -393,14 +393,13 @@ def test_accuracy_preset_through_the_node_is_dense_over_the_full_width(synth, tm
 
 
 def test_cloud_without_padding_or_colour_keeps_the_points(synth, split_run, tmp_path):
-    # avoid_point_cloud_padding:=true, use_color:=false -> packed x, y, z (12 bytes), same points
-    out = replay(
-        synth[0],
-        tmp_path / 'out',
-        ['disparity', 'point_cloud'],
-        remaps=[CLOUD_REMAP],
-        extra_parameters={'avoid_point_cloud_padding': True, 'use_color': False},
-    )
+    # avoid_point_cloud_padding:=true, use_color:=false -> packed x, y, z (12 bytes), same points;
+    # stereo_node with the same two parameters publishes the same clouds
+    params = {'avoid_point_cloud_padding': True, 'use_color': False}
+    nodes = ['disparity', 'point_cloud']
+    out = replay(synth[0], tmp_path / 'out', nodes, remaps=[CLOUD_REMAP], extra_parameters=params)
+    combined = replay(synth[0], tmp_path / 'combined', ['stereo'], extra_parameters=params)
+    assert [m for _, m in combined['/stereo/points2']] == [m for _, m in out['/stereo/points2']]
     assert len(out['/stereo/points2']) == SYNTH.frames
     for (_, msg), (_, ref) in zip(out['/stereo/points2'], split_run['/stereo/points2'], strict=True):
         assert (msg.height, msg.width, msg.point_step, msg.row_step) == (H, W, 12, 12 * W)
