@@ -446,6 +446,11 @@ def _readme_commands() -> dict[str, list[str]]:
 def test_sample_bags_listed_and_small():
     commands = _readme_commands()
     assert len(commands) >= 2
+    options = {name: dict(zip(argv[1::2], argv[2::2], strict=False)) for name, argv in commands.items()}
+    trajectories = {o['--trajectory'] for o in options.values()}
+    assert 'straight' in trajectories and 'handheld' in trajectories  # handheld: turns + hand rotation
+    for name, o in options.items():  # small: 60-150 frames at 10-20 Hz
+        assert 60 <= int(o['--frames']) <= 150 and 10 <= float(o['--rate']) <= 20, name
     total = 0
     for name in commands:
         bag = REPO / 'bags' / name
