@@ -714,6 +714,21 @@ def test_qos_defaults_and_overrides(context):
     try:
         sub = next(s for s in node.subscriptions if s.topic_name == '/left/image_rect')
         assert (sub.qos_profile.reliability, sub.qos_profile.depth) == (ReliabilityPolicy.RELIABLE, 2)
+        pub = next(p for p in node.publishers if p.topic_name == '/disparity')
+        assert (pub.qos_profile.reliability, pub.qos_profile.history) == (
+            ReliabilityPolicy.BEST_EFFORT,
+            HistoryPolicy.KEEP_ALL,
+        )
+    finally:
+        node.destroy_node()
+    other = [Parameter('input_qos_history', value='keep_all'), Parameter('output_qos_depth', value=3)]
+    node = disparity_node.DisparityNode(context=context, parameter_overrides=other)
+    try:
+        for sub in (s for s in node.subscriptions if s.topic_name != '/parameter_events'):
+            assert sub.qos_profile.history == HistoryPolicy.KEEP_ALL, sub.topic_name
+        for topic in ('/disparity', '/depth', '/disparity/image'):
+            pub = next(p for p in node.publishers if p.topic_name == topic)
+            assert (pub.qos_profile.depth, pub.qos_profile.history) == (3, HistoryPolicy.KEEP_LAST), topic
     finally:
         node.destroy_node()
     node = disparity_node.DisparityNode(  # stereo_image_proc's switch wins over input_qos_*
