@@ -172,6 +172,8 @@ def run(args: argparse.Namespace) -> int:
     for name in names:  # bad names / files fail before any DDS participant exists
         load_node_class(name)
     node_cli_args(args.params, args.remap)
+    if args.threads is not None and args.threads < 1:
+        raise ParameterError(f'--threads {args.threads}: must be >= 1')
     default_to_loopback()
     with stop_on_signals() as stop:
         context = rclpy.Context()
