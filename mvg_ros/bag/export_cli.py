@@ -54,6 +54,9 @@ def run(args: argparse.Namespace) -> int:
     """Export the trajectory; print one summary line."""
     if args.times is not None and args.format != 'kitti':
         raise MvgError('--times is only for --format kitti (TUM files carry their stamps)')
+    for option, path in (('--out', args.out), ('--times', args.times)):
+        if path is not None and path.is_dir():
+            raise MvgError(f'{option} {path}: is a directory; give a file name')
     topic, msgtype = find_trajectory_topic(args.bag, args.topic)
     stamps, T, frame, child = read_trajectory_topic(args.bag, topic, msgtype)
     if args.format == 'tum':
