@@ -11,6 +11,7 @@ import subprocess
 import textwrap
 
 import numpy as np
+import pytest
 from netns import popen_in_netns, python_cmd, run_in_netns
 from test_runner import HEADER_OFFSET_NS, NODE, PERIOD_NS, T0_NS, _pixels, _stamp_ns, make_bag, outputs
 
@@ -132,3 +133,43 @@ def test_up_stops_cleanly_on_sigint(tmp_path):
             proc.kill()
             proc.wait()
     assert proc.returncode == 0 and 'mvg-ros up: stopped' in err, err
+
+
+@pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+def test_live_run_signal_leaves_readable_bag(tmp_path, signum):
+    # `mvg-ros run --live` records what its in-process node publishes; a signal mid-run ends it
+    # with exit 130 and a closed, readable bag holding every relayed message intact
+    n = 200
+    bag = make_bag(tmp_path / 'in', n=n)
+    params = tmp_path / 'announce.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    announce: true\n')
+    out = tmp_path / 'out'
+    cmd = python_cmd('-m', 'mvg_ros.cli', 'run', str(bag), '--live', '--out', str(out), '--nodes', NODE)
+    proc = popen_in_netns(
+        [*cmd, '--params', str(params), '--rate', '1', '--no-progress'],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        for line in proc.stdout:  # until the node has relayed a few images
+            if line.startswith('handled 5'):
+                break
+        else:
+            pytest.fail(f'live run ended early: {proc.wait()} {proc.stderr.read()}')
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130 and 'interrupted' in err, err
+    inverted = outputs(out)['/stereo/inverted']
+    assert 4 <= len(inverted) < n
+    stamps = [_stamp_ns(img.header.stamp) for _, img in inverted]
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+    for _, img in inverted:
+        i = (_stamp_ns(img.header.stamp) + HEADER_OFFSET_NS - T0_NS) // PERIOD_NS
+        got = np.frombuffer(img.data, np.uint8).reshape(img.height, img.width)
+        np.testing.assert_array_equal(got, 255 - _pixels(i))
+    assert not any(p.name.startswith('.') for p in tmp_path.iterdir()), 'partial staging left behind'
