@@ -765,11 +765,19 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
     return ['index.html', *files]
 
 
+def check_out(out: Path) -> None:
+    """Refuse an output path that is a file, or a non-empty folder that is not an earlier report."""
+    if out.exists():
+        if not out.is_dir():
+            raise MvgError(f'{out}: exists and is not a directory')
+        if any(out.iterdir()) and not (out / 'index.html').exists():
+            raise MvgError(f'{out}: exists and is not an earlier report (no index.html); not overwriting')
+
+
 def _install(tmp: Path, out: Path) -> None:
     """Move a finished report directory into place, replacing an earlier report at out."""
+    check_out(out)
     if out.exists():
-        if not out.is_dir() or (any(out.iterdir()) and not (out / 'index.html').exists()):
-            raise MvgError(f'{out}: exists and is not an earlier report (no index.html); not overwriting')
         shutil.rmtree(out)
     tmp.rename(out)
 
@@ -784,8 +792,7 @@ def write_report(
     """Write the report to out (and a Rerun recording); all or nothing."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if out.exists() and not out.is_dir():
-        raise MvgError(f'{out}: exists and is not a directory')
+    check_out(out)
     tmp = Path(tempfile.mkdtemp(prefix=f'.{out.name}.partial-', dir=out.parent))
     umask = os.umask(0)
     os.umask(umask)
@@ -920,6 +927,9 @@ def run(args: argparse.Namespace) -> int:
         from mvg_ros.report.rerun_export import check_available
 
         check_available()
+        if Path(args.rerun).is_dir():
+            raise ParameterError(f'--rerun {args.rerun}: is a directory; give a file name (FILE.rrd)')
+    check_out(Path(args.out))  # before the work, not only when installing the finished report
     with tempfile.TemporaryDirectory(prefix='mvg_ros_inspect_') as tmpdir:
         bags = [Path(b) for b in args.bags] or [Path(tmpdir) / 'live']
         if args.live:
