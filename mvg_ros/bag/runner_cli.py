@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from mvg_ros.errors import ParameterError
 from mvg_ros.ros.up import DEFAULT_NODES
 from mvg_ros.topics import NAMESPACE
 
@@ -64,6 +65,9 @@ def run(args: argparse.Namespace) -> int:
     """Run the replay, print the summary; 0 on success."""
     from mvg_ros.bag.runner import play_live, run_bag
 
+    for option in ('linger', 'wait'):
+        if getattr(args, option) < 0:
+            raise ParameterError(f'--{option} {getattr(args, option)}: must be >= 0 s')
     common = dict(
         params_file=args.params,
         namespace=args.namespace,
