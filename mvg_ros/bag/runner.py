@@ -58,6 +58,7 @@ CLOCK_TOPIC = '/clock'
 # Topics every rclpy node has; never recorded.
 EXCLUDED_TOPICS = frozenset({'/parameter_events', '/rosout'})
 _DISCOVERY_VAR = 'ROS_AUTOMATIC_DISCOVERY_RANGE'
+_TAIL_STEP_NS = 100_000_000  # sim clock step after the last bag message (run_bag tail_s)
 
 
 @dataclass
@@ -633,7 +634,11 @@ def run_bag(
                     bar.update()
                     last_ns = msg.stamp_ns
                 if last_ns is not None and tail_s > 0:
-                    runner.advance_clock(last_ns + round(tail_s * 1e9))
+                    # in 0.1 s steps, as a player's /clock would: each timer fires at its due time
+                    # (one jump to the end fired a 1 Hz timer once, late, with a stretched rate window)
+                    end_ns = last_ns + round(tail_s * 1e9)
+                    for clock_ns in range(last_ns + _TAIL_STEP_NS, end_ns + _TAIL_STEP_NS, _TAIL_STEP_NS):
+                        runner.advance_clock(min(clock_ns, end_ns))
         except KeyboardInterrupt:
             summary.interrupted = True
             raise
