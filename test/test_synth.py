@@ -292,7 +292,7 @@ SMALL = ('--scene', 'yard', '--trajectory', 'loop', '--frames', '6', '--width', 
          '--rate', '5', '--seed', '4', '--no-progress')
 
 
-def test_synth_bag_content(tmp_path):
+def test_synth_bag_content(tmp_path, capsys):
     from mvg_ros.bag.io import bag_topics, deserialize, read_messages
     from mvg_ros.bag.synth_bag import GT_STEP_PX, TOPICS
     from mvg_ros.ros.convert import (
@@ -305,6 +305,10 @@ def test_synth_bag_content(tmp_path):
 
     out = tmp_path / 'bag'
     assert _cli(str(out), *SMALL, '--baseline', '0.2', '--fx', '80') == 0
+    summary = capsys.readouterr().out.strip().splitlines()
+    assert len(summary) == 1, summary  # one summary line
+    assert summary[0].startswith(f'synth: wrote {out} (6 frames 96x72 mono8, scene yard')
+    assert ' frames=6 ' in summary[0]
     seq = synth.make_sequence(scene='yard', trajectory='loop', frames=6, width=96, height=72, rate_hz=5.0,
                               seed=4, baseline_m=0.2, fx=80.0)
     topics = bag_topics(out)
