@@ -609,18 +609,22 @@ def run_bag(
         BagWriter(out_bag, storage=storage, keep_partial=True, overwrite=overwrite) as writer,
     ):
         try:
-            runner = GraphRunner(
-                writer,
-                names,
-                {topic: msgtype for topic, (msgtype, _) in types_counts.items()},
-                params_file,
-                namespace,
-                remaps,
-                extra_parameters,
-                delivery_timeout_s,
-                warn=lambda text: tqdm.write(text, file=sys.stderr),
-                exclude=exclude,
-            )
+            try:
+                runner = GraphRunner(
+                    writer,
+                    names,
+                    {topic: msgtype for topic, (msgtype, _) in types_counts.items()},
+                    params_file,
+                    namespace,
+                    remaps,
+                    extra_parameters,
+                    delivery_timeout_s,
+                    warn=lambda text: tqdm.write(text, file=sys.stderr),
+                    exclude=exclude,
+                )
+            except BaseException:
+                writer.abort()  # the graph never started (bad --params, node, remap): leave no empty bag
+                raise
             summary.skipped = {t: types_counts[t][1] for t in runner.unfed}
             total = sum(types_counts[t][1] for t in runner.fed)
             bar = tqdm(
