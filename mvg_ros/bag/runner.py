@@ -791,9 +791,13 @@ def play_live(
             BagWriter(out_bag, keep_partial=True, overwrite=overwrite) as writer,
         ):
             try:
-                graph_nodes = create_nodes(
-                    names, context, namespace, params_file, remaps, extra_parameters, True
-                )
+                try:
+                    graph_nodes = create_nodes(
+                        names, context, namespace, params_file, remaps, extra_parameters, True
+                    )
+                except BaseException:
+                    writer.abort()  # no node started (bad --params, node, remap): leave no empty bag
+                    raise
                 feeder = rclpy.create_node('mvg_ros_bag_player', context=context)
                 graph_nodes.append(feeder)
                 recorder_node = rclpy.create_node('mvg_ros_bag_recorder', context=context)
