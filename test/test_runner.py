@@ -146,6 +146,27 @@ def test_two_runs_give_byte_identical_bags(tmp_path):
         )
 
 
+def test_summary_names_inputs_nothing_provides(bag, tmp_path):
+    # a wrong remap target: the node's input is neither in the bag nor published by a node
+    summary = run_bag(bag, tmp_path / 'out', NODE, remaps=['left/image_rect:=/nowhere'], progress=False)
+    assert summary.missing == ['/nowhere']
+    assert '/nowhere' in summary.format()
+    assert outputs(tmp_path / 'out').get('/stereo/inverted', []) == []
+
+
+def test_graph_that_cannot_start_leaves_no_output_and_keeps_an_old_one(bag, tmp_path):
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('/**:\n  ros__parameters:\n    offset: not-a-number\n')
+    with pytest.raises(ParameterError):
+        run_bag(bag, tmp_path / 'new', NODE, params_file=bad, progress=False)
+    assert not (tmp_path / 'new').exists()
+    run_bag(bag, tmp_path / 'old', NODE, progress=False)
+    before = {p.name: p.read_bytes() for p in (tmp_path / 'old').iterdir()}
+    with pytest.raises(ParameterError):
+        run_bag(bag, tmp_path / 'old', NODE, params_file=bad, progress=False, overwrite=True)
+    assert {p.name: p.read_bytes() for p in (tmp_path / 'old').iterdir()} == before
+
+
 def test_error_paths(bag, tmp_path):
     with pytest.raises(BagError, match='no such bag'):
         run_bag(tmp_path / 'missing', tmp_path / 'o1', NODE, progress=False)

@@ -95,6 +95,7 @@ def create_nodes(
     use_sim_time: bool = False,
 ) -> list[Any]:
     """Instantiate registry / ``module:Class`` nodes in ``context``; destroy them all on failure."""
+    from rclpy.exceptions import NameValidationException, ParameterException
     from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
     from mvg_ros.ros.registry import load_node_class
@@ -107,7 +108,7 @@ def create_nodes(
         for name, cls in zip(names, classes, strict=True):
             try:
                 nodes.append(cls(context=context, namespace=namespace, cli_args=cli_args))
-            except (_rclpy.RCLError, TypeError) as exc:
+            except (_rclpy.RCLError, TypeError, ParameterException, NameValidationException) as exc:
                 raise ParameterError(f'node {name!r}: cannot start with {" ".join(cli_args)}: {exc}') from exc
     except BaseException:
         for node in nodes:
