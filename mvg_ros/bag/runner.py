@@ -761,7 +761,8 @@ def play_live(
 
     from mvg_ros.errors import ParameterError
     from mvg_ros.ros.dds import default_to_loopback
-    from mvg_ros.ros.up import create_nodes, parse_node_list, spin_until
+    from mvg_ros.ros.node_main import spin_until
+    from mvg_ros.ros.up import create_nodes, parse_node_list
 
     if not rate > 0:
         raise ParameterError(f'--rate {rate}: must be > 0')

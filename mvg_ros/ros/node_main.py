@@ -1,25 +1,63 @@
 """The ``main()`` of every node console script (``ros2 run mvg_ros <node>``), Jazzy style.
 
-:func:`spin_node` keeps DDS on loopback unless the user chose otherwise, initialises rclpy with
-its SIGINT *and* SIGTERM handlers (both shut the context down, so ``spin`` ends), builds the node,
-spins it, and always destroys the node and shuts rclpy down (GUIDE §2.8). A node that cannot be
-built because of bad input (an MvgError, e.g. a parameter out of range) or whose ``--ros-args``
-rclpy refuses (e.g. an unreadable ``--params-file``) prints one line and the process exits 1.
+:func:`spin_node` keeps DDS on loopback unless the user chose otherwise, builds the node, spins
+it until SIGINT, SIGTERM or an external shutdown, and always destroys the node and shuts rclpy
+down (GUIDE §2.8). SIGINT and SIGTERM set an event checked every 0.1 s (:func:`stop_on_signals`)
+instead of going through rclpy's own handlers: with those, an executor blocked in its wait set
+sometimes missed the shutdown and the process never exited (seen in the multi-process tests,
+about 1 run in 20). A node that cannot be built because of bad input (an MvgError, e.g. a
+parameter out of range) or whose ``--ros-args`` rclpy refuses (e.g. an unreadable
+``--params-file``) prints one line and the process exits 1.
 """
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from mvg_ros.errors import MvgError
 from mvg_ros.ros.dds import default_to_loopback
 
-__all__ = ['spin_node']
+__all__ = ['spin_node', 'spin_until', 'stop_on_signals']
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[threading.Event]:
+    """Within the block SIGINT and SIGTERM set the returned event (main thread only).
+
+    Used instead of rclpy's own handlers: with those, an executor blocked in its wait set
+    sometimes missed the shutdown and never returned (seen in the multi-process tests);
+    spinning with a short timeout and checking this event always ends.
+    """
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    previous = {
+        sig: signal.signal(sig, lambda signum, frame: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
+    }
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def spin_until(executor: Any, stop: threading.Event, period_s: float = 0.1) -> None:
+    """Spin ``executor`` until ``stop`` is set or its context shuts down (checked every period_s)."""
+    try:
+        while not stop.is_set() and executor.context.ok():
+            executor.spin_once(timeout_sec=period_s)
+    except ExternalShutdownException:
+        pass
 
 
 def spin_node(node_cls: Any, args: list[str] | None = None, **node_kwargs: Any) -> int:
@@ -32,22 +70,26 @@ def spin_node(node_cls: Any, args: list[str] | None = None, **node_kwargs: Any) 
 
     default_to_loopback()
     name = getattr(node_cls, '__name__', str(node_cls))
-    try:
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.ALL)
-    except _rclpy.RCLError as exc:  # bad --ros-args, e.g. a --params-file that cannot be read
-        print(f'{name}: error: {exc}', file=sys.stderr)
-        raise SystemExit(1) from exc
-    node = None
-    try:
-        node = node_cls(**node_kwargs)
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except MvgError as exc:
-        print(f'{name}: error: {exc}', file=sys.stderr)
-        raise SystemExit(1) from exc
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    with stop_on_signals() as stop:
+        try:
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        except _rclpy.RCLError as exc:  # bad --ros-args, e.g. a --params-file that cannot be read
+            print(f'{name}: error: {exc}', file=sys.stderr)
+            raise SystemExit(1) from exc
+        node = None
+        executor = SingleThreadedExecutor()
+        try:
+            node = node_cls(**node_kwargs)
+            executor.add_node(node)
+            spin_until(executor, stop)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        except MvgError as exc:
+            print(f'{name}: error: {exc}', file=sys.stderr)
+            raise SystemExit(1) from exc
+        finally:
+            executor.shutdown(timeout_sec=2.0)
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown()
     return 0

@@ -11,15 +11,13 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import signal
 import sys
-import threading
-from collections.abc import Iterable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from mvg_ros.errors import ParameterError
+from mvg_ros.ros.node_main import spin_until, stop_on_signals
 from mvg_ros.topics import NAMESPACE
 
 __all__ = [
@@ -27,8 +25,6 @@ __all__ = [
     'parse_node_list',
     'node_cli_args',
     'create_nodes',
-    'stop_on_signals',
-    'spin_until',
     'add_arguments',
     'run',
 ]
@@ -125,39 +121,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--remap', action='append', default=[], metavar='FROM:=TO', help='topic remapping')
     parser.add_argument('--use-sim-time', action='store_true', help='nodes follow /clock')
     parser.add_argument('--threads', type=int, default=None, help='executor threads (default: CPU count)')
-
-
-@contextmanager
-def stop_on_signals() -> Iterator[threading.Event]:
-    """Within the block SIGINT and SIGTERM set the returned event (main thread only).
-
-    Used instead of rclpy's own handlers: with those, a MultiThreadedExecutor blocked in its
-    wait set sometimes missed the shutdown and never returned (seen in test_multiprocess.py);
-    spinning with a short timeout and checking this event always ends.
-    """
-    stop = threading.Event()
-    if threading.current_thread() is not threading.main_thread():
-        yield stop
-        return
-    previous = {
-        sig: signal.signal(sig, lambda signum, frame: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
-    }
-    try:
-        yield stop
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-
-
-def spin_until(executor: Any, stop: threading.Event, period_s: float = 0.1) -> None:
-    """Spin ``executor`` until ``stop`` is set or its context shuts down (checked every period_s)."""
-    from rclpy.executors import ExternalShutdownException
-
-    try:
-        while not stop.is_set() and executor.context.ok():
-            executor.spin_once(timeout_sec=period_s)
-    except ExternalShutdownException:
-        pass
 
 
 def run(args: argparse.Namespace) -> int:
