@@ -114,6 +114,29 @@ def run_in_netns(cmd: Sequence[str], timeout: float = 60, **kwargs) -> subproces
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
+def signal_after_line(cmd: Sequence[str], marker: str, signum: int, timeout: float = 30) -> tuple[int, str]:
+    """Start ``cmd`` in the namespace, send ``signum`` once a stdout line starts with ``marker``.
+
+    Returns (exit status, stderr). Fails the test if the command ends before printing the marker;
+    the process is killed if it outlives ``timeout`` s after the signal.
+    """
+    proc = popen_in_netns(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stdout:
+            if line.startswith(marker):
+                break
+        else:
+            command = ' '.join(map(str, cmd))
+            pytest.fail(f'{command} ended before {marker!r}: {proc.wait()} {proc.stderr.read()}')
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return proc.returncode, err
+
+
 def python_cmd(*args: str) -> list[str]:
     """``[python, *args]`` with the interpreter running the tests (the project's venv)."""
     return [sys.executable, *args]

@@ -12,7 +12,7 @@ import textwrap
 
 import numpy as np
 import pytest
-from netns import popen_in_netns, python_cmd, run_in_netns
+from netns import popen_in_netns, python_cmd, run_in_netns, signal_after_line
 from test_runner import HEADER_OFFSET_NS, NODE, PERIOD_NS, T0_NS, _pixels, _stamp_ns, make_bag, outputs
 
 from mvg_ros.bag.io import read_messages
@@ -145,25 +145,10 @@ def test_live_run_signal_leaves_readable_bag(tmp_path, signum):
     params.write_text('/**:\n  ros__parameters:\n    announce: true\n')
     out = tmp_path / 'out'
     cmd = python_cmd('-m', 'mvg_ros.cli', 'run', str(bag), '--live', '--out', str(out), '--nodes', NODE)
-    proc = popen_in_netns(
-        [*cmd, '--params', str(params), '--rate', '1', '--no-progress'],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        for line in proc.stdout:  # until the node has relayed a few images
-            if line.startswith('handled 5'):
-                break
-        else:
-            pytest.fail(f'live run ended early: {proc.wait()} {proc.stderr.read()}')
-        proc.send_signal(signum)
-        _, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 130 and 'interrupted' in err, err
+    # until the node has relayed a few images
+    status, err = signal_after_line([*cmd, '--params', str(params), '--rate', '1', '--no-progress'],
+                                    'handled 5', signum)
+    assert status == 130 and 'interrupted' in err, err
     inverted = outputs(out)['/stereo/inverted']
     assert 4 <= len(inverted) < n
     stamps = [_stamp_ns(img.header.stamp) for _, img in inverted]

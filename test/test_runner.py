@@ -1,11 +1,10 @@
 """The lockstep bag runner over a generated bag, with a trivial node whose outputs are checked."""
 
 import signal
-import subprocess
 
 import numpy as np
 import pytest
-from netns import popen_in_netns, python_cmd
+from netns import python_cmd, signal_after_line
 from rosbags.rosbag2 import Writer as Rosbag2Writer
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import String
@@ -206,25 +205,9 @@ def test_signal_leaves_readable_bag(tmp_path, signum):
     params.write_text('/**:\n  ros__parameters:\n    delay_s: 0.05\n    announce: true\n')
     out = tmp_path / 'out'
     cmd = python_cmd('-m', 'mvg_ros.cli', 'run', str(bag), '--out', str(out), '--nodes', NODE)
-    proc = popen_in_netns(
-        [*cmd, '--params', str(params), '--no-progress'],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        for line in proc.stdout:  # wait until the node has handled a few images
-            if line.startswith('handled 5'):
-                break
-        else:
-            pytest.fail(f'runner ended early: {proc.wait()} {proc.stderr.read()}')
-        proc.send_signal(signum)
-        _, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 130, err
+    # wait until the node has handled a few images
+    status, err = signal_after_line([*cmd, '--params', str(params), '--no-progress'], 'handled 5', signum)
+    assert status == 130, err
     assert 'interrupted' in err
     records = outputs(out)['/stereo/inverted']
     assert 4 <= len(records) < n  # the 5th may still be in flight when the signal lands
