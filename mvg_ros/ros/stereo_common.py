@@ -334,10 +334,6 @@ class StereoNodeBase(Node):
             name = self._topic_names[topic] = self.resolve_topic_name(topic)
         return name
 
-    def gray(self, arr: np.ndarray, encoding: str) -> np.ndarray:
-        """Grey uint8 for matching (mono16 scaled, colour converted)."""
-        return convert.to_gray8(arr, encoding)
-
     def stereo_frame(
         self, left_img: Any, right_img: Any, left_info: Any, right_info: Any
     ) -> StereoFrame | None:
@@ -351,8 +347,8 @@ class StereoNodeBase(Node):
             model=model,
             stamp_ns=convert.stamp_to_ns(left_info.header.stamp),
             frame_id=left_info.header.frame_id,
-            left_gray=self.gray(left, left_img.encoding),
-            right_gray=self.gray(right, right_img.encoding),
+            left_gray=convert.to_gray8(left, left_img.encoding),
+            right_gray=convert.to_gray8(right, right_img.encoding),
             left_image=left,
             left_encoding=left_img.encoding,
         )
