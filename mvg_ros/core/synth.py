@@ -319,41 +319,31 @@ def _street(b: _Builder, rng: np.random.Generator) -> dict[str, float]:
     tx = 0.02
     b.rect(_vec(x0 - 150, -150, 0), _vec(1, 0, 0), _vec(0, 1, 0), xe - x0 + 300, y1 + 300, 0.03)
 
-    def row(xa: float, xb: float, ya: float, yb_sign: float) -> None:
-        """Buildings along x in [xa, xb], front at y = ya, extending away by yb_sign."""
-        x = xa
-        while x < xb:
+    def frontage(a: float, a_end: float, front0: float, sign: float, along_x: bool = True) -> None:
+        """Buildings along x (or y) in [a, a_end], front at y (or x) = front0, extending away by sign."""
+        while a < a_end:
             length = float(rng.uniform(8, 22))
             setback = float(rng.uniform(0, 2.0))
             depth = float(rng.uniform(8, 14))
             height = float(rng.uniform(7, 26))
-            xe_ = min(x + length, xb)
-            front = ya + yb_sign * setback
-            back = front + yb_sign * depth
-            b.box(x, xe_, min(front, back), max(front, back), 0, height, tx)
-            x = xe_ + float(rng.uniform(0, 4.0))
-
-    def col(ya: float, yb: float, xa: float, xb_sign: float) -> None:
-        y = ya
-        while y < yb:
-            length = float(rng.uniform(8, 22))
-            setback = float(rng.uniform(0, 2.0))
-            depth = float(rng.uniform(8, 14))
-            height = float(rng.uniform(7, 26))
-            ye_ = min(y + length, yb)
-            front = xa + xb_sign * setback
-            back = front + xb_sign * depth
-            b.box(min(front, back), max(front, back), y, ye_, 0, height, tx)
-            y = ye_ + float(rng.uniform(0, 4.0))
+            end = min(a + length, a_end)
+            front = front0 + sign * setback
+            back = front + sign * depth
+            near, far = min(front, back), max(front, back)
+            if along_x:
+                b.box(a, end, near, far, 0, height, tx)
+            else:
+                b.box(near, far, a, end, 0, height, tx)
+            a = end + float(rng.uniform(0, 4.0))
 
     m = hw + walk
-    row(x0 - 30, xe + 10, -m, -1.0)  # south side of the straight run
-    row(x0 + m, x1 - m, m, 1.0)  # inner block, south face
-    row(x0 + m, x1 - m, y1 - m, -1.0)  # inner block, north face
-    row(x0 - 30, x1 + m + 20, y1 + m, 1.0)  # north of the loop
-    col(-m + 0.5, y1 + m, x0 - m, -1.0)  # west of the loop
-    row(x1 + m, xe, m, 1.0)  # north side of the straight run beyond the loop
-    col(m + 12.0, y1 - m, x1 + m, 1.0)  # east of the loop's east street
+    frontage(x0 - 30, xe + 10, -m, -1.0)  # south side of the straight run
+    frontage(x0 + m, x1 - m, m, 1.0)  # inner block, south face
+    frontage(x0 + m, x1 - m, y1 - m, -1.0)  # inner block, north face
+    frontage(x0 - 30, x1 + m + 20, y1 + m, 1.0)  # north of the loop
+    frontage(-m + 0.5, y1 + m, x0 - m, -1.0, along_x=False)  # west of the loop
+    frontage(x1 + m, xe, m, 1.0)  # north side of the straight run beyond the loop
+    frontage(m + 12.0, y1 - m, x1 + m, 1.0, along_x=False)  # east of the loop's east street
     b.box(xe + 12, xe + 24, -m - 10, m + 10, 0, 20, tx)  # end of the street
     for x in np.arange(x0 + 5, xe - 5, 9.0):  # parked cars along the kerbs
         if rng.random() < 0.45:
