@@ -40,6 +40,7 @@ from functools import partial
 from typing import Any
 
 from mvg_ros.errors import ParameterError
+from mvg_ros.ros.convert import stamp_to_ns
 
 __all__ = [
     'ExactTimeSync',
@@ -475,9 +476,9 @@ class SyncedSubscriber:
         ]
 
     def _on_message(self, index: int, msg: Any) -> None:
-        stamp = msg.header.stamp
+        stamp_ns = stamp_to_ns(msg.header.stamp)
         with self._lock:
-            sets = self.sync.add(index, stamp.sec * 1_000_000_000 + stamp.nanosec, msg)
+            sets = self.sync.add(index, stamp_ns, msg)
         for msgs in sets:
             self._callback(*msgs)
 
