@@ -93,7 +93,7 @@ class PointCloudNode(StereoNodeBase):
         image = self.image_array(image_msg, 'left/image_rect_color', model, 'left')
         if disparity_px.shape != image.shape[:2]:
             raise ConversionError(
-                f'{self.resolve_topic_name("disparity")}: {disparity_px.shape[1]}x{disparity_px.shape[0]} '
+                f'{self.topic_name("disparity")}: {disparity_px.shape[1]}x{disparity_px.shape[0]} '
                 f'differs from the image {image.shape[1]}x{image.shape[0]}'
             )
         rgb = convert.to_rgb8(image, image_msg.encoding) if self.cloud_params.use_color else None

@@ -298,9 +298,7 @@ class StereoNodeBase(Node):
     def _check_calibration(
         self, left_info: Any, right_info: Any, left_frame: str | None, right_frame: str | None
     ) -> _Calibration:
-        topics = (
-            f'{self.resolve_topic_name("left/camera_info")}, {self.resolve_topic_name("right/camera_info")}'
-        )
+        topics = f'{self.topic_name("left/camera_info")}, {self.topic_name("right/camera_info")}'
         try:
             model = convert.camera_infos_to_model(left_info, right_info, topic=topics)
         except CalibrationError as exc:
