@@ -178,7 +178,6 @@ class LockstepGraph:
 
         self.delivery_timeout_s = delivery_timeout_s
         self.lost: Counter[str] = Counter()
-        self.unexpected: Counter[str] = Counter()
         self._warn = warn or (lambda text: print(text, file=sys.stderr))
         self._compatible = lambda pub, sub: (
             qos_check_compatible(pub.qos_profile, sub.qos_profile)[0] != QoSCompatibility.ERROR
@@ -235,8 +234,7 @@ class LockstepGraph:
         self._inbound.append(ib)
 
         def receive(*args: Any) -> None:
-            if not ib.expected:
-                self.unexpected[ib.topic] += 1  # not published by this graph: ignored
+            if not ib.expected:  # not published by this graph: ignored
                 return
             ib.inbox.append((ib.expected.popleft(), args))
 
