@@ -141,15 +141,14 @@ def _encoding(img: np.ndarray, path: Path) -> str:
     raise DatasetError(f'{path}: unsupported image {img.dtype} with shape {img.shape} (mono8/mono16/bgr8)')
 
 
-def _image_msg(path: Path, stamp_ns: int, frame_id: str, size: tuple[int, int]) -> Any:
-    from mvg_ros.ros.convert import array_to_image
-
+def _read_checked(path: Path, size: tuple[int, int]) -> tuple[np.ndarray, str]:
+    """The image at `path` and its encoding; DatasetError unless it is `size` (width, height)."""
     img = read_image(path)
     if (img.shape[1], img.shape[0]) != size:
         raise DatasetError(
             f'{path}: image is {img.shape[1]}x{img.shape[0]}, the camera is {size[0]}x{size[1]}'
         )
-    return array_to_image(np.ascontiguousarray(img), _encoding(img, path), stamp_ns, frame_id)
+    return np.ascontiguousarray(img), _encoding(img, path)
 
 
 def _write_stereo(
@@ -167,17 +166,17 @@ def _write_stereo(
     """
     import cv2
 
-    from mvg_ros.ros.convert import array_to_image, image_to_array, model_to_camera_infos
+    from mvg_ros.ros.convert import array_to_image, model_to_camera_infos
 
     size = (model.width, model.height)
     for topic, path, cam in ((topics[0], left, model.left), (topics[1], right, model.right)):
-        msg = _image_msg(path, stamp_ns, cam.frame_id, size)
-        writer.write(topic, msg, stamp_ns)
+        img, encoding = _read_checked(path, size)
+        writer.write(topic, array_to_image(img, encoding, stamp_ns, cam.frame_id), stamp_ns)
         if rectified_topics is not None:
             map_x, map_y = cam.rectification_maps()
-            rect = cv2.remap(image_to_array(msg, topic), map_x, map_y, cv2.INTER_LINEAR)
+            rect = cv2.remap(img, map_x, map_y, cv2.INTER_LINEAR)
             out_topic = rectified_topics[0] if cam is model.left else rectified_topics[1]
-            writer.write(out_topic, array_to_image(rect, msg.encoding, stamp_ns, cam.frame_id), stamp_ns)
+            writer.write(out_topic, array_to_image(rect, encoding, stamp_ns, cam.frame_id), stamp_ns)
     info_l, info_r = model_to_camera_infos(model, stamp_ns)
     writer.write(topics[2], info_l, stamp_ns)
     writer.write(topics[3], info_r, stamp_ns)
