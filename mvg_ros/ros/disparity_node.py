@@ -53,6 +53,11 @@ STEREO_INPUTS: list[tuple[str, type]] = [
 ]
 
 
+def _fields_set(new: StereoParams, old: StereoParams) -> dict[str, Any]:
+    """The matcher fields (all but ``preset``) whose value in ``new`` differs from ``old``."""
+    return {f: getattr(new, f) for f in _FIELDS if f != 'preset' and getattr(new, f) != getattr(old, f)}
+
+
 class DisparityNode(StereoNodeBase):
     """Dense disparity (and depth, colour view) from a rectified stereo pair."""
 
@@ -64,12 +69,8 @@ class DisparityNode(StereoNodeBase):
     ) -> None:
         super().__init__(node_name, **kwargs)
         declared = declare_params(self, StereoParams)
-        defaults = StereoParams()  # at start-up the preset fills every field left at its default
-        explicit = {
-            f: getattr(declared, f)
-            for f in _FIELDS
-            if f != 'preset' and getattr(declared, f) != getattr(defaults, f)
-        }
+        # at start-up the preset fills every field left at its default
+        explicit = _fields_set(declared, StereoParams())
         self.params: StereoParams = StereoParams.for_preset(declared.preset, **explicit)
         self._param_sync: list[Parameter] = self._ros_updates(declared, self.params)
         self._sync_ros_params()
@@ -98,12 +99,7 @@ class DisparityNode(StereoNodeBase):
         """Validated change of the algorithm parameters; a preset change applies the preset."""
         params = requested
         if requested.preset != self.params.preset:
-            changed = {
-                f: getattr(requested, f)
-                for f in _FIELDS
-                if f != 'preset' and getattr(requested, f) != getattr(self.params, f)
-            }
-            params = StereoParams.for_preset(requested.preset, **changed)
+            params = StereoParams.for_preset(requested.preset, **_fields_set(requested, self.params))
             self._param_sync = self._ros_updates(requested, params)
         self.matcher = StereoMatcher(params)
         self.params = params
