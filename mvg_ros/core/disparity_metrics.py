@@ -42,14 +42,9 @@ def _region(estimate_px: np.ndarray, truth_px: np.ndarray, mask: npt.ArrayLike |
     return region
 
 
-def bad_pixel_pct(
-    estimate_px: np.ndarray,
-    truth_px: np.ndarray,
-    threshold_px: float = 1.0,
-    mask: npt.ArrayLike | None = None,
+def _bad_pct_on(
+    estimate_px: np.ndarray, truth_px: np.ndarray, region: np.ndarray, threshold_px: float
 ) -> float:
-    """% of evaluated pixels with |estimate - truth| > threshold_px or no estimate (NaN); NaN if none."""
-    region = _region(estimate_px, truth_px, mask)
     n = int(region.sum())
     if n == 0:
         return float('nan')
@@ -59,33 +54,51 @@ def bad_pixel_pct(
     return 100.0 * float(n - int(good.sum())) / n
 
 
-def end_point_error(
-    estimate_px: np.ndarray, truth_px: np.ndarray, mask: npt.ArrayLike | None = None
-) -> float:
-    """Mean |estimate - truth| in pixels over evaluated pixels that have an estimate; NaN if none."""
-    region = _region(estimate_px, truth_px, mask) & np.isfinite(estimate_px)
+def _epe_on(estimate_px: np.ndarray, truth_px: np.ndarray, region: np.ndarray) -> float:
+    region = region & np.isfinite(estimate_px)
     if not region.any():
         return float('nan')
     return float(np.mean(np.abs(estimate_px[region].astype(np.float64) - truth_px[region])))
 
 
-def density_pct(estimate_px: np.ndarray, truth_px: np.ndarray, mask: npt.ArrayLike | None = None) -> float:
-    """% of evaluated pixels that have an estimate (finite); NaN if none are evaluated."""
-    region = _region(estimate_px, truth_px, mask)
+def _density_pct_on(estimate_px: np.ndarray, region: np.ndarray) -> float:
     n = int(region.sum())
     if n == 0:
         return float('nan')
     return 100.0 * float(np.isfinite(estimate_px[region]).sum()) / n
 
 
+def bad_pixel_pct(
+    estimate_px: np.ndarray,
+    truth_px: np.ndarray,
+    threshold_px: float = 1.0,
+    mask: npt.ArrayLike | None = None,
+) -> float:
+    """% of evaluated pixels with |estimate - truth| > threshold_px or no estimate (NaN); NaN if none."""
+    return _bad_pct_on(estimate_px, truth_px, _region(estimate_px, truth_px, mask), threshold_px)
+
+
+def end_point_error(
+    estimate_px: np.ndarray, truth_px: np.ndarray, mask: npt.ArrayLike | None = None
+) -> float:
+    """Mean |estimate - truth| in pixels over evaluated pixels that have an estimate; NaN if none."""
+    return _epe_on(estimate_px, truth_px, _region(estimate_px, truth_px, mask))
+
+
+def density_pct(estimate_px: np.ndarray, truth_px: np.ndarray, mask: npt.ArrayLike | None = None) -> float:
+    """% of evaluated pixels that have an estimate (finite); NaN if none are evaluated."""
+    return _density_pct_on(estimate_px, _region(estimate_px, truth_px, mask))
+
+
 def score_disparity(
     estimate_px: np.ndarray, truth_px: np.ndarray, mask: npt.ArrayLike | None = None
 ) -> DisparityScores:
     """bad-1.0 %, bad-2.0 %, EPE px and density % of a disparity map on a mask (NaN = no estimate)."""
+    region = _region(estimate_px, truth_px, mask)  # checked and built once for all four scores
     return DisparityScores(
-        bad1_pct=bad_pixel_pct(estimate_px, truth_px, 1.0, mask),
-        bad2_pct=bad_pixel_pct(estimate_px, truth_px, 2.0, mask),
-        epe_px=end_point_error(estimate_px, truth_px, mask),
-        density_pct=density_pct(estimate_px, truth_px, mask),
-        n_pixels=int(_region(estimate_px, truth_px, mask).sum()),
+        bad1_pct=_bad_pct_on(estimate_px, truth_px, region, 1.0),
+        bad2_pct=_bad_pct_on(estimate_px, truth_px, region, 2.0),
+        epe_px=_epe_on(estimate_px, truth_px, region),
+        density_pct=_density_pct_on(estimate_px, region),
+        n_pixels=int(region.sum()),
     )
