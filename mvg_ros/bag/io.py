@@ -274,11 +274,17 @@ class BagWriter:
             self._tmpdir = None
 
 
-def _check_exists(path: Path) -> None:
+def _is_ros1(path: Path) -> bool:
+    """True for a ROS 1 .bag, False for a rosbag2 directory or storage file; BagError for anything else."""
     if not path.exists():
         raise BagError(f'{path}: no such bag (file or rosbag2 directory)')
     if path.is_dir() and not (path / 'metadata.yaml').exists():
         raise BagError(f'{path}: not a bag (directory without metadata.yaml)')
+    if path.is_file() and path.suffix == '.bag':
+        return True
+    if path.is_file() and path.suffix not in ('.mcap', '.db3'):
+        raise BagError(f'{path}: not a bag (expected a rosbag2 directory, .mcap, .db3 or ROS 1 .bag)')
+    return False
 
 
 def _bad(path: Path, exc: BaseException) -> BagError:
@@ -352,25 +358,19 @@ def read_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iter
     BagError if the bag is missing, not a bag, truncated or corrupted, or a named topic is absent.
     """
     path = Path(path)
-    _check_exists(path)
+    ros1_bag = _is_ros1(path)
     wanted = None if topics is None else list(topics)
-    if path.is_file() and path.suffix == '.bag':
-        return _read_ros1(path, wanted)
-    if path.is_file() and path.suffix not in ('.mcap', '.db3'):
-        raise BagError(f'{path}: not a bag (expected a rosbag2 directory, .mcap, .db3 or ROS 1 .bag)')
-    return _read_ros2(path, wanted)
+    return _read_ros1(path, wanted) if ros1_bag else _read_ros2(path, wanted)
 
 
 def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
     """Topic -> (msgtype, message count) from the bag's metadata / index."""
     path = Path(path)
-    _check_exists(path)
+    ros1_bag = _is_ros1(path)
     try:
-        if path.is_file() and path.suffix == '.bag':
+        if ros1_bag:
             with AnyReader([path]) as ros1:
                 return _count(ros1.connections)
-        if path.is_file() and path.suffix not in ('.mcap', '.db3'):
-            raise BagError(f'{path}: not a bag (expected a rosbag2 directory, .mcap, .db3 or ROS 1 .bag)')
         with Reader2(path) as ros2:
             return _count(ros2.connections)
     except BagError:
