@@ -60,7 +60,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-
 def run(args: argparse.Namespace) -> int:
     """Run the replay, print the summary; 0 on success."""
     from mvg_ros.bag.runner import play_live, run_bag
