@@ -264,20 +264,26 @@ def evaluate_trajectory(
 # ----------------------------------------------------------------------------------------- disparity
 
 
-def _disparities(bag: Path, topic: str) -> dict[int, np.ndarray]:
-    out = {}
-    for m in read_messages(bag, [topic]):
-        d, meta = msg_to_disparity(deserialize(m.data, m.msgtype), topic)
-        out[meta.stamp_ns] = d
-    return out
+def _read_disparity_inputs(
+    sources: list[tuple[Path, str, bool]],
+) -> list[dict[int, np.ndarray]]:
+    """Per (bag, topic, is_mask): header stamp_ns -> disparity_px (NaN invalid) or mask (bool).
 
-
-def _masks(bag: Path, name: str) -> dict[int, np.ndarray]:
-    out = {}
-    topic = GT_MASK_PREFIX + name
-    for m in read_messages(bag, [topic]):
-        msg = deserialize(m.data, m.msgtype)
-        out[stamp_to_ns(msg.header.stamp)] = image_to_array(msg, topic) > 0
+    Topics of the same bag are read in one pass (an MCAP bag is decompressed once, not per topic).
+    """
+    out: list[dict[int, np.ndarray]] = [{} for _ in sources]
+    for bag in dict.fromkeys(b for b, _, _ in sources):
+        mine = [(i, t, is_mask) for i, (b, t, is_mask) in enumerate(sources) if b == bag]
+        for m in read_messages(bag, list(dict.fromkeys(t for _, t, _ in mine))):
+            for i, topic, is_mask in mine:
+                if m.topic != topic:
+                    continue
+                msg = deserialize(m.data, m.msgtype)
+                if is_mask:
+                    out[i][stamp_to_ns(msg.header.stamp)] = image_to_array(msg, topic) > 0
+                else:
+                    d, meta = msg_to_disparity(msg, topic)
+                    out[i][meta.stamp_ns] = d
     return out
 
 
@@ -297,9 +303,11 @@ def evaluate_disparity(
         raise BagError(
             f'{gt_bag}: --mask {mask_name} needs topic {GT_MASK_PREFIX + mask_name}, which is absent'
         )
-    est = _disparities(result, est_topic)
-    gt = _disparities(gt_bag, GT_DISPARITY)
-    masks = _masks(gt_bag, mask_name) if mask_name != 'gt-valid' else {}
+    sources = [(result, est_topic, False), (gt_bag, GT_DISPARITY, False)]
+    if mask_name != 'gt-valid':
+        sources.append((gt_bag, GT_MASK_PREFIX + mask_name, True))
+    est, gt, *rest = _read_disparity_inputs(sources)
+    masks = rest[0] if rest else {}
     e_st = np.array(sorted(est), dtype=np.int64)
     g_st = np.array(sorted(gt), dtype=np.int64)
     ie, ig = M.associate(e_st, g_st, tolerance_ns)
