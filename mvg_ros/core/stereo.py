@@ -46,6 +46,7 @@ __all__ = [
 ]
 
 Gray8 = npt.NDArray[np.uint8]
+Bgr8 = npt.NDArray[np.uint8]  # (H, W, 3) blue-green-red
 Float32 = npt.NDArray[np.float32]
 
 BM, SGBM = 0, 1
@@ -488,7 +489,7 @@ def disparity_to_points(
     return xyz
 
 
-def colorize_disparity(disparity_px: Float32, min_disparity: float, max_disparity: float) -> Gray8:
+def colorize_disparity(disparity_px: Float32, min_disparity: float, max_disparity: float) -> Bgr8:
     """bgr8 (H,W,3) image of the disparity with OpenCV's TURBO map (near = red); invalid pixels black."""
     if not max_disparity > min_disparity:
         raise ParameterError(f'colorize_disparity: max {max_disparity} must exceed min {min_disparity}')
