@@ -51,16 +51,29 @@ def test_package_xml_is_format_3_ament_python_with_the_exec_depends():
     assert root.findtext('version') == md.version('mvg_ros')  # setup.py and package.xml agree
 
 
+def _landed_scripts():
+    """registry.SCRIPTS whose node module exists (a registry entry may precede its module)."""
+    import importlib.util
+
+    return {
+        script: short
+        for script, short in registry.SCRIPTS.items()
+        if importlib.util.find_spec(registry.NODES[short].split(':')[0]) is not None
+    }
+
+
 def test_console_scripts_for_every_node_and_the_cli():
     scripts = {e.name: e for e in md.distribution('mvg_ros').entry_points if e.group == 'console_scripts'}
-    want = {'mvg-ros'} | {target.split(':')[0].rsplit('.', 1)[1] for target in registry.NODES.values()}
-    assert set(scripts) == want
+    assert set(registry.SCRIPTS.values()) == set(registry.NODES)  # every node has a script name
+    landed = _landed_scripts()
+    assert {'disparity_node', 'point_cloud_node', 'stereo_node'} <= set(landed)
+    want = {'mvg-ros'} | set(landed)
+    assert want <= set(scripts) <= want | set(registry.SCRIPTS)
     assert scripts['mvg-ros'].value == 'mvg_ros.cli:main'
-    for name, target in registry.NODES.items():
-        module = target.split(':')[0]
-        script = scripts[module.rsplit('.', 1)[1]]
-        assert script.value == f'{module}:main', name
-        assert callable(script.load()), name
+    for script, short in landed.items():
+        module = registry.NODES[short].split(':')[0]
+        assert scripts[script].value == f'{module}:main', script
+        assert callable(scripts[script].load()), script
     bin_dir = Path(sys.executable).parent
     for name in want:  # pip put them in the venv's bin/, not in lib/mvg_ros (setup.cfg is colcon's)
         assert (bin_dir / name).is_file(), bin_dir / name
@@ -72,7 +85,7 @@ def test_setup_installs_package_xml_marker_and_every_config_file():
     assert "('share/' + PACKAGE, ['package.xml'])" in text
     assert "('share/' + PACKAGE + '/config', glob('config/*.yaml'))" in text
     configs = {p.stem for p in (REPO / 'config').glob('*.yaml')}
-    assert {f'{t.split(":")[0].rsplit(".", 1)[1]}' for t in registry.NODES.values()} <= configs
+    assert set(_landed_scripts()) <= configs  # config/<console script>.yaml
     cfg = configparser.ConfigParser()
     cfg.read(REPO / 'setup.cfg')
     assert cfg['develop']['script_dir'] == '$base/lib/mvg_ros'

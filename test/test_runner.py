@@ -239,3 +239,56 @@ def test_up_rejects_unknown_node_before_starting(tmp_path, capsys):
     assert err.count('\n') == 0 and "unknown node 'nosuch'" in err
     assert cli_main(['up', '--nodes', NODE, '--params', str(tmp_path / 'none.yaml')]) == 1
     assert 'none.yaml: no such file' in capsys.readouterr().err
+
+
+def test_nodes_by_short_or_console_script_name(tmp_path):
+    """`--nodes disparity_node` runs the same node as `--nodes disparity`: identical output messages."""
+    from mvg_ros.bag.synth_bag import write_bag
+    from mvg_ros.core.synth import SynthConfig
+    from mvg_ros.ros import registry
+
+    for script, short in registry.SCRIPTS.items():
+        assert registry.resolve(script) == registry.resolve(short) == registry.NODES[short]
+    bag = tmp_path / 'synth'
+    write_bag(bag, SynthConfig(frames=2, width=160, height=120, seed=1), progress=False)
+    outs = {}
+    for name in ('disparity', 'disparity_node'):
+        out = tmp_path / name
+        summary = run_bag(bag, out, name, exclude=['/diagnostics'], progress=False)
+        assert summary.nodes == [name] and summary.messages_out['/stereo/disparity'] == 2
+        outs[name] = [(m.topic, m.stamp_ns, m.data) for m in read_messages(out)]
+    assert outs['disparity'] == outs['disparity_node']
+
+
+def test_odometry_node_names_resolve_to_one_class():
+    """`odometry` and `stereo_odometry_node` load the same class (or fail alike while it is absent)."""
+    from mvg_ros.ros.registry import NODES, load_node_class
+
+    assert NODES['odometry'] == 'mvg_ros.ros.odometry_node:StereoOdometryNode'
+    results = []
+    for name in ('odometry', 'stereo_odometry_node'):
+        try:
+            results.append(load_node_class(name))
+        except ParameterError as exc:
+            assert f"node {name!r}: cannot load mvg_ros.ros.odometry_node:StereoOdometryNode" in str(exc)
+            results.append('missing')
+    assert results[0] == results[1]
+
+
+@pytest.mark.parametrize(
+    'nodes, first, again',
+    [
+        ('stereo,stereo_node', 'stereo', 'stereo_node'),
+        ('disparity_node,point_cloud,disparity', 'disparity_node', 'disparity'),
+        (f'{NODE},{NODE}', NODE, NODE),
+        ('point_cloud,mvg_ros.ros.point_cloud_node:PointCloudNode', 'point_cloud',
+         'mvg_ros.ros.point_cloud_node:PointCloudNode'),
+    ],
+)  # fmt: skip
+def test_node_named_twice_is_refused_in_one_line(bag, tmp_path, capsys, nodes, first, again):
+    for cmd in (['run', str(bag), '--out', str(tmp_path / 'o')], ['up']):
+        assert cli_main([*cmd, '--nodes', nodes]) == 1
+        err = capsys.readouterr().err.strip()
+        assert err.count('\n') == 0, err
+        assert f'{again!r} names the same node as {first!r}' in err and 'give each node once' in err
+    assert not (tmp_path / 'o').exists()

@@ -34,10 +34,26 @@ _REMAP = re.compile(r'^[^:=\s]+(:[^:=\s]+)?:=\S+$')
 
 
 def parse_node_list(nodes: str | Iterable[str]) -> list[str]:
-    """``'a,b'`` or ``['a', 'b']`` -> ``['a', 'b']``; ParameterError if empty."""
+    """``'a,b'`` or ``['a', 'b']`` -> ``['a', 'b']``; ParameterError if empty, unknown or named twice.
+
+    Names stay as given (short, console-script or ``module:Class``); two names of the same node
+    class (``stereo,stereo_node``) are refused.
+    """
+    from mvg_ros.ros.registry import resolve
+
     names = [n.strip() for n in (nodes.split(',') if isinstance(nodes, str) else nodes) if n.strip()]
     if not names:
         raise ParameterError(f'--nodes: no node named in {nodes!r}')
+    seen: dict[str, str] = {}
+    for name in names:
+        target = resolve(name)
+        if target in seen:
+            listed = ','.join(names)
+            raise ParameterError(
+                f'--nodes {listed}: {name!r} names the same node as {seen[target]!r} ({target}); '
+                'give each node once'
+            )
+        seen[target] = name
     return names
 
 
