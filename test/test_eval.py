@@ -332,3 +332,195 @@ def test_json_text_is_strict_json():
     text = json_text({'a': [float('nan'), 1.5], 'b': (float('inf'), 2), 'c': {'d': -float('inf')}})
     assert json.loads(text) == {'a': [None, 1.5], 'b': [None, 2], 'c': {'d': None}}
     assert 'NaN' not in text and 'Infinity' not in text
+
+
+def _yaw_bias_pair(n=121, step_m=0.5, bias_rad_per_m=0.002):
+    """Straight ground truth along x and an estimate whose heading drifts by bias rad per metre."""
+    gt = np.tile(np.eye(4), (n, 1, 1))
+    gt[:, 0, 3] = np.arange(n) * step_m
+    est = np.tile(np.eye(4), (n, 1, 1))
+    s = np.arange(n) * step_m  # arc length
+    b = bias_rad_per_m
+    est[:, 0, 3], est[:, 1, 3] = np.sin(b * s) / b, (1 - np.cos(b * s)) / b  # exact arc of curvature b
+    for i in range(n):
+        est[i, :3, :3] = _rz(b * s[i])
+    return gt, est
+
+
+def test_eval_drift_over_stated_segments_per_length(tmp_path, capsys):
+    step, b = 0.5, 0.002
+    gt, est = _yaw_bias_pair(step_m=step, bias_rad_per_m=b)
+    bag = tmp_path / 'b'
+    with BagWriter(bag) as w:
+        write_odom(w, '/ground_truth/odom', gt, stamps(len(gt)))
+        write_odom(w, '/vo/odom', est, stamps(len(gt)))
+    t = eval_json(capsys, bag, '--segments', '10,20,30,40,50')['trajectory']
+    assert t['drift_lengths_m'] == [10, 20, 30, 40, 50] and t['gt_path_m'] == pytest.approx(60.0)
+    counts = []
+    for L in (10, 20, 30, 40, 50):
+        a = (L / step + 1) * step  # the devkit's segment ends at the first frame *beyond* L
+        chord = math.hypot(a - math.sin(b * a) / b, (1 - math.cos(b * a)) / b)  # |t_gt - t_est|
+        assert t[f'drift_trans_pct_{L}m'] == pytest.approx(100 * chord / L, rel=1e-6)
+        assert t[f'drift_rot_deg_per_m_{L}m'] == pytest.approx(math.degrees(b * a) / L, rel=1e-6)
+        counts.append(t[f'drift_segments_{L}m'])
+    assert counts == [10, 8, 6, 4, 2]  # from every 10th frame (5 m), segments that end inside 60 m
+    assert t['drift_segments'] == sum(counts)
+    mean = sum(t[f'drift_trans_pct_{L}m'] * n for L, n in zip((10, 20, 30, 40, 50), counts, strict=True))
+    assert t['drift_trans_pct'] == pytest.approx(mean / sum(counts), rel=1e-9)
+    assert t['drift_trans_pct_10m'] < t['drift_trans_pct_50m']  # heading drift: error grows with L^2
+    longer = eval_json(capsys, bag, '--segments', '10,70')['trajectory']  # 70 m: longer than the path
+    assert longer['drift_segments_70m'] == 0 and longer['drift_trans_pct_70m'] is None
+    assert longer['drift_trans_pct'] == pytest.approx(t['drift_trans_pct_10m'], rel=1e-9)
+    capsys.readouterr()
+    assert main(['eval', str(bag), '--segments', '10,20,30,40,50']) == 0
+    text = capsys.readouterr().out
+    assert 'drift: drift_lengths_m=10,20,30,40,50 drift_segments=' in text  # the existing keys stay
+    line = next(x for x in text.splitlines() if x.startswith('drift per length: '))
+    assert f'drift_trans_pct_10m={t["drift_trans_pct_10m"]:.6g}' in line
+    assert 'drift_rot_deg_per_m_50m=' in line and 'drift_segments_50m=' in line
+
+
+def _rot(axis, deg):
+    """Rotation matrix about a unit axis by deg degrees (Rodrigues)."""
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(axis, float).reshape(3, 1) / np.linalg.norm(axis) * math.radians(deg))[0]
+
+
+def write_rel_pose(writer, topic, T, stamp_ns, frame='stereo_left_optical'):
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+
+    from mvg_ros.core.metrics import quat_from_R
+    from mvg_ros.ros.convert import make_header
+
+    msg = PoseWithCovarianceStamped(header=make_header(int(stamp_ns), frame))
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    p.x, p.y, p.z = (float(v) for v in T[:3, 3])
+    q.x, q.y, q.z, q.w = (float(v) for v in quat_from_R(T[:3, :3]))
+    writer.write(topic, msg, int(stamp_ns))
+
+
+@pytest.fixture(scope='module')
+def essential_case():
+    """Ground truth (a curve held still over frames 50-54) and relative poses with known errors.
+
+    Message k (k = 1..119, stamped 2 ms after GT frame k): the GT step inv(G[k-1]) G[k] with its
+    rotation turned by rot_k deg, its translation turned by dir_k deg and scaled by 1.02; plus one
+    message at frame 0 (no previous GT sample) and one 50 ms off any GT stamp (unmatched).
+    """
+    gt = curve(120)
+    gt[51:55] = gt[50]  # 4 steps without motion (< 1 mm)
+    rng = np.random.default_rng(5)
+    rot = 0.01 + 0.001 * np.arange(120)
+    dirs = 0.2 + 0.005 * np.arange(120)
+    rel = {}
+    for k in range(1, 120):
+        step = np.linalg.inv(gt[k - 1]) @ gt[k]
+        T = np.eye(4)
+        T[:3, :3] = step[:3, :3] @ _rot(rng.normal(size=3), rot[k])
+        t = step[:3, 3]
+        if np.linalg.norm(t) > 0:
+            axis = np.cross(t, rng.normal(size=3))  # perpendicular to t: turns it by exactly dirs[k]
+            t = 1.02 * _rot(axis, dirs[k]) @ t
+        T[:3, 3] = t
+        rel[k] = T
+    moving = [k for k in range(1, 120) if not 51 <= k <= 54]
+    return gt, rel, rot[1:120], dirs[moving]
+
+
+def test_eval_essential_pose_against_ground_truth_steps(tmp_path, capsys, essential_case):
+    gt, rel, rot, dirs = essential_case
+    st = stamps(len(gt))
+    bag = tmp_path / 'b'
+    with BagWriter(bag) as w:
+        write_odom(w, '/ground_truth/odom', gt, st)
+        write_rel_pose(w, '/stereo/essential_pose', np.eye(4), st[0])  # no GT sample before it
+        for k, T in rel.items():
+            write_rel_pose(w, '/stereo/essential_pose', T, st[k] + 2_000_000)
+        write_rel_pose(w, '/stereo/essential_pose', np.eye(4), st[-1] + 50_000_000)  # unmatched
+    r = eval_json(capsys, bag)  # auto-detected; nothing else to evaluate in this bag
+    assert 'trajectory' not in r and r['skipped'] == []
+    e = r['essential']
+    assert e['topic'] == '/stereo/essential_pose' and e['frame_id'] == 'stereo_left_optical'
+    assert e['essential_messages'] == 121 and e['essential_count'] == 119 and e['essential_static_pairs'] == 4
+    assert e['essential_rot_err_deg_median'] == pytest.approx(np.median(rot), rel=1e-6)
+    assert e['essential_rot_err_deg_mean'] == pytest.approx(np.mean(rot), rel=1e-6)
+    assert e['essential_rot_err_deg_p90'] == pytest.approx(np.percentile(rot, 90), rel=1e-6)
+    assert e['essential_dir_err_deg_median'] == pytest.approx(np.median(dirs), rel=1e-6)
+    assert e['essential_dir_err_deg_mean'] == pytest.approx(np.mean(dirs), rel=1e-6)
+    assert e['essential_dir_err_deg_p90'] == pytest.approx(np.percentile(dirs, 90), rel=1e-6)
+    assert e['essential_scale_ratio_median'] == pytest.approx(1.02, rel=1e-6)
+    rows = e['per_frame']
+    assert len(rows) == 119 and rows[0]['stamp_ns'] == st[1] + 2_000_000
+    assert [row['dir_err_deg'] for row in rows[50:54]] == [None] * 4  # the static steps
+    assert 'note' not in e  # GT child frame = the relative poses' frame
+    capsys.readouterr()
+    assert main(['eval', str(bag)]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith('essential '))
+    assert line.startswith('essential /stereo/essential_pose vs /ground_truth/odom: essential_count=119 ')
+    assert f'essential_rot_err_deg_median={np.median(rot):.6g}' in line
+    assert f'essential_dir_err_deg_median={np.median(dirs):.6g}' in line
+    assert 'essential_scale_ratio_median=1.02 ' in line + ' '
+
+
+def test_eval_essential_sources_and_bad_input(tmp_path, capsys, essential_case, traj):
+    gt, rel, rot, dirs = essential_case
+    st = stamps(len(gt))
+    gt_bag, res = tmp_path / 'input', tmp_path / 'result'
+    with BagWriter(gt_bag) as w:
+        write_odom(w, '/ground_truth/odom', gt, st)
+    with BagWriter(res) as w:
+        write_odom(w, '/stereo/odom', traj[1], stamps(len(traj[1])), child='base_link')
+        for k, T in rel.items():
+            write_rel_pose(w, '/stereo/essential_pose', T, st[k], frame='cam_left')
+    r = eval_json(capsys, res, '--gt', gt_bag)  # the run result beside its input bag
+    assert r['trajectory']['topic'] == '/stereo/odom'
+    assert "estimate child 'base_link'" in r['trajectory']['note']
+    e = r['essential']
+    assert e['essential_count'] == 119 and e['essential_rot_err_deg_median'] == pytest.approx(np.median(rot))
+    assert "relative poses in 'cam_left', ground truth of 'stereo_left_optical'" in e['note']
+    tum = tmp_path / 'gt.tum'  # a TUM file has stamps: the same numbers
+    M.write_tum(tum, st, gt)
+    e2 = eval_json(capsys, res, '--gt', tum, '--essential-topic', '/stereo/essential_pose')['essential']
+    assert e2['essential_dir_err_deg_median'] == pytest.approx(e['essential_dir_err_deg_median'], rel=1e-6)
+    kitti = tmp_path / 'gt.kitti'  # no stamps: skipped when auto-detected, an error when asked
+    M.write_kitti(kitti, gt)
+    r = eval_json(capsys, res, '--gt', kitti, '--topic', '/stereo/odom', '--tolerance-ms', '1000')
+    assert 'essential' not in r and 'a KITTI pose file has no stamps' in r['skipped'][0]
+    assert 'KITTI pose file has no stamps' in bad(
+        capsys, 'eval', res, '--gt', kitti, '--essential-topic', '/stereo/essential_pose'
+    )
+    assert 'topic /nope absent' in bad(capsys, 'eval', res, '--gt', gt_bag, '--essential-topic', '/nope')
+    msg = bad(capsys, 'eval', res, '--gt', gt_bag, '--essential-topic', '/stereo/odom')
+    assert 'topic /stereo/odom is nav_msgs/msg/Odometry, expected geometry_msgs/msg/PoseWithCov' in msg
+    assert 'ground-truth topic /ground_truth/odom absent' in bad(
+        capsys, 'eval', res, '--essential-topic', '/stereo/essential_pose'
+    )
+    far = tmp_path / 'far'
+    with BagWriter(far) as w:
+        write_rel_pose(w, '/x/essential_pose', np.eye(4), T0_NS - 10**9)
+    assert 'no relative pose has a ground-truth stamp (after the first) within 10 ms' in bad(
+        capsys, 'eval', far, '--gt', gt_bag
+    )
+
+
+def test_eval_base_link_estimate_against_optical_ground_truth(tmp_path, capsys, traj):
+    """/stereo/odom (child base_link) vs /ground_truth/odom (child stereo_left_optical): exact -> 0."""
+    from mvg_ros.core.camera import R_BODY_OPTICAL
+
+    gt, _ = traj
+    T_base_cam = np.eye(4)
+    T_base_cam[:3, :3] = R_BODY_OPTICAL
+    base = gt @ np.linalg.inv(T_base_cam)  # T_odom_base of a perfect estimate
+    bag = tmp_path / 'b'
+    with BagWriter(bag) as w:
+        write_odom(w, '/ground_truth/odom', gt, stamps(len(gt)))
+        write_odom(w, '/stereo/odom', base, stamps(len(gt)), child='base_link')
+    t = eval_json(capsys, bag)['trajectory']
+    assert t['ate_rmse_m'] < 1e-9 and t['drift_trans_pct'] < 1e-9 and t['rpe_rot_rmse_deg'] < 1e-9
+    assert "estimate child 'base_link' (REP-103 body axes) taken as the camera optical frame" in t['note']
+    with BagWriter(tmp_path / 'c') as w:  # another child name: compared as it is, and said so
+        write_odom(w, '/ground_truth/odom', gt, stamps(len(gt)))
+        write_odom(w, '/stereo/odom', base, stamps(len(gt)), child='cam0')
+    t = eval_json(capsys, tmp_path / 'c')['trajectory']
+    assert t['drift_trans_pct'] > 50 and 'RPE/drift compare them as if equal' in t['note']

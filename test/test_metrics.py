@@ -251,3 +251,27 @@ def test_evo_copy_is_not_modified():
     M.rpe(gt, est, 1.0)
     M.kitti_drift(gt, est)
     assert np.array_equal(est, before)
+
+
+def test_relative_pose_errors_and_reference_steps():
+    from mvg_ros.core.metrics import reference_steps, relative_pose_errors
+
+    ref = np.tile(np.eye(4), (3, 1, 1))
+    ref[:, :3, 3] = [[0.0, 0, 1], [0, 0, 0], [0, 0, 0.0005]]  # moving, static (0.5 mm), static
+    est = ref.copy()
+    est[0, :3, :3] = _rz(1e-7)  # 1e-7 rad: still resolved (no arccos)
+    est[0, :3, 3] = [0.0, 1e-7 * 2, 2.0]  # direction off by 1e-7 rad, twice as long
+    e = relative_pose_errors(est, ref)
+    assert e.rot_err_deg[0] == pytest.approx(math.degrees(1e-7), rel=1e-6)
+    assert e.dir_err_deg[0] == pytest.approx(math.degrees(1e-7), rel=1e-6)
+    assert e.scale_ratio[0] == pytest.approx(2.0, rel=1e-12)
+    assert e.static == 2 and np.isnan(e.dir_err_deg[1:]).all() and np.isnan(e.scale_ratio[1:]).all()
+    zero = est[:1].copy()
+    zero[0, :3, 3] = 0.0  # no translation estimated: no direction, counted as 90 deg
+    assert relative_pose_errors(zero, ref[:1]).dir_err_deg[0] == 90.0
+    # reference steps: GT stamps unsorted on purpose; k = the matched sample, k-1 the one before in time
+    gt_stamps = np.array([30, 10, 20], dtype=np.int64)
+    G = np.tile(np.eye(4), (3, 1, 1))
+    G[:, 0, 3] = [3.0, 1.0, 2.5]  # x at t = 30, 10, 20
+    ie, steps = reference_steps(np.array([11, 19, 31, 50]), gt_stamps, G, tolerance_ns=2)
+    assert ie.tolist() == [1, 2] and steps[:, 0, 3].tolist() == [1.5, 0.5]  # 11 -> first sample: left out

@@ -8,9 +8,14 @@ integer ns within ``--tolerance-ms`` (10 ms). Metrics: see :mod:`mvg_ros.core.me
 Disparity: ``--disparity-topic`` (``/stereo/disparity``) against ``/ground_truth/disparity``
 matched by header stamp, on the mask ``--mask`` (``nonocc`` when ``/ground_truth/mask/nonocc``
 exists, else ``gt-valid`` = pixels with finite ground truth); missing estimates count as bad.
+Relative poses: a geometry_msgs/PoseWithCovarianceStamped topic (``--essential-topic``; default:
+the one named ``*essential_pose*``) holding T_prev_curr of the left optical frame, against the
+ground-truth motion between the matched sample and the one before it (the ground truth must be
+the left optical frame pose at every camera frame, as in mvg_ros bags).
 Auto-detected metrics without ground truth are skipped with a note; asked ones (--topic,
---disparity-topic) are an error. Timing: per topic of the result bag, count, rate and latency =
-log time - header stamp; numeric ``/diagnostics`` key/values (last, mean, max) per status name.
+--disparity-topic, --essential-topic) are an error. Timing: per topic of the result bag, count,
+rate and latency = log time - header stamp; numeric ``/diagnostics`` key/values (last, mean,
+max) per status name.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from tqdm import tqdm
 from mvg_ros.bag.io import BagMessage, bag_topics, deserialize, has_header, header_stamp_ns, read_messages
 from mvg_ros.cli import json_text
 from mvg_ros.core import metrics as M
+from mvg_ros.core.camera import R_BODY_OPTICAL
 from mvg_ros.core.disparity_metrics import bad_pixel_pct, score_disparity
 from mvg_ros.errors import BagError, MvgError
 from mvg_ros.ros.convert import image_to_array, msg_to_disparity, odometry_to_pose, stamp_to_ns
@@ -45,6 +51,12 @@ from mvg_ros.topics import (
 __all__ = ['add_arguments', 'run', 'read_trajectory_topic', 'find_trajectory_topic', 'TRAJECTORY_TYPES']
 
 TRAJECTORY_TYPES = ('nav_msgs/msg/Odometry', 'nav_msgs/msg/Path', 'geometry_msgs/msg/PoseStamped')
+RELATIVE_POSE_TYPE = 'geometry_msgs/msg/PoseWithCovarianceStamped'
+ESSENTIAL_NAME = 'essential_pose'  # auto-detected relative-pose topics contain this
+MIN_STEP_M = 1e-3  # ground-truth steps shorter than this have no direction to compare
+BODY_FRAMES = ('base_link', 'base_footprint')  # REP-105 body frames (x forward, y left, z up)
+T_BASE_OPTICAL = np.eye(4)  # optical axes in the body frame, no offset (the odometry node's default)
+T_BASE_OPTICAL[:3, :3] = R_BODY_OPTICAL
 BAG_SUFFIXES = ('.mcap', '.db3', '.bag')
 
 
@@ -68,6 +80,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '--disparity-topic',
         default=None,
         help=f'estimated stereo_msgs/DisparityImage topic (default {DISPARITY})',
+    )
+    parser.add_argument(
+        '--essential-topic',
+        default=None,
+        help=f'relative poses T_prev_curr ({RELATIVE_POSE_TYPE}; default: the topic named '
+        f'*{ESSENTIAL_NAME}*)',
     )
     parser.add_argument(
         '--mask',
@@ -132,22 +150,21 @@ def find_trajectory_topic(bag: Path, topic: str | None) -> tuple[str, str]:
 
 
 def read_trajectory_topic(
-    bag: Path, topic: str, msgtype: str | None = None
+    bag: Path, topic: str, msgtype: str | None = None, types: tuple[str, ...] = TRAJECTORY_TYPES
 ) -> tuple[np.ndarray, np.ndarray, str, str]:
     """(stamps_ns (N,), T (N,4,4), frame_id, child_frame_id) of an Odometry / PoseStamped / Path topic.
 
-    A Path topic gives the poses of its last message. BagError if the topic is absent or empty.
+    A Path topic gives the poses of its last message; ``types`` may also allow
+    PoseWithCovarianceStamped. BagError if the topic is absent, empty or of another type.
     """
-    if msgtype is None:
+    if msgtype is None and types == TRAJECTORY_TYPES:
         msgtype = find_trajectory_topic(bag, topic)[1]
     stamps: list[int] = []
     poses: list[np.ndarray] = []
     frame = child = ''
     for m in read_messages(bag, [topic]):
-        if m.msgtype not in TRAJECTORY_TYPES:
-            raise BagError(
-                f'{bag}: topic {topic} is {m.msgtype}, expected one of {", ".join(TRAJECTORY_TYPES)}'
-            )
+        if m.msgtype not in types:
+            raise BagError(f'{bag}: topic {topic} is {m.msgtype}, expected one of {", ".join(types)}')
         msg = deserialize(m.data, m.msgtype)
         try:
             if m.msgtype == 'nav_msgs/msg/Odometry':
@@ -155,9 +172,9 @@ def read_trajectory_topic(
                 stamps.append(stamp_ns)
                 poses.append(T)
                 frame, child = msg.header.frame_id, msg.child_frame_id
-            elif m.msgtype == 'geometry_msgs/msg/PoseStamped':
+            elif m.msgtype in ('geometry_msgs/msg/PoseStamped', RELATIVE_POSE_TYPE):
                 stamps.append(stamp_to_ns(msg.header.stamp))
-                poses.append(_pose_T(msg.pose))
+                poses.append(_pose_T(msg.pose.pose if m.msgtype == RELATIVE_POSE_TYPE else msg.pose))
                 frame = msg.header.frame_id
             else:  # nav_msgs/Path: the poses of its last message
                 stamps = [stamp_to_ns(ps.header.stamp) for ps in msg.poses]
@@ -258,7 +275,91 @@ def evaluate_trajectory(
                 'drift_rot_deg_per_m': d.rotation_deg_per_m,
             }
         )
+        for L in d.lengths_m:  # per length: drift_trans_pct_10m, drift_rot_deg_per_m_10m, drift_segments_10m
+            t_pct, r_deg, n = d.per_length.get(L, (math.nan, math.nan, 0))
+            out.update({f'{k}_{L:g}m': v for k, v in zip(_PER_LENGTH, (t_pct, r_deg, n), strict=True)})
     return out
+
+
+_PER_LENGTH = ('drift_trans_pct', 'drift_rot_deg_per_m', 'drift_segments')
+
+
+def _per_length_keys(t: dict[str, Any]) -> list[str]:
+    return [f'{k}_{L:g}m' for L in t.get('drift_lengths_m', []) for k in _PER_LENGTH]
+
+
+# ------------------------------------------------------------------------------------ relative poses
+
+
+def find_essential_topic(bag: Path, topics: dict[str, tuple[str, int]], topic: str | None) -> str | None:
+    """The relative-pose topic: ``topic`` (checked), else the one named ``*essential_pose*``.
+
+    None if no PoseWithCovarianceStamped topic has that name; BagError if several have.
+    """
+    if topic is not None:
+        if topic not in topics:
+            raise BagError(f'{bag}: topic {topic} absent; bag has {", ".join(sorted(topics))}')
+        if topics[topic][0] != RELATIVE_POSE_TYPE:
+            raise BagError(f'{bag}: topic {topic} is {topics[topic][0]}, expected {RELATIVE_POSE_TYPE}')
+        return topic
+    cands = sorted(t for t, (ty, _) in topics.items() if ty == RELATIVE_POSE_TYPE and ESSENTIAL_NAME in t)
+    if len(cands) > 1:
+        raise BagError(f'{bag}: several {ESSENTIAL_NAME} topics ({", ".join(cands)}): give --essential-topic')
+    return cands[0] if cands else None
+
+
+def evaluate_relative_poses(
+    est: tuple[np.ndarray, np.ndarray],
+    gt: tuple[np.ndarray, np.ndarray],
+    tolerance_ns: int,
+    min_step_m: float = MIN_STEP_M,
+) -> dict[str, Any]:
+    """Relative poses T_prev_curr (stamps, T) against the ground-truth steps inv(Q[k-1]) @ Q[k].
+
+    Rotation and direction errors in deg, scale ratio |t_est| / |t_gt|; see
+    :func:`mvg_ros.core.metrics.relative_pose_errors`.
+    """
+    est_stamps, T_est = est
+    ie, T_gt_rel = M.reference_steps(est_stamps, gt[0], gt[1], tolerance_ns)
+    if len(ie) == 0:
+        raise MvgError(
+            f'no relative pose has a ground-truth stamp (after the first) within {tolerance_ns / 1e6:g} ms '
+            f'({len(T_est)} relative poses, {len(gt[1])} ground-truth poses)'
+        )
+    e = M.relative_pose_errors(T_est[ie], T_gt_rel, min_step_m)
+    rot, dirs = M.ErrorStats.of(e.rot_err_deg), M.ErrorStats.of(e.dir_err_deg[np.isfinite(e.dir_err_deg)])
+    ratio = e.scale_ratio[np.isfinite(e.scale_ratio)]
+    return {
+        'essential_messages': int(len(T_est)),
+        'essential_count': int(len(ie)),
+        'essential_static_pairs': e.static,
+        'essential_min_step_m': min_step_m,
+        'essential_rot_err_deg_median': rot.median,
+        'essential_rot_err_deg_mean': rot.mean,
+        'essential_rot_err_deg_p90': rot.p90,
+        'essential_dir_err_deg_median': dirs.median,
+        'essential_dir_err_deg_mean': dirs.mean,
+        'essential_dir_err_deg_p90': dirs.p90,
+        'essential_scale_ratio_median': float(np.median(ratio)) if ratio.size else math.nan,
+        'per_frame': [
+            {'stamp_ns': int(est_stamps[i]), 'rot_err_deg': r, 'dir_err_deg': d, 'scale_ratio': q}
+            for i, r, d, q in zip(ie, e.rot_err_deg, e.dir_err_deg, e.scale_ratio, strict=True)
+        ],
+    }
+
+
+ESSENTIAL_KEYS = (
+    'essential_count',
+    'essential_messages',
+    'essential_static_pairs',
+    'essential_rot_err_deg_median',
+    'essential_rot_err_deg_mean',
+    'essential_rot_err_deg_p90',
+    'essential_dir_err_deg_median',
+    'essential_dir_err_deg_mean',
+    'essential_dir_err_deg_p90',
+    'essential_scale_ratio_median',
+)
 
 
 # ----------------------------------------------------------------------------------------- disparity
@@ -450,25 +551,78 @@ def _line(title: str, d: dict[str, Any], keys: Iterable[str]) -> str:
     return f'{title}: ' + ' '.join(f'{k}={_fmt(d[k])}' for k in keys if k in d)
 
 
+class _GroundTruth:
+    """The ground-truth trajectory named by the arguments, read once for every metric that needs it."""
+
+    def __init__(self, args: argparse.Namespace, gt_path: Path, gt_is_bag: bool) -> None:
+        self.path, self.is_bag, self.topic = gt_path, gt_is_bag, args.gt_topic
+        self.label = args.gt_topic if gt_is_bag else str(gt_path)
+        self._poses: tuple[np.ndarray | None, np.ndarray] | None = None
+        self.child = ''
+
+    def absent(self) -> str | None:
+        """Why there is no ground-truth trajectory, or None."""
+        if not self.is_bag:
+            return None
+        gt_topics = bag_topics(self.path)
+        if self.topic in gt_topics:
+            return None
+        return (
+            f'{self.path}: ground-truth topic {self.topic} absent (give --gt BAG_OR_FILE or '
+            f'--gt-topic); bag has {", ".join(sorted(gt_topics))}'
+        )
+
+    def poses(self) -> tuple[np.ndarray | None, np.ndarray]:
+        """(stamps_ns or None for a KITTI file, T (N,4,4))."""
+        if self._poses is None:
+            if self.is_bag:
+                gst, gT, _, self.child = read_trajectory_topic(self.path, self.topic)
+                self._poses = (gst, gT)
+            else:
+                self._poses = M.read_trajectory(self.path)
+        return self._poses
+
+
 def _trajectory_report(
-    args: argparse.Namespace, bag: Path, topic: str, msgtype: str, gt_path: Path, gt_is_bag: bool, tol_ns: int
+    args: argparse.Namespace, bag: Path, topic: str, msgtype: str, gt: _GroundTruth, tol_ns: int
 ) -> dict[str, Any]:
     """Trajectory metrics of `topic` in `bag` against the ground truth named by the arguments."""
     st, T, frame, child = read_trajectory_topic(bag, topic, msgtype)
-    gchild = ''
-    if gt_is_bag:
-        gst, gT, _, gchild = read_trajectory_topic(gt_path, args.gt_topic)
-        gt: tuple[np.ndarray | None, np.ndarray] = (gst, gT)
-    else:
-        gt = M.read_trajectory(gt_path)
-    traj = evaluate_trajectory((st, T), gt, tol_ns, args.sim3, args.rpe_delta, _segments(args.segments))
+    gt_poses = gt.poses()  # reads gt.child
+    note = ''
+    if gt.child and child and gt.child != child:
+        if child in BODY_FRAMES and 'optical' in gt.child:
+            T = T @ T_BASE_OPTICAL
+            note = (
+                f'estimate child {child!r} (REP-103 body axes) taken as the camera optical frame at its '
+                f'origin (T_odom_{child} @ T_{child}_optical, rotation only: the odometry node\'s default '
+                f'extrinsic) to compare with ground truth {gt.child!r}'
+            )
+        else:
+            note = (
+                f'child frames differ: estimate {child!r}, ground truth {gt.child!r}; '
+                'RPE/drift compare them as if equal'
+            )
+    lengths = _segments(args.segments)
+    traj = evaluate_trajectory((st, T), gt_poses, tol_ns, args.sim3, args.rpe_delta, lengths)
     traj.update({'topic': topic, 'frame_id': frame, 'child_frame_id': child})
-    if gchild and child and gchild != child:
-        traj['note'] = (
-            f'child frames differ: estimate {child!r}, ground truth {gchild!r}; '
-            'RPE/drift compare them as if equal'
-        )
+    if note:
+        traj['note'] = note
     return traj
+
+
+def _essential_report(bag: Path, topic: str, gt: _GroundTruth, tol_ns: int) -> dict[str, Any]:
+    """Relative-pose errors of `topic` in `bag` against the ground-truth steps."""
+    st, T, frame, _ = read_trajectory_topic(bag, topic, types=(RELATIVE_POSE_TYPE,))
+    gst, gT = gt.poses()
+    assert gst is not None  # a file without stamps is refused before
+    out = {'topic': topic, 'frame_id': frame, **evaluate_relative_poses((st, T), (gst, gT), tol_ns)}
+    if gt.child and frame and gt.child != frame:
+        out['note'] = (
+            f'frames differ: relative poses in {frame!r}, ground truth of {gt.child!r}; '
+            'compared as if they were the same camera frame'
+        )
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -487,30 +641,39 @@ def run(args: argparse.Namespace) -> int:
     disp_topic = args.disparity_topic or DISPARITY
     if args.disparity_topic is not None and disp_topic not in topics:
         raise BagError(f'{bag}: topic {disp_topic} absent; bag has {", ".join(sorted(topics))}')
+    ess_topic = find_essential_topic(bag, topics, args.essential_topic)
     want_traj = args.topic is not None or bool(est_cands)
     want_disp = disp_topic in topics
-    if not want_traj and not want_disp:
+    if not want_traj and not want_disp and ess_topic is None:
         raise BagError(
             f'{bag}: nothing to evaluate: no trajectory topic (Odometry/Path/PoseStamped outside '
-            f'/ground_truth/) and no {disp_topic}; bag has {", ".join(sorted(topics))}'
+            f'/ground_truth/), no *{ESSENTIAL_NAME}* topic and no {disp_topic}; '
+            f'bag has {", ".join(sorted(topics))}'
         )
-    # A metric asked for by --topic / --disparity-topic without ground truth is an error; an
-    # auto-detected one is skipped with a note (the timing statistics are still reported).
+    # A metric asked for by --topic / --disparity-topic / --essential-topic without ground truth
+    # is an error; an auto-detected one is skipped with a note (timing is still reported).
     explicit = args.gt is not None
     skipped: list[str] = []
+    gt = _GroundTruth(args, gt_path, gt_is_bag)
     if want_traj:
         topic, msgtype = find_trajectory_topic(bag, args.topic)
-        gt_topics = bag_topics(gt_path) if gt_is_bag else {}
-        if gt_is_bag and args.gt_topic not in gt_topics:
-            why = (
-                f'{gt_path}: ground-truth topic {args.gt_topic} absent (give --gt BAG_OR_FILE or '
-                f'--gt-topic); bag has {", ".join(sorted(gt_topics))}'
-            )
+        why = gt.absent()
+        if why is not None:
             if args.topic is not None:
                 raise BagError(why)
             skipped.append(f'trajectory {topic} skipped: {why}')
         else:
-            report['trajectory'] = _trajectory_report(args, bag, topic, msgtype, gt_path, gt_is_bag, tol_ns)
+            report['trajectory'] = _trajectory_report(args, bag, topic, msgtype, gt, tol_ns)
+    if ess_topic is not None:
+        why = gt.absent()
+        if why is None and gt.poses()[0] is None:
+            why = f'{gt_path}: a KITTI pose file has no stamps to match relative poses to (give a bag or TUM)'
+        if why is not None:
+            if args.essential_topic is not None:
+                raise BagError(why)
+            skipped.append(f'essential {ess_topic} skipped: {why}')
+        else:
+            report['essential'] = _essential_report(bag, ess_topic, gt, tol_ns)
     if want_disp:
         gt_disp_bag = bag if GT_DISPARITY in topics else gt_path
         if not (_is_bag(gt_disp_bag) and GT_DISPARITY in bag_topics(gt_disp_bag)):
@@ -529,7 +692,7 @@ def run(args: argparse.Namespace) -> int:
         t = report['trajectory']
         print(
             _line(
-                f'trajectory {t["topic"]} vs {args.gt_topic if gt_is_bag else gt_path}',
+                f'trajectory {t["topic"]} vs {gt.label}',
                 t,
                 (
                     'poses_matched',
@@ -560,8 +723,15 @@ def run(args: argparse.Namespace) -> int:
         print(
             _line('drift', t, ('drift_lengths_m', 'drift_segments', 'drift_trans_pct', 'drift_rot_deg_per_m'))
         )
+        if _per_length_keys(t):
+            print(_line('drift per length', t, _per_length_keys(t)))
         if 'note' in t:
             print(f'note: {t["note"]}')
+    if 'essential' in report:
+        e = report['essential']
+        print(_line(f'essential {e["topic"]} vs {gt.label}', e, ESSENTIAL_KEYS))
+        if 'note' in e:
+            print(f'note: {e["note"]}')
     if 'disparity' in report:
         print(
             _line(

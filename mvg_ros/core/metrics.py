@@ -10,6 +10,10 @@ Definitions (the same as evo's, checked in test/test_metrics.py against evo 1.38
 - Drift (KITTI devkit ``evaluate_odometry``): from every ``step_frames``-th frame, for each
   segment length L, the first frame whose reference path distance exceeds L; errors of
   ``(P_i^-1 P_j)^-1 (Q_i^-1 Q_j)``: translation / L in %, rotation / L in deg/m, averaged.
+- Relative poses (e.g. ``essential_pose``, T_prev_curr): each against the reference motion
+  ``Q_{k-1}^-1 Q_k`` between the reference sample k matched to its stamp and the one before;
+  rotation error = angle(R_ref^T R_est) deg, direction error = angle between the translations deg,
+  scale ratio = |t_est| / |t_ref| (the last two only where |t_ref| >= a minimum, 1 mm).
 """
 
 from __future__ import annotations
@@ -37,6 +41,9 @@ __all__ = [
     'path_length_m',
     'ErrorStats',
     'DriftResult',
+    'RelativePoseErrors',
+    'reference_steps',
+    'relative_pose_errors',
     'read_trajectory',
     'write_tum',
     'write_kitti',
@@ -199,6 +206,7 @@ class ErrorStats:
     min: float
     max: float
     count: int
+    p90: float
 
     @classmethod
     def of(cls, err: npt.ArrayLike) -> ErrorStats:
@@ -206,7 +214,7 @@ class ErrorStats:
         e = np.asarray(err, dtype=np.float64)
         if e.size == 0:
             nan = math.nan
-            return cls(nan, nan, nan, nan, nan, nan, 0)
+            return cls(nan, nan, nan, nan, nan, nan, 0, nan)
         return cls(
             float(np.sqrt(np.mean(e**2))),
             float(e.mean()),
@@ -215,6 +223,7 @@ class ErrorStats:
             float(e.min()),
             float(e.max()),
             int(e.size),
+            float(np.percentile(e, 90)),
         )
 
 
@@ -319,6 +328,65 @@ def kitti_drift(
     }
     t_pct, r_deg = float(arr[:, 0].mean() * 100), float(np.degrees(arr[:, 1].mean()))
     return DriftResult(t_pct, r_deg, lengths, len(allv), summary)
+
+
+@dataclasses.dataclass(frozen=True)
+class RelativePoseErrors:
+    """Per-pair errors of relative poses against reference ones (same order as the inputs).
+
+    ``rot_err_deg``: angle of R_ref^T R_est. ``dir_err_deg``: angle between t_est and t_ref (an
+    estimate with t = 0 counts as 90 deg). ``scale_ratio``: |t_est| / |t_ref|. The last two are
+    NaN where |t_ref| < the minimum translation (``static`` pairs, no direction to compare).
+    """
+
+    rot_err_deg: FloatArray
+    dir_err_deg: FloatArray
+    scale_ratio: FloatArray
+
+    @property
+    def static(self) -> int:
+        """Pairs skipped for direction and scale (reference translation below the minimum)."""
+        return int(np.isnan(self.dir_err_deg).sum())
+
+
+def reference_steps(
+    est_stamps_ns: npt.ArrayLike, ref_stamps_ns: npt.ArrayLike, T_ref: FloatArray, tolerance_ns: int
+) -> tuple[IntArray, FloatArray]:
+    """(indices ie of the estimates used, reference motions inv(Q[k-1]) @ Q[k] (len(ie),4,4)).
+
+    k is the reference sample associated with each estimate stamp (:func:`associate`, within
+    tolerance_ns), k-1 the reference sample just before it in stamp order; estimates matched to
+    the first reference sample, or to none, are left out.
+    """
+    ref = np.asarray(ref_stamps_ns, dtype=np.int64)
+    order = np.argsort(ref, kind='stable')
+    ie, ig = associate(est_stamps_ns, ref[order], tolerance_ns)
+    keep = ig > 0
+    ie, k = ie[keep], order[ig[keep]]
+    prev = order[ig[keep] - 1]
+    return ie, _inv(T_ref[prev]) @ T_ref[k]
+
+
+def relative_pose_errors(
+    T_est_rel: FloatArray, T_ref_rel: FloatArray, min_translation_m: float = 1e-3
+) -> RelativePoseErrors:
+    """Rotation error, translation-direction error (deg) and scale ratio of relative poses (N,4,4)."""
+    _check_pair(T_ref_rel, T_est_rel, 1)
+    R_err = np.swapaxes(T_ref_rel[:, :3, :3], -1, -2) @ T_est_rel[:, :3, :3]
+    rot = np.degrees([_rotation_angle(R) for R in R_err])
+    t_est, t_ref = T_est_rel[:, :3, 3], T_ref_rel[:, :3, 3]
+    n_est, n_ref = np.linalg.norm(t_est, axis=1), np.linalg.norm(t_ref, axis=1)
+    moving = n_ref >= min_translation_m
+    cross = np.linalg.norm(np.cross(t_est, t_ref), axis=1)
+    dot = np.einsum('ij,ij->i', t_est, t_ref)
+    direction = np.degrees(np.arctan2(cross, dot))  # well conditioned near 0; t_est = 0 gives 90
+    direction[n_est == 0] = 90.0
+    with np.errstate(divide='ignore', invalid='ignore'):
+        ratio = n_est / n_ref
+    nan = np.float64(np.nan)
+    return RelativePoseErrors(
+        np.asarray(rot, dtype=np.float64), np.where(moving, direction, nan), np.where(moving, ratio, nan)
+    )
 
 
 # ------------------------------------------------------------------------------------------ files
