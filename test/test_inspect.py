@@ -53,8 +53,23 @@ def cloud_points(index: int) -> tuple[np.ndarray, np.ndarray]:
     return xyz, rgb
 
 
+#: the odometry node's `state` at each of the FRAMES frames (0.1 s apart)
+STATES = ['OK', 'OK', 'OK', 'FEW_FEATURES', 'LOST', 'RECOVERING', 'RECOVERING', 'OK']
+ODOM_STATUS = '/stereo/stereo_odometry_node'
+
+
+def features_frame(index: int, h: int, w: int) -> np.ndarray:
+    """bgr8 stand-in for the node's features/image: red, blue = 20 x frame index."""
+    bgr = np.zeros((h, w, 3), np.uint8)
+    bgr[..., 0], bgr[..., 2] = 20 * index, 255
+    return bgr
+
+
 def write_bag(path: Path, cloud: bool = True, diagnostics: bool = True) -> dict:
-    """Small synthetic stereo bag: images, camera_info, GT disparity/depth/odom, estimate, cloud, diag."""
+    """Small synthetic stereo bag: images, camera_info, GT disparity/depth/odom, estimate, cloud, diag.
+
+    With diagnostics: also the odometry node's status (its `state` = STATES) and features/image.
+    """
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
     seq = make_sequence(
@@ -102,9 +117,18 @@ def write_bag(path: Path, cloud: bool = True, diagnostics: bool = True) -> dict:
                             KeyValue(key='latency_ms', value=str(2.0 + frame.index)),
                             KeyValue(key='mode', value='SGBM'),  # not numeric: not plotted
                         ],
-                    )
+                    ),
+                    DiagnosticStatus(
+                        name=ODOM_STATUS,
+                        values=[
+                            KeyValue(key='state', value=STATES[frame.index]),
+                            KeyValue(key='tracked', value=str(100 - frame.index)),
+                        ],
+                    ),
                 ]
                 bag.write('/diagnostics', msg, s)
+                bgr = features_frame(frame.index, *frame.left.shape)
+                bag.write('/stereo/features/image', array_to_image(bgr, 'bgr8', s, 'stereo_left_optical'), s)
     truth['model'] = model
     return truth
 
@@ -250,6 +274,8 @@ def test_cloud_from_disparity_and_missing_sections(tmp_path: Path) -> None:
     _, links = check_links(out)
     text = (out / 'index.html').read_text()
     assert 'Not in this bag: no diagnostic_msgs/msg/DiagnosticArray topic.' in text
+    assert 'Not in this bag: no diagnostic_msgs/msg/DiagnosticArray status with a state key' in text
+    assert 'Not in this bag: no sensor_msgs/msg/Image topic ending in features/image.' in text
     assert 'from disparity' in text
     (ply,) = [n for n in links if n.endswith('.ply')]
     xyz, rgb = read_ply(out / ply)
@@ -391,3 +417,109 @@ def test_live_records_and_reports(tmp_path: Path, capsys) -> None:
     assert '/live/odom' in (out / 'index.html').read_text()
     err = run_error(['inspect', str(bag), '--live', '--out', str(out)], capsys)
     assert 'give either BAG(s) or --live' in err
+
+
+def test_tracking_state_and_features_strip(full_bag: tuple[Path, dict], tmp_path: Path) -> None:
+    bag, truth = full_bag
+    report = build_report(bag, progress=False)
+    stamps, states = report.states[ODOM_STATUS]
+    assert stamps == truth['stamps'] and states == STATES and list(report.states) == [ODOM_STATUS]
+    held = report.state_time(ODOM_STATUS)  # 0.1 s per sample; the last (OK) ends with the bag
+    assert list(held) == ['OK', 'FEW_FEATURES', 'RECOVERING', 'LOST']
+    assert {k: n for k, (n, _) in held.items()} == {'OK': 4, 'FEW_FEATURES': 1, 'RECOVERING': 2, 'LOST': 1}
+    for state, want_s in {'OK': 0.3, 'FEW_FEATURES': 0.1, 'RECOVERING': 0.2, 'LOST': 0.1}.items():
+        assert held[state][1] == pytest.approx(want_s, abs=1e-9)
+    assert list(report.diagnostics[ODOM_STATUS].values) == ['tracked']  # the state is not a number
+    # features strip: 6 evenly spaced of 8 frames, bgr8 turned into RGB
+    assert [f.index for f in report.features] == [0, 1, 3, 4, 6, 7]
+    for f in report.features:
+        assert f.topic == '/stereo/features/image' and f.stamp_ns == truth['stamps'][f.index]
+        assert f.rgb.shape == (72, 96, 3) and (f.rgb[..., 0] == 255).all()
+        assert (f.rgb[..., 2] == 20 * f.index).all()
+    # nor is the features image taken as the camera row of the disparity strip
+    assert [r.label for r in report.strip if r.kind == 'gray'] == ['/stereo/left/image_rect']
+    out = tmp_path / 'report'
+    assert main(['inspect', str(bag), '--out', str(out), '--no-progress']) == 0
+    images, _ = check_links(out)
+    assert {'state.png', 'features.png'} <= set(images)
+    text = (out / 'index.html').read_text()
+    row = f'<td>{ODOM_STATUS}</td><td>OK</td><td>4</td><td>0.30</td><td>42.9</td>'  # 0.3 of 0.7 s
+    assert row in text and f'<td>{ODOM_STATUS}</td><td>LOST</td><td>1</td><td>0.10</td><td>14.3</td>' in text
+    assert '/stereo/features/image: 6 of 8 frames, evenly spaced' in text
+    assert png_size(out / 'features.png')[0] == 3 * 96  # 3 columns at one PNG pixel per image pixel
+
+
+def test_base_link_odometry_drawn_in_the_ground_truth_frame(full_bag: tuple[Path, dict], tmp_path: Path):
+    """/stereo/odom of base_link, starting at the origin, vs the optical-frame ground truth."""
+    from mvg_ros.core.camera import R_BODY_OPTICAL
+
+    bag, truth = full_bag
+    result = tmp_path / 'result'
+    T_cam_base = np.eye(4)
+    T_cam_base[:3, :3] = R_BODY_OPTICAL.T
+    gt = [deserialize(m.data, m.msgtype) for m in read_messages(bag, ['/ground_truth/odom'])]
+    T_world_base = [odometry_to_pose(m)[1] @ T_cam_base for m in gt]
+    with BagWriter(result) as w:
+        for s, T in zip(truth['stamps'], T_world_base, strict=True):
+            T_odom_base = np.linalg.inv(T_world_base[0]) @ T  # the node's odom starts at base_link
+            w.write('/stereo/odom', pose_to_odometry(T_odom_base, s, 'odom', 'base_link'), s)
+    report = build_report([result, bag], progress=False)
+    assert report.notes == [f'/stereo/odom is also in {bag}: taken from {result}']
+    raw = report.trajectories['/stereo/odom'][1]
+    gt_xyz = np.asarray(truth['xyz'])
+    assert np.abs(raw[0]).max() < 1e-12 and np.linalg.norm(raw - gt_xyz, axis=1).min() > 1.0  # camera height
+    np.testing.assert_allclose(report.drawn('/stereo/odom'), gt_xyz, atol=1e-6)
+    np.testing.assert_array_equal(report.drawn('/ground_truth/odom'), gt_xyz)
+    assert report.errors['/stereo/odom'][1].max() < 1e-6
+    from mvg_ros.report.inspect import _trajectory_label
+
+    assert _trajectory_label(report, '/stereo/odom') == '/stereo/odom (base_link, SE(3)-aligned)'
+    assert _trajectory_label(report, '/ground_truth/odom') == '/ground_truth/odom (stereo_left_optical)'
+    out = tmp_path / 'report'
+    assert main(['inspect', str(result), str(bag), '--out', str(out), '--no-progress']) == 0
+    text = (out / 'index.html').read_text()
+    assert 'Estimates (/stereo/odom) are drawn in the frame of /ground_truth/odom (odom)' in text
+
+
+def test_rerun_export_logs_state_and_features(full_bag: tuple[Path, dict], tmp_path: Path, monkeypatch):
+    """The .rrd content through a stand-in of the rerun API: what is logged where, at which time."""
+    import types
+
+    from mvg_ros.report import rerun_export
+
+    logged: list[tuple[str, float, object]] = []
+
+    class Stream:
+        def __init__(self, *args):
+            self.t = 0.0
+
+        def save(self, path):
+            pass
+
+        def set_time(self, name, duration):
+            self.t = duration
+
+        def log(self, path, value, static=False):
+            logged.append((path, self.t, value))
+
+        def flush(self):
+            pass
+
+        def disconnect(self):
+            pass
+
+    fake = types.SimpleNamespace(RecordingStream=Stream)
+    for name in ('TextDocument', 'Image', 'DepthImage', 'LineStrips3D', 'Scalars', 'Points3D'):
+        setattr(fake, name, lambda *args, _n=name, **kw: (_n, args))
+    monkeypatch.setattr(rerun_export, 'check_available', lambda: fake)
+    bag, truth = full_bag
+    report = build_report(bag, progress=False)
+    rerun_export.write_rrd(report, tmp_path / 'x.rrd')
+    state = [(t, v[1][0]) for p, t, v in logged if p == 'state/stereo_stereo_odometry_node']
+    t_s = [(s - report.t0_ns) * 1e-9 for s in truth['stamps']]
+    assert [round(t, 6) for t, _ in state] == [round(t, 6) for t in t_s]
+    assert [v for _, v in state] == [0.0, 0.0, 0.0, 1.0, 3.0, 2.0, 2.0, 0.0]  # OK FEW LOST RECOVERING
+    feats = [v[1][0] for p, _, v in logged if p == 'features/stereo_features_image']
+    assert [int(img[0, 0, 2]) // 20 for img in feats] == [0, 1, 3, 4, 6, 7]
+    summary = next(v[1][0] for p, _, v in logged if p == 'report/summary')
+    assert f'| {ODOM_STATUS} | RECOVERING | 2 | 0.20 |' in summary

@@ -2,7 +2,8 @@
 
 Two passes over the bag: the first reads every stamp (header stamps are read from the CDR bytes
 of large messages without deserialising them) and the small messages (odometry, paths,
-diagnostics, camera_info); the second deserialises only the frames the report draws. The report
+diagnostics, camera_info); the second deserialises only the frames the report draws (disparity
+strip, ``features/image`` strip). The report
 is built in a hidden sibling directory and renamed into place when complete, so a failure never
 leaves a half-written report behind.
 """
@@ -42,7 +43,13 @@ DIAGNOSTICS = 'diagnostic_msgs/msg/DiagnosticArray'
 INSPECTABLE = (IMAGE, CAMERA_INFO, DISPARITY, CLOUD, ODOMETRY, PATH, POSE_STAMPED, DIAGNOSTICS)
 SMALL_TYPES = (CAMERA_INFO, ODOMETRY, POSE_STAMPED, DIAGNOSTICS)  # deserialised in the scan
 DEFAULT_FRAMES = 4
-SECTIONS = ('topics', 'offsets', 'frames', 'trajectory', 'error', 'clouds', 'diagnostics')
+FEATURE_FRAMES = 6  # evenly spaced frames of each features/image topic
+FEATURES_SUFFIX = 'features/image'  # the odometry node's drawn tracks (bgr8)
+#: the values of the `state` key of the odometry node's diagnostics (its TrackingState), in plot order
+TRACKING_STATES = ('OK', 'FEW_FEATURES', 'RECOVERING', 'LOST')
+SECTIONS = (
+    'topics', 'offsets', 'frames', 'trajectory', 'error', 'state', 'features', 'clouds', 'diagnostics',
+)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -98,6 +105,16 @@ class DiagSeries:
 
 
 @dataclass
+class FeatureFrame:
+    """One frame of a features/image topic: RGB uint8 (H,W,3) and its header stamp."""
+
+    topic: str
+    index: int
+    stamp_ns: int
+    rgb: np.ndarray
+
+
+@dataclass
 class Report:
     """Everything the report shows; t0_ns is the first stamp of the bag (times are relative to it)."""
 
@@ -110,13 +127,34 @@ class Report:
     strip_ref: str = ''
     trajectories: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     trajectory_frames: dict[str, str] = field(default_factory=dict)  # topic -> frame_id of its poses
+    trajectory_children: dict[str, str] = field(default_factory=dict)  # Odometry topic -> child_frame_id
+    aligned: dict[str, np.ndarray] = field(default_factory=dict)  # estimate -> xyz in the GT frame (N,3)
     gt_label: str = ''
     errors: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     error_note: str = ''
     clouds: list[CloudFrame] = field(default_factory=list)
     diagnostics: dict[str, DiagSeries] = field(default_factory=dict)
+    states: dict[str, tuple[list[int], list[str]]] = field(default_factory=dict)  # status -> stamps, states
+    t_end_ns: int = 0  # the last stamp of the bag(s): the last state holds until then
+    features: list[FeatureFrame] = field(default_factory=list)
     missing: dict[str, str] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+
+    def drawn(self, topic: str) -> np.ndarray:
+        """Positions (N,3) m to draw: aligned onto the ground truth if matched, else as recorded."""
+        return self.aligned.get(topic, self.trajectories[topic][1])
+
+    def state_time(self, name: str) -> dict[str, tuple[int, float]]:
+        """State -> (samples, s held) of one status; a sample holds until the next, the last to t_end_ns."""
+        stamps, states = self.states[name]
+        ts = np.asarray(stamps, dtype=np.int64)
+        order = np.argsort(ts, kind='stable')
+        held = np.diff(np.append(ts[order], max(self.t_end_ns, int(ts.max())))) * 1e-9
+        out: dict[str, tuple[int, float]] = {}
+        for k, dt in zip(order, held, strict=True):
+            n, total = out.get(states[k], (0, 0.0))
+            out[states[k]] = (n + 1, total + float(dt))
+        return {state: out[state] for state in TRACKING_STATES if state in out}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -140,7 +178,9 @@ class _Scan:
     first_msg: dict[str, Any] = field(default_factory=dict)
     poses: dict[str, tuple[list[int], list[np.ndarray]]] = field(default_factory=dict)
     pose_frames: dict[str, str] = field(default_factory=dict)  # trajectory topic -> header.frame_id
+    pose_children: dict[str, str] = field(default_factory=dict)  # Odometry topic -> child_frame_id
     diagnostics: dict[str, DiagSeries] = field(default_factory=dict)
+    states: dict[str, tuple[list[int], list[str]]] = field(default_factory=dict)
 
 
 def _messages(sources: dict[str, Path], topics: Iterable[str] | None = None) -> Iterator[Any]:
@@ -185,6 +225,7 @@ def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
                 ts.append(stamp_ns)
                 xyz.append(np.asarray(T, dtype=np.float64)[:3, 3])
                 scan.pose_frames[m.topic] = msg.header.frame_id
+                scan.pose_children[m.topic] = msg.child_frame_id
             elif m.msgtype == POSE_STAMPED:
                 ts, xyz = scan.poses.setdefault(m.topic, ([], []))
                 ts.append(stamp_to_ns(msg.header.stamp))
@@ -201,7 +242,11 @@ def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
                         try:
                             value = float(kv.value)
                         except ValueError:
-                            continue  # text values are not plotted
+                            if kv.key == 'state' and kv.value in TRACKING_STATES:
+                                ts_s, names = scan.states.setdefault(status.name or '(unnamed)', ([], []))
+                                ts_s.append(stamp_ns)
+                                names.append(kv.value)
+                            continue  # other text values are not plotted
                         ts_v, vs = series.values.setdefault(kv.key, ([], []))
                         ts_v.append(stamp_ns)
                         vs.append(value)
@@ -311,6 +356,7 @@ def _frame_topics(scan: _Scan) -> list[_FrameTopic]:
         if scan.first_msg[t].encoding in ('mono8', 'mono16', 'bgr8', 'rgb8', 'bgra8', 'rgba8')
         and 'disparity' not in t
         and 'depth' not in t
+        and not t.endswith(FEATURES_SUFFIX)  # drawn tracks have a section of their own
     ]
     left = sorted((t for t in gray if 'left' in t), key=lambda t: ('image_rect' not in t, t))
     if left or gray:
@@ -343,42 +389,65 @@ def _stereo_model(scan: _Scan) -> Any:
     return None
 
 
+def _feature_topics(scan: _Scan) -> dict[str, dict[int, int]]:
+    """features/image topics -> {message index: index} of FEATURE_FRAMES evenly spaced frames."""
+    out: dict[str, dict[int, int]] = {}
+    for t, mt in sorted(scan.types.items()):
+        if mt == IMAGE and t.endswith(FEATURES_SUFFIX):
+            n = len(scan.log_ns[t])
+            picks = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(FEATURE_FRAMES, n))})
+            out[t] = {i: i for i in picks}
+    return out
+
+
 def _read_frames(
     sources: dict[str, Path], scan: _Scan, report: Report, frames: Sequence[int] | None, progress: bool
 ) -> tuple[dict[tuple[str, int], Any], list[_FrameTopic]]:
-    """Choose the columns and deserialise the wanted frames; fills report.strip_stamps_ns."""
+    """Choose the strip columns and deserialise the wanted frames in one pass.
+
+    Fills report.strip_stamps_ns and report.features (the features/image frames, RGB).
+    """
     from mvg_ros.bag.io import deserialize
+    from mvg_ros.ros.convert import image_to_array, stamp_to_ns, to_rgb8
 
     ftopics = _frame_topics(scan)
-    if not ftopics:
-        return {}, []
-    ref = next(f for kind in ('disparity', 'depth', 'cloud', 'gray') for f in ftopics if f.kind == kind)
-    ref_stamps = np.asarray(scan.stamps_ns[ref.topic], dtype=np.int64)
-    cols = _choose_frames(len(ref_stamps), frames, ref.topic)
-    report.strip_ref = ref.topic
-    report.strip_stamps_ns = [int(ref_stamps[i]) for i in cols]
-    gaps = np.diff(np.sort(ref_stamps))
-    tol_ns = max(int(np.median(gaps)) // 2 if gaps.size else 0, 1_000_000)
-    for ft in ftopics:
-        stamps = np.asarray(scan.stamps_ns[ft.topic], dtype=np.int64)
-        order = np.argsort(stamps, kind='stable')
-        near = order[_nearest(stamps[order], np.asarray(report.strip_stamps_ns, dtype=np.int64))]
-        for col, (i, want) in enumerate(zip(near, report.strip_stamps_ns, strict=True)):
-            if abs(int(stamps[i]) - want) <= tol_ns:
-                ft.wanted[int(i)] = col
+    wanted = _feature_topics(scan)
+    features = set(wanted)
+    if ftopics:
+        ref = next(f for kind in ('disparity', 'depth', 'cloud', 'gray') for f in ftopics if f.kind == kind)
+        ref_stamps = np.asarray(scan.stamps_ns[ref.topic], dtype=np.int64)
+        cols = _choose_frames(len(ref_stamps), frames, ref.topic)
+        report.strip_ref = ref.topic
+        report.strip_stamps_ns = [int(ref_stamps[i]) for i in cols]
+        gaps = np.diff(np.sort(ref_stamps))
+        tol_ns = max(int(np.median(gaps)) // 2 if gaps.size else 0, 1_000_000)
+        for ft in ftopics:
+            stamps = np.asarray(scan.stamps_ns[ft.topic], dtype=np.int64)
+            order = np.argsort(stamps, kind='stable')
+            near = order[_nearest(stamps[order], np.asarray(report.strip_stamps_ns, dtype=np.int64))]
+            for col, (i, want) in enumerate(zip(near, report.strip_stamps_ns, strict=True)):
+                if abs(int(stamps[i]) - want) <= tol_ns:
+                    ft.wanted[int(i)] = col
+            wanted[ft.topic] = ft.wanted
     got: dict[tuple[str, int], Any] = {}
     counter = dict.fromkeys(scan.types, 0)
-    total = sum(len(ft.wanted) for ft in ftopics)
-    wanted = {ft.topic: ft.wanted for ft in ftopics}
+    total = sum(len(w) for w in wanted.values())
     with tqdm(
         total=total, desc='inspect: frames', unit='frame', disable=not progress, file=sys.stderr
     ) as bar:
         for m in _messages(sources, wanted):
             i = counter[m.topic]
             counter[m.topic] += 1
-            if i in wanted[m.topic]:
-                got[(m.topic, wanted[m.topic][i])] = deserialize(m.data, m.msgtype)
-                bar.update(1)
+            if i not in wanted[m.topic]:
+                continue
+            msg = deserialize(m.data, m.msgtype)
+            bar.update(1)
+            if m.topic in features:
+                rgb = to_rgb8(image_to_array(msg, topic=m.topic), msg.encoding)
+                stamp_ns = stamp_to_ns(msg.header.stamp)
+                report.features.append(FeatureFrame(m.topic, i, stamp_ns, np.ascontiguousarray(rgb)))
+            else:
+                got[(m.topic, wanted[m.topic][i])] = msg
     return got, ftopics
 
 
@@ -470,22 +539,22 @@ def _fill_frames(
         )
 
 
-def _align_positions(est_xyz: np.ndarray, gt_xyz: np.ndarray) -> np.ndarray:
-    """Est positions (N,3) mapped onto gt by the least-squares SE(3) alignment (Umeyama, no scale)."""
-    from mvg_ros.core.metrics import umeyama
-
-    R, t, _ = umeyama(est_xyz, gt_xyz, with_scale=False)
-    return est_xyz @ R.T + t
-
-
 def _fill_trajectories(report: Report, scan: _Scan, max_dt_ns: int) -> None:
-    from mvg_ros.core.metrics import associate
+    """Trajectories as recorded, and each estimate SE(3)-aligned onto the ground truth with its error.
+
+    The alignment (Umeyama, no scale) is fitted on the stamp-matched positions and applied to all
+    of the estimate's positions, so an estimate in its own odom frame (e.g. /stereo/odom of
+    base_link, starting at the origin) is drawn in the ground truth's frame.
+    """
+    from mvg_ros.core.metrics import associate, umeyama
 
     for topic in sorted(scan.poses, key=lambda t: (not _is_gt(t), t)):
         stamps = np.asarray(scan.poses[topic][0], dtype=np.int64)
         order = np.argsort(stamps, kind='stable')
         report.trajectories[topic] = (stamps[order], np.asarray(scan.poses[topic][1])[order])
         report.trajectory_frames[topic] = scan.pose_frames.get(topic, '')
+        if scan.pose_children.get(topic):
+            report.trajectory_children[topic] = scan.pose_children[topic]
     gts = [t for t in report.trajectories if _is_gt(t)]
     if not gts:
         if report.trajectories:
@@ -503,8 +572,9 @@ def _fill_trajectories(report: Report, scan: _Scan, max_dt_ns: int) -> None:
                 f'{topic}: only {i_est.size} stamps within {max_dt_ns * 1e-6:g} ms of {report.gt_label}'
             )
             continue
-        aligned = _align_positions(pos[i_est], gt_xyz[i_gt])
-        report.errors[topic] = (t[i_est], np.linalg.norm(aligned - gt_xyz[i_gt], axis=1))
+        R, tr, _ = umeyama(pos[i_est], gt_xyz[i_gt], with_scale=False)
+        report.aligned[topic] = pos @ R.T + tr
+        report.errors[topic] = (t[i_est], np.linalg.norm(report.aligned[topic][i_est] - gt_xyz[i_gt], axis=1))
     report.error_note = (
         f'stamps matched one-to-one to {report.gt_label} within {max_dt_ns * 1e-6:g} ms; '
         'positions aligned by SE(3) (Umeyama, no scale)'
@@ -553,6 +623,8 @@ def build_report(
     _fill_frames(report, scan, got, ftopics)
     _fill_trajectories(report, scan, int(max_dt_ms * 1e6))
     report.diagnostics = scan.diagnostics
+    report.states = scan.states
+    report.t_end_ns = max((max(v) for v in used if v), default=0)
     if not report.offsets:
         report.missing['offsets'] = (
             'no stereo pair (left/right topics, image + camera_info) with header stamps'
@@ -563,6 +635,10 @@ def build_report(
         report.missing['trajectory'] = f'no {ODOMETRY}, {PATH} or {POSE_STAMPED} topic'
     if not report.trajectories:
         report.missing['error'] = 'no trajectory'
+    if not report.states:
+        report.missing['state'] = f'no {DIAGNOSTICS} status with a state key ({", ".join(TRACKING_STATES)})'
+    if not report.features:
+        report.missing['features'] = f'no {IMAGE} topic ending in {FEATURES_SUFFIX}'
     if not report.clouds:
         report.missing['clouds'] = f'no {CLOUD} topic and no disparity (+ camera_info) to compute one from'
     if not any(d.values or d.levels[0] for d in report.diagnostics.values()):
@@ -572,6 +648,14 @@ def build_report(
 
 # ---------------------------------------------------------------------------------------------
 # HTML
+
+
+def _trajectory_label(report: Report, topic: str) -> str:
+    """Legend label: topic (child frame, aligned)."""
+    extra = [c] if (c := report.trajectory_children.get(topic)) else []
+    if topic in report.aligned:
+        extra.append('SE(3)-aligned')
+    return f'{topic} ({", ".join(extra)})' if extra else topic
 
 
 def _fmt(v: float, digits: int = 2) -> str:
@@ -608,6 +692,8 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
         bool(report.strip)
         + bool(report.trajectories)
         + bool(report.errors)
+        + bool(report.states)
+        + len({f.topic for f in report.features})
         + len(report.clouds)
         + (0 if 'diagnostics' in report.missing else len(report.diagnostics))
     )
@@ -690,8 +776,18 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
 
     parts.append('<h2 id="trajectory">Trajectory</h2>')
     if report.trajectories:
-        traj = {t: ((ts - t0) * 1e-9, xyz) for t, (ts, xyz) in report.trajectories.items()}
-        frame = ', '.join(sorted({f for f in report.trajectory_frames.values() if f})) or 'frame_id unset'
+        traj = {_trajectory_label(report, t): ((ts - t0) * 1e-9, report.drawn(t)) for t, (ts, _) in
+                report.trajectories.items()}  # fmt: skip
+        if report.aligned:
+            frame = report.trajectory_frames.get(report.gt_label) or 'frame_id unset'
+            parts.append(
+                f'<p>Estimates ({html.escape(", ".join(report.aligned))}) are drawn in the frame of '
+                f'{html.escape(report.gt_label)} ({html.escape(frame)}): their positions moved by the SE(3) '
+                'alignment of the error section, fitted on the stamp-matched poses. In brackets: the '
+                'child frame whose position is drawn.</p>'
+            )
+        else:
+            frame = ', '.join(sorted({f for f in report.trajectory_frames.values() if f})) or 'frame_id unset'
         size = plots.plot_trajectories(traj, out / 'trajectory.png', frame=frame)
         files.append('trajectory.png')
         bar.update(1)
@@ -718,6 +814,46 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
         parts.append(_img('error.png', size, 'position error over time'))
     else:
         parts.append(_missing(report.missing['error']))
+
+    parts.append('<h2 id="state">Tracking state over time</h2>')
+    if report.states:
+        series = {
+            name: ((np.asarray(ts) - t0) * 1e-9, np.array([TRACKING_STATES.index(v) for v in vs]))
+            for name, (ts, vs) in sorted(report.states.items())
+        }
+        size = plots.plot_states(series, TRACKING_STATES, out / 'state.png', (report.t_end_ns - t0) * 1e-9)
+        files.append('state.png')
+        bar.update(1)
+        parts.append(
+            f'<p>The <code>state</code> of {DIAGNOSTICS} statuses; a sample holds until the next one, '
+            'the last until the end of the bag.</p>'
+        )
+        rows = []
+        for name in sorted(report.states):
+            held = report.state_time(name)
+            total = sum(sec for _, sec in held.values())
+            for state, (n, sec) in held.items():
+                share = 100.0 * sec / total if total > 0 else float('nan')
+                rows.append([name, state, str(n), _fmt(sec), _fmt(share, 1)])
+        parts.append(_table(['status', 'state', 'samples', 'time [s]', 'share of time [%]'], rows))
+        parts.append(_img('state.png', size, 'tracking state over time'))
+    else:
+        parts.append(_missing(report.missing['state']))
+
+    parts.append('<h2 id="features">Tracked features</h2>')
+    if report.features:
+        counts = {r.topic: r.count for r in report.topics}
+        for k, topic in enumerate(dict.fromkeys(f.topic for f in report.features)):
+            shown = [f for f in report.features if f.topic == topic]
+            fname = 'features.png' if k == 0 else f'features_{k}.png'
+            titles = [f'#{f.index}, t = {(f.stamp_ns - t0) * 1e-9:.2f} s' for f in shown]
+            title = f'{topic}: {len(shown)} of {counts.get(topic, len(shown))} frames, evenly spaced'
+            size = plots.plot_image_grid([f.rgb for f in shown], titles, out / fname, title=title)
+            files.append(fname)
+            bar.update(1)
+            parts.append(f'<h3>{html.escape(topic)}</h3>' + _img(fname, size, title))
+    else:
+        parts.append(_missing(report.missing['features']))
 
     parts.append('<h2 id="clouds">Point clouds</h2>')
     if report.clouds:

@@ -31,6 +31,8 @@ __all__ = [
     'plot_errors',
     'plot_cloud_views',
     'plot_diagnostics',
+    'plot_states',
+    'plot_image_grid',
 ]
 
 DPI = 100
@@ -327,5 +329,60 @@ def plot_diagnostics(
         ax.set_visible(False)
     extra = f' (first {max_keys} of {len(series)} keys)' if len(series) > max_keys else ''
     fig.suptitle(f'Diagnostics: {status_name}{extra}', fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_states(
+    series: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    labels: Sequence[str],
+    path: str | Path,
+    t_end_s: float,
+) -> tuple[int, int]:
+    """Step plot of categorical states over time; series = name -> (t_s, index into labels).
+
+    Each sample holds until the next one, the last until t_end_s (seconds since the first stamp).
+    """
+    if not series:
+        raise MvgError('state plot: no state series')
+    fig = Figure(figsize=(10.0, 1.2 + 0.45 * len(labels)))
+    ax = fig.add_subplot(1, 1, 1)
+    for name, (t_s, idx) in series.items():
+        t = np.append(t_s, max(t_end_s, float(t_s[-1])))
+        y = np.append(idx, idx[-1])
+        (line,) = ax.step(t, y, where='post', linewidth=1.5, label=name)
+        ax.plot(t_s, idx, '.', color=line.get_color(), markersize=4)
+    ax.set_yticks(range(len(labels)), list(labels), fontsize=8)
+    ax.set_ylim(-0.5, len(labels) - 0.5)
+    ax.set_xlabel('time since first stamp [s]')
+    ax.set_title('Tracking state over time (a sample holds until the next)')
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc='best')
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_image_grid(
+    images: Sequence[np.ndarray], titles: Sequence[str], path: str | Path, title: str = ''
+) -> tuple[int, int]:
+    """uint8 RGB (H,W,3) or grey (H,W) images in a grid: 3 columns (2 for images wider than 2:1)."""
+    if not images:
+        raise MvgError('image grid: no images')
+    h, w = images[0].shape[:2]
+    ncols = min(len(images), 2 if w > 2 * h else 3)
+    nrows = (len(images) + ncols - 1) // ncols
+    cell_w = min(w / DPI, 16.0 / ncols)  # at most 1 PNG pixel per image pixel, at most 1600 px wide
+    fig = Figure(figsize=(cell_w * ncols, (cell_w * h / w + 0.35) * nrows + 0.4))
+    axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
+    for ax, img, text in zip(axes, images, titles, strict=False):
+        ax.imshow(img, cmap='gray' if img.ndim == 2 else None, vmin=0, vmax=255, interpolation='antialiased')
+        ax.set_title(text, fontsize=8)
+    for ax in axes:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    for ax in axes[len(images):]:
+        ax.set_visible(False)
+    if title:
+        fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return _save(fig, path)

@@ -2,8 +2,11 @@
 
 Timeline ``time``: seconds since the first stamp of the bag (header stamps), as in the HTML
 report. Entity paths: ``report/*`` (text tables), ``frames/<topic>``, ``trajectory/<topic>``
-(3-D line strips, metres, in their frame_id), ``plots/height|error/<topic>`` (scalars, m),
-``clouds/<topic>`` (points, metres, the cloud's frame), ``diagnostics/<status>/<key>``.
+(3-D line strips, metres, in their frame_id; estimates aligned onto the ground truth as in the
+HTML), ``plots/height|error/<topic>`` (scalars, m), ``clouds/<topic>`` (points, metres, the
+cloud's frame), ``diagnostics/<status>/<key>``, ``state/<status>`` (tracking state as its index
+in ``TRACKING_STATES``: 0 OK, 1 FEW_FEATURES, 2 RECOVERING, 3 LOST), ``features/<topic>``
+(the features/image frames).
 """
 
 from __future__ import annotations
@@ -46,6 +49,8 @@ def _markdown_table(head: list[str], rows: list[list[str]]) -> str:
 
 def write_rrd(report: Report, path: str | Path) -> None:
     """Write report into a Rerun recording file at path."""
+    from mvg_ros.report.inspect import TRACKING_STATES
+
     rr = check_available()
     t0 = report.t0_ns
     rec = rr.RecordingStream('mvg_ros_inspect')
@@ -75,8 +80,19 @@ def write_rrd(report: Report, path: str | Path) -> None:
             for o in report.offsets
         ],
     )
+    states = _markdown_table(
+        ['status', 'state', 'samples', 'time [s]'],
+        [
+            [name, state, str(n), f'{sec:.2f}']
+            for name in sorted(report.states)
+            for state, (n, sec) in report.state_time(name).items()
+        ],
+    )
     missing = '\n'.join(f'- {k}: not in this bag ({v})' for k, v in report.missing.items())
-    text = f'# {report.bag}\n\n## Topics\n\n{topics}\n\n## Stereo input offsets\n\n{offsets}\n\n{missing}\n'
+    text = (
+        f'# {report.bag}\n\n## Topics\n\n{topics}\n\n## Stereo input offsets\n\n{offsets}\n\n'
+        f'## Tracking state\n\n{states}\n\n{missing}\n'
+    )
     rec.log('report/summary', rr.TextDocument(text, media_type='text/markdown'), static=True)
 
     disp_range = plots.robust_range([f for r in report.strip if r.kind == 'disparity' for f in r.frames])
@@ -93,7 +109,8 @@ def write_rrd(report: Report, path: str | Path) -> None:
             else:
                 rec.log(entity, rr.Image(plots.colorize(frame, *disp_range, plots.CMAPS['disparity'])))
 
-    for topic, (stamps, xyz) in report.trajectories.items():
+    for topic, (stamps, _) in report.trajectories.items():
+        xyz = report.drawn(topic)
         rec.log(_path('trajectory', topic), rr.LineStrips3D([xyz]), static=True)
         for stamp_ns, z in zip(stamps, xyz[:, 2], strict=True):
             at(int(stamp_ns))
@@ -102,6 +119,14 @@ def write_rrd(report: Report, path: str | Path) -> None:
         for stamp_ns, e in zip(stamps, err, strict=True):
             at(int(stamp_ns))
             rec.log(_path('plots', 'error', topic), rr.Scalars(float(e)))
+
+    for f in report.features:
+        at(f.stamp_ns)
+        rec.log(_path('features', f.topic), rr.Image(f.rgb))
+    for name, (stamps_ns, values) in report.states.items():
+        for stamp_ns, state in zip(stamps_ns, values, strict=True):
+            at(stamp_ns)
+            rec.log(_path('state', name), rr.Scalars(float(TRACKING_STATES.index(state))))
 
     for cloud in report.clouds:
         pts = np.asarray(cloud.xyz, dtype=np.float32).reshape(-1, 3)
