@@ -13,6 +13,7 @@ BENCHES = {
     'convert': 'image / point-cloud message conversion against a plain bytes copy',
     'synth': 'rendering one synthetic stereo frame with ground truth',
     'stereo': 'disparity node (real messages and sync) against raw OpenCV on the same frames',
+    'backend': 'smart-stereo fixed-lag backend update per keyframe against plain LM on the same window',
 }
 
 
