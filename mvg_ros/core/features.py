@@ -1,0 +1,341 @@
+"""Sparse features for visual odometry: detection on a grid, KLT tracking, stereo matching (numpy + OpenCV).
+
+Pixel coordinates are ``(u, v)`` = (column, row) of the *rectified* left image, OpenCV's
+convention (pixel centres at integers), float32 arrays of shape (N, 2).
+
+- :func:`detect` spreads new corners over the image: the image is cut into
+  ``grid_cols x grid_rows`` cells and each cell keeps at most its share of ``max_features``
+  (counting features already tracked there), strongest first, at least ``min_distance_px`` from
+  every tracked feature. Detector: Shi-Tomasi (``gftt``), ``fast`` or ``orb`` (its FAST corners
+  with the Harris score).
+- :func:`track` follows features from one left image to the next with pyramidal Lucas-Kanade
+  and a forward-backward check: a track is kept when tracking the result back lands within
+  ``fb_max_px`` of where it started.
+- :func:`match_stereo` finds each left feature in the right image of a rectified pair with
+  Lucas-Kanade (sub-pixel by construction; started from a disparity guess), checks left-right
+  consistency (the right point tracked back to the left image lands within ``lr_max_px``), the
+  row (``|v_right - v_left| <= stereo_max_dy_px``) and the disparity range.
+- :func:`triangulate` turns matches into points of the left optical frame (x right, y down,
+  z forward, metres).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from mvg_ros.core.params import spec
+from mvg_ros.errors import ParameterError
+
+__all__ = ['DETECTORS', 'FeatureParams', 'StereoMatches', 'detect', 'track', 'match_stereo', 'triangulate']
+
+DETECTORS = ('gftt', 'fast', 'orb')
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+Mask = npt.NDArray[np.bool_]
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureParams:
+    """Detection, tracking and stereo matching of features (pixels unless stated)."""
+
+    detector: str = spec('gftt', 'corner detector: gftt (Shi-Tomasi), fast or orb')
+    max_features: int = spec(
+        1000, 'features kept over the image (tracked + new), spread over the grid', low=20, high=10000, step=1
+    )
+    grid_cols: int = spec(
+        12, 'columns of the detection grid (each cell keeps its share)', low=1, high=64, step=1
+    )
+    grid_rows: int = spec(4, 'rows of the detection grid', low=1, high=64, step=1)
+    min_distance_px: int = spec(10, 'smallest distance between two features (px)', low=1, high=100, step=1)
+    gftt_quality: float = spec(
+        0.001, 'gftt: corners weaker than this fraction of the strongest are dropped', low=1e-5, high=0.5
+    )
+    fast_threshold: int = spec(
+        12, 'fast / orb: FAST intensity threshold (grey levels)', low=1, high=255, step=1
+    )
+    border_px: int = spec(
+        12, 'no features closer than this to the image border (px)', low=0, high=200, step=1
+    )
+    klt_window_px: int = spec(15, 'Lucas-Kanade window side (px, odd)', low=5, high=61, step=2)
+    klt_levels: int = spec(
+        3, 'Lucas-Kanade pyramid levels above the full image for temporal tracking', low=0, high=6, step=1
+    )
+    klt_iterations: int = spec(30, 'Lucas-Kanade iterations per level', low=1, high=200, step=1)
+    klt_epsilon_px: float = spec(
+        0.01, 'Lucas-Kanade stops when a step is below this (px)', low=1e-5, high=1.0
+    )
+    fb_max_px: float = spec(
+        0.5,
+        'forward-backward check: largest distance of a track tracked back to its start (px)',
+        low=0.01,
+        high=20.0,
+    )
+    stereo_levels: int = spec(
+        3,
+        'Lucas-Kanade pyramid levels for the left-right search (larger reaches larger disparities '
+        'without a guess)',
+        low=0,
+        high=6,
+        step=1,
+    )
+    stereo_max_dy_px: float = spec(
+        1.0, 'stereo: largest row difference of a match in the rectified pair (px)', low=0.05, high=20.0
+    )
+    lr_max_px: float = spec(
+        0.5,
+        'stereo left-right check: largest distance of the right match tracked back to the left feature (px)',
+        low=0.01,
+        high=20.0,
+    )
+    min_disparity_px: float = spec(
+        0.5,
+        'stereo: smallest disparity kept (px, after the principal-point shift); sets the far limit',
+        low=0.0,
+        high=1000.0,
+    )
+    max_disparity_px: float = spec(
+        300.0, 'stereo: largest disparity kept (px); sets the near limit', low=1.0, high=5000.0
+    )
+
+    def __post_init__(self) -> None:
+        if self.detector not in DETECTORS:
+            raise ParameterError(f'detector={self.detector!r}; accepted: {", ".join(DETECTORS)}')
+        if self.klt_window_px % 2 != 1:
+            raise ParameterError(f'klt_window_px={self.klt_window_px} must be odd')
+        if self.max_disparity_px <= self.min_disparity_px:
+            raise ParameterError(
+                f'max_disparity_px={self.max_disparity_px} must be > min_disparity_px={self.min_disparity_px}'
+            )
+
+    def criteria(self) -> tuple[int, int, float]:
+        """OpenCV termination criteria of the Lucas-Kanade iterations."""
+        return (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, self.klt_iterations, self.klt_epsilon_px)
+
+
+def _inside(uv: F32, width: int, height: int, border: float) -> Mask:
+    u, v = uv[:, 0], uv[:, 1]
+    return (u >= border) & (v >= border) & (u <= width - 1 - border) & (v <= height - 1 - border)
+
+
+def _cells(
+    uv: npt.NDArray[np.floating], width: int, height: int, params: FeatureParams
+) -> npt.NDArray[np.intp]:
+    col = np.clip((uv[:, 0] * params.grid_cols / width).astype(np.intp), 0, params.grid_cols - 1)
+    row = np.clip((uv[:, 1] * params.grid_rows / height).astype(np.intp), 0, params.grid_rows - 1)
+    return row * params.grid_cols + col
+
+
+def detect(gray: npt.NDArray[np.uint8], existing_uv: F32, params: FeatureParams) -> F32:
+    """New features (N, 2) for the grid cells that hold fewer than their share, strongest first.
+
+    ``existing_uv``: features already tracked in this image; no new one lands within
+    ``min_distance_px`` of them and each cell's share counts them.
+    """
+    h, w = gray.shape[:2]
+    n_cells = params.grid_cols * params.grid_rows
+    share = -(-params.max_features // n_cells)  # ceil
+    need = np.full(n_cells, share, np.intp)
+    if len(existing_uv):
+        need -= np.bincount(_cells(existing_uv, w, h, params), minlength=n_cells)
+    if need.max() <= 0:
+        return np.zeros((0, 2), np.float32)
+    mask = np.zeros((h, w), np.uint8)
+    b = params.border_px
+    mask[b : h - b, b : w - b] = 255
+    for u, v in np.rint(existing_uv).astype(np.int32):
+        cv2.circle(mask, (int(u), int(v)), params.min_distance_px, 0, -1)
+    if params.detector == 'gftt':
+        found = cv2.goodFeaturesToTrack(
+            gray,
+            maxCorners=4 * params.max_features,
+            qualityLevel=params.gftt_quality,
+            minDistance=params.min_distance_px,
+            mask=mask,
+            blockSize=3,
+        )
+        uv = np.zeros((0, 2), np.float32) if found is None else found.reshape(-1, 2).astype(np.float32)
+    else:
+        if params.detector == 'fast':
+            detector = cv2.FastFeatureDetector_create(params.fast_threshold, nonmaxSuppression=True)  # type: ignore[attr-defined]
+        else:
+            detector = cv2.ORB_create(  # type: ignore[attr-defined]
+                nfeatures=4 * params.max_features,
+                fastThreshold=params.fast_threshold,
+                nlevels=1,
+                edgeThreshold=max(b, 1),
+            )
+        keypoints = sorted(detector.detect(gray, mask), key=lambda k: -k.response)
+        uv = np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2)
+        uv = _thin(uv, params.min_distance_px)
+    if not len(uv):
+        return uv
+    cells = _cells(uv, w, h, params)
+    # rank of each corner within its cell, strongest first (uv is sorted by strength)
+    order = np.argsort(cells, kind='stable')
+    sorted_cells = cells[order]
+    starts = np.searchsorted(sorted_cells, sorted_cells, side='left')
+    rank = np.empty(len(uv), np.intp)
+    rank[order] = np.arange(len(uv)) - starts
+    return uv[rank < need[cells]]
+
+
+def _thin(uv: F32, min_distance: int) -> F32:
+    """Greedy non-maximum suppression on an occupancy grid: drop corners near a stronger one."""
+    if not len(uv):
+        return uv
+    cell = max(min_distance, 1)
+    keys = np.floor(uv / cell).astype(np.int64)
+    taken: set[tuple[int, int]] = set()
+    keep = np.zeros(len(uv), bool)
+    for i, (cu, cv) in enumerate(keys.tolist()):
+        if (cu, cv) in taken:
+            continue
+        keep[i] = True
+        taken.update((cu + du, cv + dv) for du in (-1, 0, 1) for dv in (-1, 0, 1))
+    return uv[keep]
+
+
+def track(
+    prev_gray: npt.NDArray[np.uint8],
+    gray: npt.NDArray[np.uint8],
+    uv: F32,
+    params: FeatureParams,
+    guess_uv: F32 | None = None,
+) -> tuple[F32, Mask]:
+    """Features ``uv`` of ``prev_gray`` found in ``gray``: (new uv (N, 2), ok (N,)).
+
+    ``guess_uv`` (e.g. the positions predicted by a motion model) starts the search. A track is
+    ok when Lucas-Kanade converged both ways, the backward result lies within ``fb_max_px`` of
+    ``uv`` and the new position is inside the image.
+    """
+    n = len(uv)
+    if n == 0:
+        return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+    win = (params.klt_window_px, params.klt_window_px)
+    start = np.ascontiguousarray(uv if guess_uv is None else guess_uv, np.float32).reshape(-1, 1, 2).copy()
+    flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+    fwd, st1, _ = cv2.calcOpticalFlowPyrLK(
+        prev_gray,
+        gray,
+        uv.reshape(-1, 1, 2),
+        start,
+        winSize=win,
+        maxLevel=params.klt_levels,
+        criteria=params.criteria(),
+        flags=flags,
+    )
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(
+        gray,
+        prev_gray,
+        fwd,
+        uv.reshape(-1, 1, 2).copy(),
+        winSize=win,
+        maxLevel=1,
+        criteria=params.criteria(),
+        flags=flags,
+    )
+    new = np.asarray(fwd, np.float32).reshape(-1, 2)
+    fb = np.linalg.norm(back.reshape(-1, 2) - uv, axis=1)
+    h, w = gray.shape[:2]
+    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb <= params.fb_max_px) & _inside(new, w, h, 1.0)
+    return new, ok
+
+
+@dataclasses.dataclass(frozen=True)
+class StereoMatches:
+    """Left-right matches of features in a rectified pair (arrays of length N, pixels).
+
+    ``u_right``, ``dy`` (``v_right - v_left``) are raw Lucas-Kanade results; ``converged`` marks
+    matches that converged both ways, passed the left-right check and lie inside the image (the
+    rig self-check uses those); ``ok`` additionally passes the row and disparity limits (use
+    these for triangulation). ``disparity = u_left - u_right - delta_cx``.
+    """
+
+    u_right: F32
+    dy: F32
+    disparity: F32
+    converged: Mask
+    ok: Mask
+
+
+def match_stereo(
+    left: npt.NDArray[np.uint8],
+    right: npt.NDArray[np.uint8],
+    uv: F32,
+    params: FeatureParams,
+    delta_cx: float = 0.0,
+    disparity_guess: F32 | None = None,
+) -> StereoMatches:
+    """Find left features ``uv`` in the right image of a rectified pair (see :class:`StereoMatches`).
+
+    ``disparity_guess`` (px, NaN = unknown) starts the search at ``u - guess``; unknown guesses
+    start at the median of the known ones (0 if none).
+    """
+    n = len(uv)
+    if n == 0:
+        empty = np.zeros(0, np.float32)
+        return StereoMatches(empty, empty, empty, np.zeros(0, bool), np.zeros(0, bool))
+    guess = np.zeros(n, np.float32) if disparity_guess is None else disparity_guess.astype(np.float32).copy()
+    unknown = ~np.isfinite(guess)
+    if unknown.any():
+        known = guess[~unknown]
+        guess[unknown] = np.median(known) if len(known) else 0.0
+    start = uv.copy()
+    start[:, 0] -= guess + np.float32(delta_cx)
+    win = (params.klt_window_px, params.klt_window_px)
+    flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+    fwd, st1, _ = cv2.calcOpticalFlowPyrLK(
+        left,
+        right,
+        uv.reshape(-1, 1, 2),
+        start.reshape(-1, 1, 2),
+        winSize=win,
+        maxLevel=params.stereo_levels,
+        criteria=params.criteria(),
+        flags=flags,
+    )
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(
+        right,
+        left,
+        fwd,
+        uv.reshape(-1, 1, 2).copy(),
+        winSize=win,
+        maxLevel=1,
+        criteria=params.criteria(),
+        flags=flags,
+    )
+    pr = np.asarray(fwd, np.float32).reshape(-1, 2)
+    lr = np.linalg.norm(back.reshape(-1, 2) - uv, axis=1)
+    h, w = right.shape[:2]
+    converged = (st1.ravel() == 1) & (st2.ravel() == 1) & (lr <= params.lr_max_px) & _inside(pr, w, h, 1.0)
+    dy = pr[:, 1] - uv[:, 1]
+    disparity = uv[:, 0] - pr[:, 0] - np.float32(delta_cx)
+    ok = (
+        converged
+        & (np.abs(dy) <= params.stereo_max_dy_px)
+        & (disparity >= params.min_disparity_px)
+        & (disparity <= params.max_disparity_px)
+    )
+    return StereoMatches(pr[:, 0].copy(), dy, disparity, converged, ok)
+
+
+def triangulate(
+    uv: npt.NDArray[np.floating],
+    disparity_px: npt.NDArray[np.floating],
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    baseline_m: float,
+) -> F64:
+    """Points (N, 3) in the left optical frame (m) from left pixels and disparities (NaN where d <= 0)."""
+    d = np.asarray(disparity_px, np.float64)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        z = np.where(d > 0, fx * baseline_m / d, np.nan)
+    x = (uv[:, 0].astype(np.float64) - cx) * z / fx
+    y = (uv[:, 1].astype(np.float64) - cy) * z / fy
+    return np.stack([x, y, z], axis=1)

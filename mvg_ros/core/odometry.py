@@ -1,0 +1,748 @@
+"""Stereo visual-odometry frontend: tracks, motion, keyframes and the tracking state (numpy + OpenCV).
+
+:class:`StereoOdometry` takes one rectified grey stereo pair at a time (:meth:`~StereoOdometry.process`)
+and returns a :class:`FrameResult`: the pose ``T_odom_base`` (REP-105: ``odom`` fixed, x forward,
+y left, z up at the start; ``base_link`` the body), its covariance, the body twist, the
+essential-matrix pose ``T_prev_cur`` of the left camera, counts and per-stage times, and, when
+the frame became a keyframe, the :class:`mvg_ros.core.tracks.Keyframe` for the backend.
+
+Per frame:
+
+1. **Track** the features of the previous left image into the current one (KLT, forward-backward
+   check; started where the constant-velocity motion model predicts each keyframe point).
+2. **Stereo**: match every tracked feature in the current right image (KLT along the row,
+   left-right check) and triangulate it (depth limits from the disparity range).
+3. **Metric motion** against the last keyframe: PnP RANSAC on keyframe points -> current left
+   pixels, then a two-way robust stereo refinement (:mod:`mvg_ros.core.motion`). Estimating
+   against the keyframe, not the previous frame, keeps a still or slow camera from
+   accumulating drift.
+4. **Essential-matrix pose** between the previous and the current left image
+   (:mod:`mvg_ros.core.epipolar`), its scale from the stereo depths. The rotation angle between
+   it and the PnP motion is a quality signal: above ``max_essential_pnp_deg`` the frame's
+   measurement is rejected (the pose follows the motion model, ``frames_rejected`` counts it).
+5. **Keyframe** when the tracked share of the keyframe's features, the median parallax, the
+   distance, the rotation or the time since the last keyframe passes its threshold; new
+   features are detected in the emptier grid cells, and the keyframe's observations (landmark
+   id, u_left, u_right, v) are handed out.
+
+**Tracking states.** ``OK``; ``FEW_FEATURES`` (fewer than ``min_inliers_ok`` motion inliers or
+a rejected measurement: the pose is still estimated, its covariance inflated); ``LOST``
+(fewer than ``min_inliers_lost`` inliers or no motion estimate: the pose follows the constant
+velocity motion model for this frame and the frontend re-initialises from the current frame,
+which becomes a keyframe with ``reset=True``); ``RECOVERING`` (the ``recover_frames`` frames
+after a loss, covariance inflated). The published pose never jumps: re-initialising keeps the
+current pose. A stamp that is not later than the previous one (a bag played in a loop) resets
+the frontend to the origin and says so in :attr:`FrameResult.event`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import time
+
+import numpy as np
+import numpy.typing as npt
+
+from mvg_ros.core import epipolar
+from mvg_ros.core.camera import R_BODY_OPTICAL
+from mvg_ros.core.features import FeatureParams, detect, match_stereo, track, triangulate
+from mvg_ros.core.lie import adjoint, exp_so3, inv_pose, log_so3, make_pose, rotation_angle_rad
+from mvg_ros.core.motion import (
+    OffsetEstimate,
+    Pinhole,
+    StereoMotion,
+    pnp_ransac,
+    project_stereo,
+    refine_stereo,
+)
+from mvg_ros.core.params import spec
+from mvg_ros.core.tracks import OBSERVATION_DTYPE, Keyframe, StereoRig
+from mvg_ros.errors import ParameterError
+
+__all__ = [
+    'TrackingState',
+    'OdometryParams',
+    'FrameResult',
+    'StereoOdometry',
+    'default_T_base_cam',
+]
+
+F64 = npt.NDArray[np.float64]
+F32 = npt.NDArray[np.float32]
+
+
+class TrackingState(enum.Enum):
+    """Tracking state of the frontend (see the module doc)."""
+
+    OK = 'OK'
+    FEW_FEATURES = 'FEW_FEATURES'
+    LOST = 'LOST'
+    RECOVERING = 'RECOVERING'
+
+
+def default_T_base_cam() -> F64:
+    """The camera at base_link with REP-103 axes: optical z forward = body x, x right = -y, y down = -z."""
+    return make_pose(R_BODY_OPTICAL, np.zeros(3))
+
+
+@dataclasses.dataclass(frozen=True)
+class OdometryParams:
+    """Motion estimation, keyframe rules and tracking-state thresholds of the frontend."""
+
+    min_depth_m: float = spec(
+        0.1, 'triangulated points nearer than this are not used (m)', low=0.0, high=1000.0
+    )
+    max_depth_baselines: float = spec(
+        200.0,
+        'points farther than this many baselines are not used for metric motion (their '
+        'depth is too uncertain)',
+        low=1.0,
+        high=1e6,
+    )
+    pnp_threshold_px: float = spec(2.0, 'PnP RANSAC inlier threshold (px)', low=0.1, high=50.0)
+    pnp_iterations: int = spec(200, 'PnP RANSAC iterations', low=10, high=10000, step=1)
+    refine_huber_px: float = spec(
+        1.0, 'stereo refinement: Huber threshold on the stereo reprojection error (px)', low=0.05, high=50.0
+    )
+    refine_inlier_px: float = spec(
+        2.0,
+        'stereo refinement: a feature whose worst residual exceeds this is an outlier (px)',
+        low=0.1,
+        high=50.0,
+    )
+    refine_iterations: int = spec(10, 'stereo refinement: Gauss-Newton iterations', low=1, high=100, step=1)
+    essential_method: str = spec(
+        'usac_accurate', 'essential matrix solver: usac_accurate, usac_default, usac_magsac, ransac or lmeds'
+    )
+    essential_threshold_px: float = spec(0.5, 'essential-matrix RANSAC threshold (px)', low=0.01, high=20.0)
+    essential_min_parallax_px: float = spec(
+        1.0,
+        'essential matrix only when the median feature motion since the previous frame is at '
+        'least this (px): without parallax the translation direction is undefined',
+        low=0.0,
+        high=100.0,
+    )
+    max_essential_pnp_deg: float = spec(
+        1.0,
+        'reject the frame when the rotations of the essential-matrix and PnP motions differ by more '
+        'than this (deg)',
+        low=0.01,
+        high=180.0,
+    )
+    estimate_disparity_offset: bool = spec(
+        True,
+        'estimate a constant disparity offset of the rig online (a slightly mis-rectified pair, e.g. a '
+        'right camera yawed by a few hundredths of a degree) and correct the depths with it',
+    )
+    disparity_offset_prior_px: float = spec(
+        0.5, 'prior standard deviation of the disparity offset (px)', low=0.001, high=100.0
+    )
+    disparity_offset_frame_sigma_px: float = spec(
+        0.1,
+        'one frame counts at most as a measurement of the offset with this standard deviation (px): '
+        'frames share features, their errors are not independent',
+        low=0.001,
+        high=100.0,
+    )
+    disparity_offset_min_sigma_px: float = spec(
+        0.02,
+        'the fused offset never becomes more certain than this (px), so it can follow a slow change',
+        low=0.0001,
+        high=100.0,
+    )
+    disparity_offset_limit_px: float = spec(
+        3.0, 'largest disparity offset the estimate may reach (px)', low=0.0, high=100.0
+    )
+    min_inliers_ok: int = spec(
+        40, 'motion inliers needed for the OK state (fewer: FEW_FEATURES)', low=3, high=10000, step=1
+    )
+    min_inliers_lost: int = spec(
+        12, 'fewer motion inliers than this: LOST, the frontend re-initialises', low=3, high=10000, step=1
+    )
+    recover_frames: int = spec(5, 'frames in RECOVERING after a re-initialisation', low=0, high=1000, step=1)
+    keyframe_min_tracked_ratio: float = spec(
+        0.6,
+        'new keyframe when fewer than this share of the keyframe features are still tracked',
+        low=0.0,
+        high=1.0,
+    )
+    keyframe_parallax_px: float = spec(
+        30.0,
+        'new keyframe when the median feature motion since the keyframe exceeds this (px)',
+        low=0.0,
+        high=10000.0,
+    )
+    keyframe_max_distance_m: float = spec(
+        1.0, 'new keyframe after this distance travelled since the keyframe (m)', low=0.0, high=1e6
+    )
+    keyframe_max_rotation_deg: float = spec(
+        5.0, 'new keyframe after this rotation since the keyframe (deg)', low=0.0, high=360.0
+    )
+    keyframe_max_interval_s: float = spec(1.0, 'new keyframe at least this often (s)', low=0.0, high=1e6)
+    pixel_sigma_px: float = spec(
+        0.5, 'smallest pixel noise assumed for the motion covariance (px)', low=0.01, high=10.0
+    )
+    motion_model_sigma_m: float = spec(
+        0.5,
+        'standard deviation of a motion taken from the constant-velocity model (LOST or rejected '
+        'frames), per frame (m)',
+        low=0.0,
+        high=1e3,
+    )
+    motion_model_sigma_rad: float = spec(
+        0.05,
+        'the same for rotation, per frame (rad)',
+        low=0.0,
+        high=10.0,
+    )
+    degraded_covariance_factor: float = spec(
+        10.0, 'motion covariance multiplier while FEW_FEATURES or RECOVERING', low=1.0, high=1e6
+    )
+    max_prediction_gap_s: float = spec(
+        1.0,
+        'the motion model predicts at most over this gap between frames (s); longer: no motion assumed',
+        low=0.0,
+        high=1e6,
+    )
+
+    def __post_init__(self) -> None:
+        if self.essential_method not in epipolar.ESSENTIAL_METHODS:
+            raise ParameterError(
+                f'essential_method={self.essential_method!r}; '
+                f'accepted: {", ".join(epipolar.ESSENTIAL_METHODS)}'
+            )
+        if self.min_inliers_lost > self.min_inliers_ok:
+            raise ParameterError(
+                f'min_inliers_lost={self.min_inliers_lost} must be <= min_inliers_ok={self.min_inliers_ok}'
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameResult:
+    """What :meth:`StereoOdometry.process` returns for one stereo pair.
+
+    - ``T_odom_base`` (4x4), ``pose_covariance`` (6x6, ROS order x, y, z, roll, pitch, yaw in the
+      odom frame), ``twist`` (6: vx, vy, vz m/s, wx, wy, wz rad/s in base_link) and
+      ``twist_covariance`` (6x6, ROS order);
+    - ``state``; ``event``: a sentence when something happened that a log should show (loss,
+      reset), else '';
+    - ``essential``: ``T_prev_cur`` of the left camera from the essential matrix (scaled by
+      stereo), with ``essential_covariance`` (6x6 ROS order), or None when it could not be made;
+    - ``keyframe``: the new keyframe, or None;
+    - ``stats``: counts and angles (features, tracked, stereo, inliers_pnp, inliers_essential,
+      essential_inlier_ratio, essential_pnp_angle_deg, ...), ``times_ms``: per stage;
+    - drawing data: ``uv`` (N, 2) of the current features, ``uv_prev`` (their previous
+      positions, NaN for new ones), ``inlier`` (N,) bool.
+    """
+
+    stamp_ns: int
+    T_odom_base: F64
+    pose_covariance: F64
+    twist: F64
+    twist_covariance: F64
+    state: TrackingState
+    event: str
+    essential: F64 | None
+    essential_covariance: F64 | None
+    keyframe: Keyframe | None
+    stats: dict[str, float]
+    times_ms: dict[str, float]
+    uv: F32
+    uv_prev: F32
+    inlier: npt.NDArray[np.bool_]
+    rig: epipolar.RigCheck | None
+
+
+# to ROS covariance order (x y z roll pitch yaw) from GTSAM's (rx ry rz tx ty tz)
+_SWAP = np.block([[np.zeros((3, 3)), np.eye(3)], [np.eye(3), np.zeros((3, 3))]])
+_FIELDS = ('ids', 'uv', 'uv_prev', 'obs', 'X', 'X_prev', 'kf_obs', 'kf_X', 'kf_uv')
+
+
+class _Tracks:
+    """Feature tracks as parallel arrays; row i is one landmark seen in the current frame.
+
+    ``uv``: current left pixel; ``uv_prev``: the previous frame's (NaN for a new feature);
+    ``obs``: current ``[u_left, v, u_right]`` (``u_right`` NaN without a stereo match); ``X``:
+    current triangulated point in the left optical frame (NaN rows without one); ``X_prev``: the
+    previous frame's; ``kf_*``: the same at the last keyframe.
+    """
+
+    def __init__(self) -> None:
+        self.ids = np.zeros(0, np.int64)
+        self.uv = np.zeros((0, 2), np.float32)
+        self.uv_prev = np.zeros((0, 2), np.float32)
+        self.obs = np.zeros((0, 3))
+        self.X = np.zeros((0, 3))
+        self.X_prev = np.zeros((0, 3))
+        self.kf_obs = np.zeros((0, 3))
+        self.kf_X = np.zeros((0, 3))
+        self.kf_uv = np.zeros((0, 2), np.float32)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def keep(self, mask: npt.NDArray[np.bool_]) -> None:
+        """Keep the rows where mask is true."""
+        for name in _FIELDS:
+            setattr(self, name, getattr(self, name)[mask])
+
+    def append(self, ids: npt.NDArray[np.int64], uv: F32, obs: F64, X: F64) -> None:
+        """Add new features seen (and matched) in the current frame only."""
+        n = len(ids)
+        nan2 = np.full((n, 2), np.nan, np.float32)
+        nan3 = np.full((n, 3), np.nan)
+        for name, value in (
+            ('ids', ids),
+            ('uv', uv),
+            ('uv_prev', nan2),
+            ('obs', obs),
+            ('X', X),
+            ('X_prev', nan3),
+            ('kf_obs', obs),
+            ('kf_X', X),
+            ('kf_uv', uv),
+        ):
+            setattr(self, name, np.concatenate([getattr(self, name), value]))
+
+    @property
+    def in_keyframe(self) -> npt.NDArray[np.bool_]:
+        """Rows triangulated at the keyframe (the ones metric motion uses)."""
+        return np.asarray(np.isfinite(self.kf_X).all(axis=1))
+
+
+class StereoOdometry:
+    """The frontend (see the module doc). One instance per camera stream; not thread-safe.
+
+    ``T_base_cam``: pose of the left optical frame in base_link (default
+    :func:`default_T_base_cam`).
+    """
+
+    def __init__(
+        self,
+        features: FeatureParams | None = None,
+        params: OdometryParams | None = None,
+        T_base_cam: F64 | None = None,
+    ) -> None:
+        self.features = features or FeatureParams()
+        self.params = params or OdometryParams()
+        self.T_base_cam = default_T_base_cam() if T_base_cam is None else np.asarray(T_base_cam, np.float64)
+        self._T_cam_base = inv_pose(self.T_base_cam)
+        self._ad_base_cam = adjoint(self.T_base_cam)
+        self.calibration: Pinhole | None = None  # as given with the frames
+        self.cam: Pinhole | None = None  # the calibration with the estimated disparity offset applied
+        self.offset = self._new_offset()
+        self._next_landmark = 0
+        self._next_keyframe = 0
+        self.frames = 0
+        self.resets = 0
+        self.losses = 0
+        self.frames_rejected = 0  # PnP motion rejected: the essential matrix disagreed and had more support
+        self.essential_rejected = 0  # essential pose dropped: it disagreed with a better supported PnP motion
+        self._prev_stamp: int | None = None
+        self._velocity: F64 | None = None  # camera twist: rotation vector rad/s, translation m/s (prev frame)
+        self._T_odom_cam = self.T_base_cam.copy()
+        self._cov = np.zeros((6, 6))  # right perturbation of T_odom_cam
+        self._start_over(reset=False)
+
+    # ------------------------------------------------------------------ state
+    def _start_over(self, reset: bool) -> None:
+        """Forget every track; the next frame becomes a keyframe at the current pose."""
+        self._tracks = _Tracks()
+        self._prev_gray: npt.NDArray[np.uint8] | None = None
+        self._kf_T_odom_cam = self._T_odom_cam.copy()
+        self._kf_cov = self._cov.copy()
+        self._kf_stamp = 0
+        self._kf_features = 0
+        self._kf_linked = False  # the next keyframe follows the previous one (no reset between)
+        self._T_kf_prev = np.eye(4)  # previous frame in the keyframe (camera)
+        self._cov_kf_prev = np.zeros((6, 6))
+        self._recovering = self.params.recover_frames if reset else 0
+        self._pending_reset = reset
+
+    def reset(self) -> None:
+        """Back to the origin with no tracks and no motion model (counters kept)."""
+        self._T_odom_cam = self.T_base_cam.copy()
+        self._cov = np.zeros((6, 6))
+        self._velocity = None
+        self._prev_stamp = None
+        self._start_over(reset=False)
+
+    def _new_offset(self) -> OffsetEstimate:
+        p = self.params
+        return OffsetEstimate(
+            p.disparity_offset_prior_px,
+            p.disparity_offset_min_sigma_px,
+            p.disparity_offset_limit_px,
+            1.0 / p.disparity_offset_frame_sigma_px**2,
+        )
+
+    def _apply_offset(self) -> None:
+        """The calibration used from here on: ``delta_cx`` corrected by the estimated disparity offset."""
+        assert self.calibration is not None
+        self.cam = dataclasses.replace(
+            self.calibration, delta_cx=self.calibration.delta_cx + self.offset.value_px
+        )
+
+    def rig(self) -> StereoRig:
+        """The calibration and extrinsic the backend needs (after the first frame)."""
+        if self.cam is None:
+            raise ParameterError('StereoOdometry.rig(): no frame processed yet')
+        c = self.cam
+        return StereoRig(c.fx, c.fy, 0.0, c.cx, c.cy, c.baseline_m, self.T_base_cam)
+
+    @property
+    def T_odom_base(self) -> F64:
+        """The current body pose."""
+        return self._T_odom_cam @ self._T_cam_base
+
+    # ------------------------------------------------------------------ main entry
+    def process(
+        self, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8], stamp_ns: int, cam: Pinhole
+    ) -> FrameResult:
+        """Process one rectified grey pair (uint8 HxW) stamped ``stamp_ns`` with calibration ``cam``."""
+        t_start = time.perf_counter()
+        times: dict[str, float] = {}
+        stats: dict[str, float] = {}
+        event = ''
+        p = self.params
+        if self._prev_stamp is not None and stamp_ns <= self._prev_stamp:
+            event = (
+                f'stamp {stamp_ns} ns is not after the previous one ({self._prev_stamp} ns; a bag loop or '
+                f'a clock jump): odometry reset to the origin'
+            )
+            self.resets += 1
+            self.reset()
+            self._start_over(reset=True)
+        elif self.calibration is not None and cam != self.calibration:
+            event = 'calibration changed: tracks dropped, re-initialised at the current pose'
+            self._start_over(reset=True)
+            self.offset = self._new_offset()
+        self.calibration = cam
+        self._apply_offset()
+        dt_s = 0.0 if self._prev_stamp is None else (stamp_ns - self._prev_stamp) * 1e-9
+        self.frames += 1
+        first = self._prev_gray is None
+        T_prev_cur_pred = self._predict(dt_s)
+        t0 = time.perf_counter()
+        if not first:
+            self._track(left, T_prev_cur_pred)
+        times['track_ms'] = (time.perf_counter() - t0) * 1e3
+        tr = self._tracks
+        stats['tracked'] = len(tr)
+        t0 = time.perf_counter()
+        guess_d = (tr.obs[:, 0] - tr.obs[:, 2] - cam.delta_cx).astype(np.float32)
+        tr.X_prev = tr.X
+        tr.obs, tr.X, rig = self._stereo(left, right, tr.uv, guess_d)
+        times['stereo_ms'] = (time.perf_counter() - t0) * 1e3
+        stats['stereo'] = int(np.isfinite(tr.X).all(axis=1).sum())
+        t0 = time.perf_counter()
+        motion = None if first else self._motion()
+        times['motion_ms'] = (time.perf_counter() - t0) * 1e3
+        n_inl = 0 if motion is None else int(motion[2].sum())
+        stats['inliers_pnp'] = n_inl
+        stats['motion_rms_px'] = self._last_rms_px if motion is not None else math.nan
+        t0 = time.perf_counter()
+        essential = ess_cov = None
+        rejected = False
+        stats.update(inliers_essential=0, essential_inlier_ratio=math.nan, essential_pnp_angle_deg=math.nan)
+        if motion is not None:
+            essential, ess_cov = self._essential(inv_pose(self._T_kf_prev) @ motion[0], stats)
+            angle = stats['essential_pnp_angle_deg']
+            if math.isfinite(angle) and angle > p.max_essential_pnp_deg:
+                # they disagree: the better supported one wins (inlier share of the features each used)
+                pnp_ratio = n_inl / max(int(tr.in_keyframe.sum()), 1)
+                if stats['essential_inlier_ratio'] >= pnp_ratio:
+                    rejected = True
+                    self.frames_rejected += 1
+                else:
+                    essential = ess_cov = None
+                    self.essential_rejected += 1
+        times['essential_ms'] = (time.perf_counter() - t0) * 1e3
+        # tracking state and the motion since the keyframe (camera frame)
+        lost = not first and n_inl < p.min_inliers_lost
+        if first:
+            state = TrackingState.RECOVERING if self._recovering else TrackingState.OK
+            T_kf_cur, cov_kf_cur = np.eye(4), np.zeros((6, 6))
+        elif lost or rejected or motion is None:
+            state = TrackingState.LOST if lost else TrackingState.FEW_FEATURES
+            T_kf_cur = self._T_kf_prev @ T_prev_cur_pred
+            cov_kf_cur = self._cov_kf_prev + np.diag(
+                [p.motion_model_sigma_rad**2] * 3 + [p.motion_model_sigma_m**2] * 3
+            )
+            if lost:
+                self.losses += 1
+                event = event or (
+                    f'tracking lost ({n_inl} motion inliers < min_inliers_lost={p.min_inliers_lost}, '
+                    f'{len(tr)} features tracked): pose continued by the motion model, '
+                    're-initialised from this frame'
+                )
+        else:
+            T_kf_cur, cov_kf_cur, inl = motion
+            state = TrackingState.OK
+            if self._recovering:
+                state = TrackingState.RECOVERING
+            elif n_inl < p.min_inliers_ok:
+                state = TrackingState.FEW_FEATURES
+            if state is not TrackingState.OK:
+                cov_kf_cur = cov_kf_cur * p.degraded_covariance_factor
+            tr.keep(inl | ~tr.in_keyframe)  # drop motion outliers; keep features without keyframe stereo
+        if self._recovering and not first:
+            self._recovering -= 1
+        T_prev_cur = inv_pose(self._T_kf_prev) @ T_kf_cur
+        self._T_odom_cam = self._kf_T_odom_cam @ T_kf_cur
+        A = adjoint(inv_pose(T_kf_cur))
+        self._cov = A @ self._kf_cov @ A.T + cov_kf_cur
+        if dt_s > 0 and not (lost or rejected or motion is None):
+            self._velocity = np.concatenate([log_so3(T_prev_cur[:3, :3]), T_prev_cur[:3, 3]]) / dt_s
+        inlier_ids = tr.ids[tr.in_keyframe & np.isfinite(tr.uv_prev).all(axis=1)] if not first else tr.ids[:0]
+        # keyframe
+        t0 = time.perf_counter()
+        keyframe = None
+        if lost:
+            self._start_over(reset=True)
+            self._recovering = p.recover_frames
+            keyframe = self._make_keyframe(left, right, stamp_ns, np.eye(4), cov_kf_cur)
+        elif first or self._need_keyframe(T_kf_cur, stamp_ns):
+            keyframe = self._make_keyframe(left, right, stamp_ns, T_kf_cur, cov_kf_cur)
+        else:
+            self._T_kf_prev, self._cov_kf_prev = T_kf_cur, cov_kf_cur
+        times['keyframe_ms'] = (time.perf_counter() - t0) * 1e3
+        self._prev_gray = left
+        self._prev_stamp = stamp_ns
+        tr = self._tracks
+        stats['features'] = len(tr)
+        stats['keyframes'] = self._next_keyframe
+        stats['disparity_offset_px'] = self.offset.value_px
+        stats['disparity_offset_sigma_px'] = self.offset.sigma_px
+        times['total_ms'] = (time.perf_counter() - t_start) * 1e3
+        T_odom_base = self.T_odom_base
+        return FrameResult(
+            stamp_ns=stamp_ns,
+            T_odom_base=T_odom_base,
+            pose_covariance=self._ros_pose_cov(T_odom_base, self._cov),
+            twist=self._twist(T_prev_cur, dt_s),
+            twist_covariance=self._twist_cov(cov_kf_cur, dt_s),
+            state=state,
+            event=event,
+            essential=essential,
+            essential_covariance=ess_cov,
+            keyframe=keyframe,
+            stats=stats,
+            times_ms=times,
+            uv=tr.uv.copy(),
+            uv_prev=tr.uv_prev.copy(),
+            inlier=np.isin(tr.ids, inlier_ids),
+            rig=rig,
+        )
+
+    # ------------------------------------------------------------------ stages
+    def _predict(self, dt_s: float) -> F64:
+        """``T_prev_cur`` of the camera predicted by the constant-velocity model over dt_s."""
+        if self._velocity is None or dt_s <= 0 or dt_s > self.params.max_prediction_gap_s:
+            return np.eye(4)
+        return make_pose(exp_so3(self._velocity[:3] * dt_s), self._velocity[3:] * dt_s)
+
+    def _track(self, left: npt.NDArray[np.uint8], T_prev_cur_pred: F64) -> None:
+        """KLT from the previous image, started where the keyframe points are predicted to appear."""
+        tr, cam = self._tracks, self.cam
+        assert cam is not None and self._prev_gray is not None
+        if not len(tr):
+            return
+        T_kf_pred = self._T_kf_prev @ T_prev_cur_pred
+        guess = tr.uv.copy()
+        has_kf = tr.in_keyframe
+        Xc = (np.nan_to_num(tr.kf_X) - T_kf_pred[:3, 3]) @ T_kf_pred[:3, :3]
+        front = has_kf & (Xc[:, 2] > self.params.min_depth_m)
+        if front.any():
+            guess[front] = project_stereo(Xc[front], cam)[:, :2].astype(np.float32)
+        h, w = left.shape[:2]
+        np.clip(guess[:, 0], 0, w - 1, out=guess[:, 0])
+        np.clip(guess[:, 1], 0, h - 1, out=guess[:, 1])
+        new_uv, ok = track(self._prev_gray, left, tr.uv, self.features, guess)
+        tr.uv_prev = tr.uv
+        tr.uv = new_uv
+        tr.keep(ok)
+
+    def _stereo(
+        self, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8], uv: F32, guess: F32 | None
+    ) -> tuple[F64, F64, epipolar.RigCheck | None]:
+        """Obs (N, 3) and X (N, 3) of features uv (NaN without a valid match), and the rig check."""
+        cam, p = self.cam, self.params
+        assert cam is not None
+        m = match_stereo(left, right, uv, self.features, cam.delta_cx, guess)
+        X = triangulate(
+            uv, np.where(m.ok, m.disparity, np.nan), cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline_m
+        )
+        with np.errstate(invalid='ignore'):
+            good = m.ok & (X[:, 2] >= p.min_depth_m) & (X[:, 2] <= p.max_depth_baselines * cam.baseline_m)
+        X[~good] = np.nan
+        obs = np.column_stack([uv[:, 0], uv[:, 1], np.where(good, m.u_right, np.nan)]).astype(np.float64)
+        rig = None
+        if m.converged.sum() >= 30:
+            uv_r = np.column_stack([m.u_right + np.float32(cam.delta_cx), uv[:, 1] + m.dy])
+            rig = epipolar.rig_check(uv[m.converged], uv_r[m.converged], cam.K)
+        return obs, X, rig
+
+    def _motion(self) -> tuple[F64, F64, npt.NDArray[np.bool_]] | None:
+        """T_kf_cur (camera), its covariance and the inlier mask over the tracks; None if it fails."""
+        tr, cam, p = self._tracks, self.cam, self.params
+        assert cam is not None
+        idx = np.flatnonzero(tr.in_keyframe)
+        if len(idx) < max(6, p.min_inliers_lost):
+            return None
+        found = pnp_ransac(tr.kf_X[idx], tr.uv[idx], cam, p.pnp_threshold_px, p.pnp_iterations)
+        if found is None:
+            return None
+
+        def refine(T: F64, rows: npt.NDArray[np.intp], iterations: int, offset: bool = False) -> StereoMotion:
+            return refine_stereo(
+                T,
+                tr.kf_obs[rows],
+                tr.obs[rows],
+                cam,
+                huber_px=p.refine_huber_px,
+                inlier_px=p.refine_inlier_px,
+                iterations=iterations,
+                estimate_offset=offset,
+                offset_prior_information=self.offset.information,
+            )
+
+        first = refine(found[0], idx[found[1]], p.refine_iterations)
+        # every keyframe feature is tested against the refined motion: PnP outliers may come back
+        rows = idx[refine(first.T_ref_cur, idx, 0).inliers]
+        if len(rows) < 6:
+            return None
+        final = refine(first.T_ref_cur, rows, p.refine_iterations)
+        if p.estimate_disparity_offset:
+            with_offset = refine(final.T_ref_cur, rows[final.inliers], p.refine_iterations, offset=True)
+            self.offset.update(with_offset.offset_px, with_offset.offset_information)
+            self._apply_offset()
+        inl = np.zeros(len(tr), bool)
+        inl[rows[final.inliers]] = True
+        # the residual variance, but never below the assumed pixel noise
+        cov = final.covariance * max(1.0, (p.pixel_sigma_px / max(final.rms_px, 1e-6)) ** 2)
+        self._last_rms_px = final.rms_px
+        return final.T_ref_cur, cov, inl
+
+    def _essential(self, T_prev_cur_pnp: F64, stats: dict[str, float]) -> tuple[F64 | None, F64 | None]:
+        """Essential-matrix ``T_prev_cur`` (scaled by stereo) and its covariance (ROS order); fills stats."""
+        tr, cam, p = self._tracks, self.cam, self.params
+        assert cam is not None
+        both = np.isfinite(tr.uv_prev).all(axis=1)
+        if both.sum() < 8:
+            return None, None
+        parallax = float(np.median(np.linalg.norm(tr.uv[both] - tr.uv_prev[both], axis=1)))
+        stats['parallax_px'] = parallax
+        if parallax < p.essential_min_parallax_px:
+            return None, None
+        found = epipolar.essential_pose(
+            tr.uv_prev[both], tr.uv[both], cam.K, p.essential_threshold_px, p.essential_method
+        )
+        if found is None:
+            return None, None
+        stats['inliers_essential'] = found.n_inliers
+        stats['essential_inlier_ratio'] = found.inlier_ratio
+        stats['essential_pnp_angle_deg'] = epipolar.pose_difference_deg(found.pose(1.0), T_prev_cur_pnp)[0]
+        inl = found.inliers
+        scale = epipolar.stereo_scale(
+            found.R_prev_cur, found.t_dir_prev_cur, tr.X_prev[both][inl], tr.X[both][inl]
+        )
+        if not math.isfinite(scale):
+            return None, None
+        # rotation: pixel noise over the focal length and the inliers; translation: the scale's spread
+        sigma_rot = p.pixel_sigma_px / cam.fx / math.sqrt(found.n_inliers)
+        sigma_t = max(abs(scale) * 0.01, 1e-4)
+        return found.pose(scale), np.diag([sigma_t**2] * 3 + [sigma_rot**2] * 3)
+
+    def _need_keyframe(self, T_kf_cur: F64, stamp_ns: int) -> bool:
+        tr, p = self._tracks, self.params
+        has_kf = tr.in_keyframe
+        if has_kf.sum() < p.keyframe_min_tracked_ratio * max(self._kf_features, 1):
+            return True
+        if has_kf.any():
+            parallax = float(np.median(np.linalg.norm(tr.uv[has_kf] - tr.kf_uv[has_kf], axis=1)))
+            if parallax > p.keyframe_parallax_px:
+                return True
+        if float(np.linalg.norm(T_kf_cur[:3, 3])) > p.keyframe_max_distance_m:
+            return True
+        if math.degrees(rotation_angle_rad(T_kf_cur[:3, :3])) > p.keyframe_max_rotation_deg:
+            return True
+        return (stamp_ns - self._kf_stamp) * 1e-9 >= p.keyframe_max_interval_s
+
+    def _make_keyframe(
+        self,
+        left: npt.NDArray[np.uint8],
+        right: npt.NDArray[np.uint8],
+        stamp_ns: int,
+        T_kf_cur: F64,
+        cov_kf_cur: F64,
+    ) -> Keyframe:
+        """Make the current frame the keyframe: new features, keyframe data, the backend packet.
+
+        ``T_kf_cur`` / ``cov_kf_cur``: camera motion from the previous keyframe and its covariance.
+        """
+        tr, cam = self._tracks, self.cam
+        assert cam is not None
+        new_uv = detect(left, tr.uv, self.features)
+        if len(new_uv):
+            obs, X, _ = self._stereo(left, right, new_uv, None)
+            ids = np.arange(self._next_landmark, self._next_landmark + len(new_uv), dtype=np.int64)
+            self._next_landmark += len(new_uv)
+            tr.append(ids, new_uv, obs, X)
+        tr.kf_obs, tr.kf_X, tr.kf_uv = tr.obs.copy(), tr.X.copy(), tr.uv.copy()
+        stereo = tr.in_keyframe
+        self._kf_features = int(stereo.sum())
+        T_prev_curr = cov_body = None
+        if self._kf_linked:
+            T_prev_curr = self.T_base_cam @ T_kf_cur @ self._T_cam_base
+            cov_body = self._ad_base_cam @ cov_kf_cur @ self._ad_base_cam.T
+            cov_body = 0.5 * (cov_body + cov_body.T)
+        obs_arr = np.zeros(int(stereo.sum()), OBSERVATION_DTYPE)
+        obs_arr['landmark_id'] = tr.ids[stereo]
+        obs_arr['keyframe_id'] = self._next_keyframe
+        obs_arr['u_left_px'] = tr.kf_obs[stereo, 0]
+        obs_arr['v_px'] = tr.kf_obs[stereo, 1]
+        obs_arr['u_right_px'] = tr.kf_obs[stereo, 2] + cam.delta_cx  # as an ideal pair (equal cx) sees it
+        obs_arr['stamp_ns'] = stamp_ns
+        kf = Keyframe(
+            self._next_keyframe,
+            stamp_ns,
+            self.T_odom_base,
+            T_prev_curr,
+            cov_body,
+            obs_arr,
+            reset=self._pending_reset,
+        )
+        self._next_keyframe += 1
+        self._kf_T_odom_cam = self._T_odom_cam.copy()
+        self._kf_cov = self._cov.copy()
+        self._kf_stamp = stamp_ns
+        self._kf_linked = True
+        self._pending_reset = False
+        self._T_kf_prev = np.eye(4)
+        self._cov_kf_prev = np.zeros((6, 6))
+        return kf
+
+    # ------------------------------------------------------------------ output conversions
+    def _ros_pose_cov(self, T_odom_base: F64, cov_cam: F64) -> F64:
+        """Right-perturbation covariance of T_odom_cam -> ROS covariance of T_odom_base (odom axes)."""
+        cov_body = self._ad_base_cam @ cov_cam @ self._ad_base_cam.T
+        R = T_odom_base[:3, :3]
+        rot = np.block([[R, np.zeros((3, 3))], [np.zeros((3, 3)), R]])
+        c = _SWAP @ rot @ cov_body @ rot.T @ _SWAP.T
+        return np.asarray(0.5 * (c + c.T))
+
+    def _twist(self, T_prev_cur_cam: F64, dt_s: float) -> F64:
+        if dt_s <= 0:
+            return np.zeros(6)
+        T_body = self.T_base_cam @ T_prev_cur_cam @ self._T_cam_base
+        return np.concatenate([T_body[:3, 3], log_so3(T_body[:3, :3])]) / dt_s
+
+    def _twist_cov(self, cov_cam: F64, dt_s: float) -> F64:
+        """Twist covariance (ROS order, base_link): the motion since the keyframe over dt (conservative)."""
+        if dt_s <= 0:
+            return np.eye(6) * 1e6
+        cov_body = self._ad_base_cam @ cov_cam @ self._ad_base_cam.T
+        return np.asarray(_SWAP @ cov_body @ _SWAP.T / dt_s**2)
