@@ -267,6 +267,8 @@ def test_trajectory_shapes():
         (dict(exposure=1.5), r'exposure change must be in \[0, 1\)'),
         (dict(textureless=2.0), r'textureless fraction must be in \[0, 1\]'),
         (dict(frames=5000), r"travels .* but scene 'corridor' allows"),
+        (dict(right_rotation_deg=(0.2, 0.0)), r'right camera rotation must be 3 angles .* got \(0.2, 0.0\)'),
+        (dict(right_rotation_deg=(0.0, 12.0, 0.0)), r'within \+-10, got \(0.0, 12.0, 0.0\)'),
     ],
 )
 def test_bad_config_raises_synth_error(kwargs, match):
@@ -278,6 +280,43 @@ def test_core_synth_does_not_import_ros():
     code = ('import sys, mvg_ros.core.synth; '
             'sys.exit(int(any(m.startswith(("rclpy", "rosbags")) for m in sys.modules)))')
     assert subprocess.run([sys.executable, '-c', code], check=False).returncode == 0
+
+
+def _left_right_matches(frame: synth.StereoFrame) -> tuple[np.ndarray, np.ndarray]:
+    """GFTT corners of the left image tracked into the right one (KLT from the GT disparity, checked back)."""
+    p0 = cv2.goodFeaturesToTrack(frame.left, 800, 0.01, 8).reshape(-1, 2).astype(np.float32)
+    d = frame.disparity_px[np.rint(p0[:, 1]).astype(int), np.rint(p0[:, 0]).astype(int)]
+    p0 = p0[np.isfinite(d)]
+    guess = p0 - np.stack([d[np.isfinite(d)], np.zeros(len(p0))], axis=1).astype(np.float32)
+    lk = dict(winSize=(21, 21), maxLevel=2, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.001))  # fmt: skip
+    p1, ok, _ = cv2.calcOpticalFlowPyrLK(frame.left, frame.right, p0, guess, **lk)
+    back, ok_back, _ = cv2.calcOpticalFlowPyrLK(frame.right, frame.left, p1, p0.copy(), **lk)
+    good = (ok[:, 0] == 1) & (ok_back[:, 0] == 1) & (np.linalg.norm(back - p0, axis=1) < 0.2)
+    return p0[good], p1[good]
+
+
+def test_right_camera_rotation_mis_rectifies_the_images_not_the_calibration():
+    """0.2 deg about the right optical x: matches sit fx * tan(0.2 deg) px lower in the right image."""
+    plain = synth.make_sequence(frames=1)
+    turned = synth.make_sequence(frames=1, right_rotation_deg=(0.2, 0.0, 0.0))
+    model = turned.model
+    assert model.right.P.tolist() == plain.model.right.P.tolist()  # the calibration claims a perfect rig
+    assert model.right.R.tolist() == np.eye(3).tolist()
+    a, b = plain.frame(0), turned.frame(0)
+    np.testing.assert_array_equal(a.left, b.left)
+    np.testing.assert_array_equal(a.disparity_px, b.disparity_px)
+    p0, p1 = _left_right_matches(a)
+    assert len(p0) > 300 and abs(float(np.median(p1[:, 1] - p0[:, 1]))) < 0.02  # rectified: same rows
+    p0, p1 = _left_right_matches(b)
+    dy = p1[:, 1] - p0[:, 1]
+    theta = math.radians(0.2)
+    want = model.fx * math.tan(theta)  # 1.564 px at the principal point
+    assert len(p0) > 300 and float(np.median(dy)) == pytest.approx(want, rel=0.10)
+    # exactly, per feature: fy sin(t) (1 + y^2) / (cos(t) - y sin(t)), y = (v - cy) / fy (no x, depth term)
+    y = (p0[:, 1] - model.cy) / model.fy
+    exact = model.fy * math.sin(theta) * (1 + y**2) / (math.cos(theta) - y * math.sin(theta))
+    assert float(np.median(dy - exact)) == pytest.approx(0.0, abs=0.05)
 
 
 # ------------------------------------------------------------------------------ the synth bag
@@ -366,6 +405,24 @@ def test_synth_bag_is_byte_identical(tmp_path):
         assert (paths[0] / name).read_bytes() == (paths[1] / name).read_bytes(), name
 
 
+def test_synth_right_rotation_changes_only_the_right_images(tmp_path, capsys):
+    from mvg_ros.bag.io import read_messages
+    from mvg_ros.bag.synth_bag import TOPICS
+
+    bags = {}
+    flag = '--right-rotation-deg'
+    runs = {'zero': (flag, '0,0,0'), 'plain': (), 'turned': (flag, '0.5,0,0')}
+    for name, extra in runs.items():
+        assert _cli(str(tmp_path / name / 'bag'), *SMALL, *extra) == 0
+        bags[name] = {}
+        for m in read_messages(tmp_path / name / 'bag'):
+            bags[name].setdefault(m.topic, []).append(m.data)
+    zero, plain = ((tmp_path / name / 'bag' / 'bag.mcap').read_bytes() for name in ('zero', 'plain'))
+    assert zero == plain  # 0,0,0 is the default, byte for byte
+    for topic, data in bags['plain'].items():  # camera_info (R = I, ideal P), GT, left: unchanged
+        assert (bags['turned'][topic] == data) == (topic != TOPICS['right_image']), topic
+
+
 @pytest.mark.parametrize(
     ('argv', 'match'),
     [
@@ -375,6 +432,8 @@ def test_synth_bag_is_byte_identical(tmp_path):
         (('--rate', '0'), 'rate_hz must be a positive number, got 0.0'),
         (('--baseline', '0'), 'baseline_m must be a positive number, got 0.0'),
         (('--frames', '0'), 'frames must be a positive integer, got 0'),
+        (('--right-rotation-deg', '0.2,x,0'), "--right-rotation-deg '0.2,x,0': expected three numbers"),
+        (('--right-rotation-deg', 'nan,0,0'), 'right camera rotation must be 3 angles'),
     ],
 )
 def test_synth_cli_bad_input_one_line_no_bag(tmp_path, capsys, argv, match):

@@ -5,7 +5,8 @@ Topics (every message of frame i is stamped and logged at the frame's ``stamp_ns
 - ``/stereo/left/image_rect``, ``/stereo/right/image_rect``: sensor_msgs/Image (mono8 or bgr8),
   frame ids ``stereo_left_optical`` / ``stereo_right_optical``;
 - ``/stereo/left/camera_info``, ``/stereo/right/camera_info``: ideal rectified pair (D = 0,
-  R = I, right P[0,3] = -fx * baseline);
+  R = I, right P[0,3] = -fx * baseline), also with ``--right-rotation-deg`` (the images are
+  then mis-rectified by that rotation of the right camera, which the calibration does not tell);
 - ``/ground_truth/disparity``: stereo_msgs/DisparityImage of the left camera (f = fx,
   T = baseline, min_disparity 0, invalid = sky written as -1), rounded to ``GT_STEP_PX`` =
   1/256 px (= ``delta_d``) so that the zstd-compressed bag stays small;
@@ -100,8 +101,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=d.textureless,
         help='fraction 0..1 of surfaces rendered flat (textureless; default %(default)s)',
     )
+    parser.add_argument(
+        '--right-rotation-deg',
+        default=None,
+        metavar='RX,RY,RZ',
+        help='turn the right camera by these angles (deg) about its optical x, y, z axes without '
+        'telling the camera_info: a mis-rectified rig (default 0,0,0)',
+    )
     parser.add_argument('--overwrite', action='store_true', help='replace an existing bag at OUT_BAG')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+
+
+def _angles(text: str | None) -> tuple[float, float, float]:
+    if text is None:
+        return (0.0, 0.0, 0.0)
+    try:
+        rx, ry, rz = (float(v) for v in text.split(','))
+    except ValueError as exc:
+        raise SynthError(f'--right-rotation-deg {text!r}: expected three numbers RX,RY,RZ in deg') from exc
+    return (rx, ry, rz)
 
 
 def config_from_args(args: argparse.Namespace) -> SynthConfig:
@@ -123,6 +141,7 @@ def config_from_args(args: argparse.Namespace) -> SynthConfig:
         baseline_m=args.baseline,
         speed_mps=args.speed,
         textureless=args.textureless,
+        right_rotation_deg=_angles(args.right_rotation_deg),
     )
 
 

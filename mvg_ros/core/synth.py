@@ -4,7 +4,9 @@ Axes follow REP-103. The **world** frame (published as ``odom``) is x forward, y
 the ground at z = 0; every trajectory starts at world x = y = 0 heading +x. The **camera optical**
 frame is z forward, x right, y down. The body frame that moves along a trajectory is x forward,
 y left, z up; ``T_BODY_CAM`` rotates it into the optical frame. ``T_world_cam`` maps points of the
-left optical frame into the world; the right camera sits at +baseline along the left optical x.
+left optical frame into the world; the right camera sits at +baseline along the left optical x
+(optionally turned by a small ``right_rotation_deg`` that the camera_info does not tell: a
+mis-rectified rig).
 
 Scenes (``SCENES``) are textured rectangles: planes (floors, ceilings, ground) and the outward
 faces of boxes (walls, buildings, crates), all laid out around one path layout: a straight run
@@ -594,6 +596,22 @@ def make_trajectory(
     return Trajectory(name, tuple(stamps), tuple(poses), float(speed))
 
 
+MAX_RIGHT_ROTATION_DEG = 10.0  # a mis-rectified rig, not another camera
+
+
+def _check_right_rotation(angles: Any) -> None:
+    """SynthError unless angles is three finite numbers within +-MAX_RIGHT_ROTATION_DEG degrees."""
+    try:
+        vals = [float(a) for a in angles]
+    except (TypeError, ValueError):
+        vals = []
+    if len(vals) != 3 or not all(math.isfinite(a) and abs(a) <= MAX_RIGHT_ROTATION_DEG for a in vals):
+        raise SynthError(
+            f'right camera rotation must be 3 angles (x, y, z) in deg within +-{MAX_RIGHT_ROTATION_DEG:g}, '
+            f'got {angles!r}'
+        )
+
+
 def _check_positive(name: str, value: float) -> None:
     if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
         raise SynthError(f'{name} must be a positive number, got {value!r}')
@@ -641,6 +659,10 @@ class Renderer:
     ``noise_sigma``: Gaussian sensor noise in grey levels (independent per pixel, frame and
     camera; seeded). ``exposure``: relative amplitude of a slow exposure (gain) change between
     frames, the same for both cameras of a frame (0.1 = +-10 %, period 6 s of stamp time).
+    ``right_rotation_deg``: rotation (deg) of the right camera about the ideal right optical x, y,
+    z axes (in that order, ``R = Rz @ Ry @ Rx``) away from the ideal rectified rig that ``model``
+    describes: the images are then mis-rectified by it (a positive x rotation moves the right
+    image's content down by about fy * tan(angle) px).
     """
 
     def __init__(
@@ -651,7 +673,9 @@ class Renderer:
         noise_sigma: float = 0.0,
         exposure: float = 0.0,
         seed: int = 0,
+        right_rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ) -> None:
+        _check_right_rotation(right_rotation_deg)
         if encoding not in ENCODINGS:
             raise SynthError(f'unknown encoding {encoding!r}; accepted: {", ".join(ENCODINGS)}')
         if not (math.isfinite(noise_sigma) and noise_sigma >= 0):
@@ -660,6 +684,11 @@ class Renderer:
             raise SynthError(f'exposure change must be in [0, 1), got {exposure!r}')
         self.scene, self.model, self.encoding = scene, model, encoding
         self.noise_sigma, self.exposure, self.seed = noise_sigma, exposure, seed
+        self.T_cam_right = np.eye(4)  # the right optical frame in the left one
+        self.T_cam_right[0, 3] = model.baseline_m
+        if any(right_rotation_deg):
+            rx, ry, rz = (math.radians(a) for a in right_rotation_deg)
+            self.T_cam_right[:3, :3] = _rot_rpy(rx, ry, rz)
         w, h = model.width, model.height
         self.fx, self.fy, self.cx, self.cy = model.fx, model.fy, model.cx, model.cy
         self.baseline_m = model.baseline_m
@@ -832,15 +861,15 @@ class Renderer:
         """Render frame ``index`` (selects the noise) at ``stamp_ns`` (selects the exposure).
 
         ``T_world_cam`` is the pose of the left optical frame; the right camera is at
-        ``T_world_cam @ [I | (baseline_m, 0, 0)]``.
+        ``T_world_cam @ T_cam_right`` = ``[I | (baseline_m, 0, 0)]`` (``[R | ...]`` with a right
+        rotation, in which case ``right_depth_m`` and ``nonocc`` are those of the turned camera
+        and ``nonocc`` is approximate; ``disparity_px`` stays the ideal rig's).
         """
-        T_cam_right = np.eye(4)
-        T_cam_right[0, 3] = self.baseline_m
         t_s = (stamp_ns - STAMP0_NS) * 1e-9
         gain = 1.0 + self.exposure * math.sin(2 * math.pi * t_s / 6.0 + 0.7) if self.exposure else 1.0
         images = []
         views = []
-        for cam, T in enumerate((T_world_cam, T_world_cam @ T_cam_right)):
+        for cam, T in enumerate((T_world_cam, T_world_cam @ self.T_cam_right)):
             view = self._cast(T)
             img = self._shade(view, gain)
             if self.noise_sigma > 0:
@@ -891,6 +920,8 @@ class SynthConfig:
 
     ``fx`` defaults to 0.7 * width (about 71 deg horizontal field of view), ``cx`` / ``cy`` to the
     image centre ((W-1)/2, (H-1)/2); ``baseline_m`` is the stereo baseline in metres.
+    ``right_rotation_deg`` (rx, ry, rz): the right camera turned about its optical x, y, z axes
+    while :meth:`camera_model` (the camera_info) still describes the ideal rig (see Renderer).
     """
 
     scene: str = 'corridor'
@@ -909,6 +940,7 @@ class SynthConfig:
     baseline_m: float = 0.12
     speed_mps: float | None = None
     textureless: float = 0.0
+    right_rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.scene not in SCENES:
@@ -939,6 +971,7 @@ class SynthConfig:
             raise SynthError(f'exposure change must be in [0, 1), got {self.exposure!r}')
         if not 0.0 <= self.textureless <= 1.0:
             raise SynthError(f'textureless fraction must be in [0, 1], got {self.textureless!r}')
+        _check_right_rotation(self.right_rotation_deg)
 
     def camera_model(self) -> StereoCameraModel:
         """The ideal rectified rig (frames ``stereo_left_optical`` / ``stereo_right_optical``)."""
@@ -959,7 +992,13 @@ class Sequence_:  # noqa: N801 - avoids shadowing typing's Sequence
             config.trajectory, self.scene, config.frames, config.rate_hz, config.speed_mps, config.seed
         )
         self.renderer = Renderer(
-            self.scene, self.model, config.encoding, config.noise_sigma, config.exposure, config.seed
+            self.scene,
+            self.model,
+            config.encoding,
+            config.noise_sigma,
+            config.exposure,
+            config.seed,
+            config.right_rotation_deg,
         )
 
     def __len__(self) -> int:
