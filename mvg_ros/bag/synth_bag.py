@@ -190,10 +190,13 @@ def run(args: argparse.Namespace) -> int:
     elapsed = time.perf_counter() - t0
     size_mb = sum(f.stat().st_size for f in out.rglob('*') if f.is_file()) / 1e6
     c = config
+    rx, ry, rz = c.right_rotation_deg
+    turned = f', right camera turned {rx:g},{ry:g},{rz:g} deg (not in camera_info)' if rx or ry or rz else ''
     print(
         f'synth: wrote {out} ({c.frames} frames {c.width}x{c.height} {c.encoding}, scene {c.scene}, '
         f'trajectory {c.trajectory} at {seq.trajectory.speed_mps:.2f} m/s, {c.rate_hz:g} Hz, '
-        f'baseline {seq.model.baseline_m:g} m, fx {seq.model.fx:g}) in {elapsed:.1f} s, {size_mb:.1f} MB '
+        f'baseline {seq.model.baseline_m:g} m, fx {seq.model.fx:g}{turned}) '
+        f'in {elapsed:.1f} s, {size_mb:.1f} MB '
         f'frames={c.frames} seconds={elapsed:.3f} mb={size_mb:.2f}'
     )
     return 0
