@@ -59,6 +59,7 @@ class TrackSequence:
     T_gt: FloatArray  # (N, 4, 4) true T_odom_base
     T_frontend: FloatArray  # (N, 4, 4) the frontend's chained estimate
     outlier_landmarks: frozenset[int]
+    points_odom: dict[int, FloatArray]  # landmark id -> its true position in odom (m)
 
 
 def _trajectory(motion: str, n: int, step_m: float) -> FloatArray:
@@ -106,7 +107,6 @@ def make_track_sequence(
     frontend_translation_sigma_m: float = 0.0,
     track_loss: float = 0.08,
     resets: tuple[int, ...] = (),
-    single_view_landmarks: int = 0,
     seed: int = 0,
     rig: StereoRig | None = None,
 ) -> TrackSequence:
@@ -120,8 +120,7 @@ def make_track_sequence(
     The frontend chains ``T_prev_curr = T_true @ Exp(xi)``, ``xi ~ N(0, diag(sr^2 I, st^2 I))``, and
     reports that covariance (floored at 1e-4 rad and 1e-3 m). At the indices in ``resets`` the
     frontend re-initialises: ``reset=True``, no ``T_prev_curr``, every track ends (the pose keeps
-    chaining, so the frontend's odometry is continuous). ``single_view_landmarks`` extra landmarks
-    per keyframe are seen only there (ids above every tracked one).
+    chaining, so the frontend's odometry is continuous).
     """
     if motion not in MOTIONS:
         raise ParameterError(f'motion = {motion!r}: accepted {", ".join(MOTIONS)}')
@@ -136,7 +135,6 @@ def make_track_sequence(
     outliers: set[int] = set()
     active: list[int] = []
     next_id = 0
-    single_id = 10_000_000
     keyframes = []
     T_front = np.tile(np.eye(4), (n_keyframes, 1, 1))
     T_front[0] = T_gt[0]
@@ -176,11 +174,6 @@ def make_track_sequence(
                 mag = rng.uniform(*outlier_px, size=3) * rng.choice([-1.0, 1.0], size=3)
                 z_all[j] += mag
             rows.append((lid, k, *z_all[j], STAMP0_NS + k * 100_000_000))
-        for _ in range(single_view_landmarks):
-            u, v = rng.uniform(40, WIDTH - 40), rng.uniform(0, HEIGHT)
-            d = rng.uniform(*depth_range_m)
-            rows.append((single_id, k, u, u - rig.fx * rig.baseline_m / d, v, STAMP0_NS + k * 100_000_000))
-            single_id += 1
         obs = np.array(rows, dtype=OBSERVATION_DTYPE) if rows else np.zeros(0, OBSERVATION_DTYPE)
         if k == 0:
             T_rel = None
@@ -194,7 +187,7 @@ def make_track_sequence(
             T_prev_curr=None if no_link else T_rel, motion_covariance=None if no_link else cov,
             observations=obs, reset=reset,
         ))
-    return TrackSequence(rig, tuple(keyframes), T_gt, T_front, frozenset(outliers))
+    return TrackSequence(rig, tuple(keyframes), T_gt, T_front, frozenset(outliers), points)
 
 
 # ---------------------------------------------------------------------------------------- benchmark

@@ -264,15 +264,17 @@ class _Pose:
     T_frontend: FloatArray
 
 
-_INDETERMINANT_KEY = re.compile(r'near variable\s+([A-Za-z])(\d+)')
+_KEY_IN_MESSAGE = re.compile(r'near variable\s+(?:(\d+)|([A-Za-z])(\d+))')
 
 
 def key_in_message(message: str) -> int | None:
-    """The GTSAM key named in an exception message ('... near variable x12 ...'), or None."""
-    match = _INDETERMINANT_KEY.search(message)
+    """The GTSAM key an exception names ('... near variable 8646911284551352320 (Symbol: x0)'), or None."""
+    match = _KEY_IN_MESSAGE.search(message)
     if match is None:
         return None
-    return int(gtsam.symbol(match.group(1), int(match.group(2))))
+    if match.group(1) is not None:
+        return int(match.group(1))
+    return int(gtsam.symbol(match.group(2), int(match.group(3))))
 
 
 def _pose3(T: FloatArray) -> gtsam.Pose3:
@@ -377,8 +379,8 @@ class SmartStereoBackend:
         values.insert(X(n), initial)
         lo = n - (self.params.window_keyframes - 1)  # oldest pose index that survives this update
         leaving = [p for p in self._window if p.index < lo]
-        invalid = self._add_observations(n, kf.observations)
-        remove, added = self._update_tracks(n, lo, kf.observations, graph)
+        seen, invalid = self._add_observations(n, kf.observations)
+        remove, added = self._update_tracks(n, lo, seen, graph)
         for p in leaving:
             self._betweens.pop(p.index, None)
         t_build = time.perf_counter()
@@ -462,14 +464,14 @@ class SmartStereoBackend:
                                                      self._between_noise(kf.motion_covariance))
         return self._estimates[last.index].compose(T_rel)
 
-    def _update_tracks(self, n: int, lo: int, obs: np.ndarray, graph: Any) -> tuple[list[int], list[int]]:
+    def _update_tracks(self, n: int, lo: int, seen: set[int], graph: Any) -> tuple[list[int], list[int]]:
         """Replace the factors of the tracks seen at n or by a leaving pose; (indices to remove, added ids).
 
         ``leaving_observations='marginalize'``: a track in the graph seen by a leaving pose keeps its
         factor, which the smoother marginalises with that pose; the track restarts with its
         observation at n (if any). ``'drop'``: its leaving observations are cut and it is rebuilt.
         """
-        dirty = set(obs['landmark_id'].tolist())
+        dirty = set(seen)
         old = sorted(lid for lid, t in self._tracks.items() if t.indices and t.indices[0] < lo)
         for lid in old:
             old_track = self._tracks[lid]
@@ -545,10 +547,11 @@ class SmartStereoBackend:
         f.add(track.measurements, [X(i) for i in track.indices], self._K)
         return f
 
-    def _add_observations(self, n: int, obs: np.ndarray) -> int:
-        """Append this keyframe's observations to their tracks; returns the count of rows refused."""
+    def _add_observations(self, n: int, obs: np.ndarray) -> tuple[set[int], int]:
+        """Append this keyframe's observations to their tracks; (landmarks extended, rows refused)."""
         invalid = 0
         seen: set[int] = set()
+        extended: set[int] = set()
         order = np.argsort(obs['landmark_id'], kind='stable')
         for row in obs[order]:
             lid = int(row['landmark_id'])
@@ -564,7 +567,8 @@ class SmartStereoBackend:
                 track = self._tracks[lid] = _Track([], [])
             track.indices.append(n)
             track.measurements.append(gtsam.StereoPoint2(uL, uR, v))
-        return invalid
+            extended.add(lid)
+        return extended, invalid
 
     def _record_indices(self, graph: Any, added: list[int]) -> None:
         """Store the smoother's factor index of each smart factor just added (they end `graph`)."""
