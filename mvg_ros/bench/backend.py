@@ -1,11 +1,13 @@
 """`mvg-ros bench backend`: update time per keyframe of the smart-stereo fixed-lag backend.
 
 A synthetic sequence (:func:`make_track_sequence`: points in front of an ideal stereo rig, a
-gently curving drive, ~150 tracked landmarks per keyframe, 0.5 px pixel noise, 5 % outlier
-tracks, a frontend chaining noisy relative motions) runs through :class:`SmartStereoBackend` at
-each window size. One line per window, ending in ``window=<n> median_ms=<float> p95_ms=<float>``,
-with the Python share (bookkeeping + factor construction, ``build_ms``) and the GTSAM share
-(``optimize_ms``) beside it.
+gently curving 1 m-per-keyframe drive, ~150 tracked landmarks per keyframe, 0.5 px pixel noise,
+5 % outlier tracks, a frontend chaining relative motions with 0.001 rad and 0.01 m noise per
+keyframe) runs through :class:`SmartStereoBackend` at each window size. One line per window,
+ending in ``window=<n> median_ms=<float> p95_ms=<float>`` (over the keyframes after the window
+first fills), with the Python share (bookkeeping + factor construction, ``build_ms``) and the
+GTSAM share (``optimize_ms``) beside it, and the ATE (SE(3)-aligned RMSE) of the backend's
+trajectory and of the frontend's on that sequence.
 
 Baseline, measured in the same run on the same graphs: at every ``--baseline-every``-th keyframe,
 the backend's current window (every factor the smoother holds except the marginal factors of the
@@ -30,6 +32,7 @@ import numpy.typing as npt
 
 from mvg_ros.core.backend import BackendParams, SmartStereoBackend
 from mvg_ros.core.camera import R_BODY_OPTICAL
+from mvg_ros.core.metrics import ate
 from mvg_ros.core.tracks import OBSERVATION_DTYPE, Keyframe, StereoRig
 from mvg_ros.errors import ParameterError
 
@@ -201,6 +204,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--windows', default='10,25', help='window sizes in keyframes (default %(default)s)')
     parser.add_argument('--smoother', default='incremental',
                         help='incremental or batch (default %(default)s)')
+    parser.add_argument('--leaving', default='marginalize',
+                        help="leaving_observations: marginalize or drop (default %(default)s)")
+    parser.add_argument('--pixel-sigma', type=float, default=1.0,
+                        help='pixel_sigma_px of the smart factors (default %(default)s; the data has 0.5 px)')
     parser.add_argument('--baseline-every', type=int, default=10,
                         help='time the plain LM baseline at every N-th keyframe (default %(default)s)')
     parser.add_argument('--seed', type=int, default=0, help='sequence seed (default %(default)s)')
@@ -217,15 +224,18 @@ def _lm_baseline_ms(backend: SmartStereoBackend) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Print one line per window size and the ratio against the LM baseline."""
+    """Print one line per window size: times, the ratio against the LM baseline, and the ATE."""
     windows = [int(w) for w in str(args.windows).split(',') if w.strip()]
     if args.keyframes < 3 or not windows or args.baseline_every < 1:
         raise ParameterError('need --keyframes >= 3, at least one window and --baseline-every >= 1')
     seq = make_track_sequence(args.keyframes, args.landmarks, pixel_sigma_px=0.5, outlier_fraction=0.05,
-                              frontend_rotation_sigma_rad=0.002, frontend_translation_sigma_m=0.02,
+                              frontend_rotation_sigma_rad=0.001, frontend_translation_sigma_m=0.01,
                               seed=args.seed)
+    ate_front = ate(seq.T_gt, seq.T_frontend)[0].rmse
     for w in windows:
-        backend = SmartStereoBackend(seq.rig, BackendParams(window_keyframes=w, smoother=args.smoother))
+        params = BackendParams(window_keyframes=w, smoother=args.smoother, leaving_observations=args.leaving,
+                               pixel_sigma_px=args.pixel_sigma)
+        backend = SmartStereoBackend(seq.rig, params)
         total, build, opt, lm, landmarks, factors = [], [], [], [], [], []
         for k, kf in enumerate(seq.keyframes):
             res = backend.add_keyframe(kf)
@@ -238,14 +248,19 @@ def run(args: argparse.Namespace) -> int:
             factors.append(res.factors)
             if k % args.baseline_every == 0:
                 lm.append(_lm_baseline_ms(backend))
+        if not total:
+            raise ParameterError(f'--keyframes {args.keyframes} does not fill a window of {w}')
         med = statistics.median(total)
         p95 = float(np.percentile(total, 95))
         lm_med = statistics.median(lm) if lm else float('nan')
+        ate_back = ate(seq.T_gt, np.array([p.T_odom_base for p in backend.trajectory()]))[0].rmse
         print(
             f'backend {args.smoother} window {w}: {med:.1f} ms per keyframe (median of {len(total)}), '
             f'python {statistics.median(build):.1f} ms + gtsam {statistics.median(opt):.1f} ms, '
             f'{statistics.median(landmarks):.0f} landmarks {statistics.median(factors):.0f} factors, '
-            f'plain LM on the same window {lm_med:.1f} ms, ratio_lm={med / lm_med:.3f} '
-            f'failures={backend.failures} window={w} median_ms={med:.2f} p95_ms={p95:.2f}'
+            f'plain LM on the same window {lm_med:.1f} ms; ATE {ate_back:.4f} m, frontend {ate_front:.4f} m '
+            f'ratio_lm={med / lm_med:.3f} ate_backend_m={ate_back:.5f} ate_frontend_m={ate_front:.5f} '
+            f'ate_ratio={ate_back / ate_front:.3f} failures={backend.failures} '
+            f'window={w} median_ms={med:.2f} p95_ms={p95:.2f}'
         )
     return 0

@@ -640,7 +640,12 @@ class SmartStereoBackend:
         return at
 
     def _recover(self, message: str) -> tuple[bool, int]:
-        """Rebuild the window in a fresh smoother after a failed update; (succeeded, landmarks dropped)."""
+        """Rebuild the window in a fresh smoother after a failed update; (succeeded, landmarks dropped).
+
+        First attempt: drop the landmarks whose triangulation is invalid and put a weak prior on the
+        pose the exception names (on every window pose if it names none and no landmark was
+        dropped); later attempts: weak priors on every window pose.
+        """
         dropped = 0
         stabilise: set[int] = set()
         key = key_in_message(message)
@@ -649,13 +654,14 @@ class SmartStereoBackend:
             values = gtsam.Values()
             for p in self._window:
                 values.insert(X(p.index), self._estimates[p.index])
-            for lid in self._offenders(values):
+            offenders = self._offenders(values)
+            for lid in offenders:
                 self._rejected.add(lid)
                 del self._tracks[lid]
-                dropped += 1
+            dropped += len(offenders)
             if key is not None and key in window_keys:
                 stabilise.add(key)
-            if attempt > 0 or key is None:
+            if attempt > 0 or (not offenders and key not in window_keys):
                 stabilise.update(window_keys)
             try:
                 self._rebuild(stabilise)
