@@ -138,6 +138,15 @@ def test_keyframe_contract(noiseless):
         backend.add_keyframe(kf)
 
 
+def test_bad_motion_covariance_falls_back_to_fixed_sigmas(noiseless):
+    kfs = list(noiseless.keyframes)
+    kfs[5] = dataclasses.replace(kfs[5], motion_covariance=np.zeros((6, 6)))
+    kfs[6] = dataclasses.replace(kfs[6], motion_covariance=np.full((6, 6), np.nan))
+    backend, _, T = run(dataclasses.replace(noiseless, keyframes=tuple(kfs)))
+    assert backend.covariance_fallbacks == 2 and backend.failures == 0
+    assert pos_err(T, noiseless.T_gt).max() < 1e-6
+
+
 def test_invalid_observation_rows_are_counted_and_ignored(noiseless):
     _, ref, T_ref = run(noiseless)
     kfs = []

@@ -330,7 +330,8 @@ class SmartStereoBackend:
             [p.stabilise_rotation_sigma_rad] * 3 + [p.stabilise_translation_sigma_m] * 3))
         self._fixed_between_cov = np.diag(
             [p.between_rotation_sigma_rad ** 2] * 3 + [p.between_translation_sigma_m ** 2] * 3)
-        self.failures = 0
+        self.failures = 0  # failed GTSAM calls since construction (reset() keeps counting)
+        self.covariance_fallbacks = 0  # motion covariances refused (not SPD): fixed sigmas used
         self.reset()
 
     # ------------------------------------------------------------------ public
@@ -529,12 +530,10 @@ class SmartStereoBackend:
         C = self._fixed_between_cov
         if p.between_noise == 'frontend' and cov is not None:
             c = np.asarray(cov, dtype=np.float64) * p.between_covariance_scale
-            if c.shape == (6, 6) and np.all(np.isfinite(c)) and np.allclose(c, c.T, rtol=1e-9, atol=0):
-                try:
-                    np.linalg.cholesky(c)
-                    C = 0.5 * (c + c.T)
-                except np.linalg.LinAlgError:
-                    pass  # not positive definite: the fixed sigmas (documented fallback)
+            if _positive_definite(c):
+                C = 0.5 * (c + c.T)
+            else:  # the fixed sigmas instead, counted
+                self.covariance_fallbacks += 1
         gauss = gtsam.noiseModel.Gaussian.Covariance(C)
         if p.between_huber_k > 0:
             huber = gtsam.noiseModel.mEstimator.Huber.Create(p.between_huber_k)  # sigmas
@@ -723,6 +722,17 @@ class SmartStereoBackend:
         self._record_indices(graph, added)
         self._iterate()
         self._read_estimates()
+
+
+def _positive_definite(c: FloatArray) -> bool:
+    """A finite, symmetric, positive-definite 6x6 matrix."""
+    if c.shape != (6, 6) or not np.all(np.isfinite(c)) or not np.allclose(c, c.T, rtol=1e-9, atol=0):
+        return False
+    try:
+        np.linalg.cholesky(c)
+    except np.linalg.LinAlgError:
+        return False
+    return True
 
 
 def _orthonormal(T: FloatArray) -> FloatArray:
