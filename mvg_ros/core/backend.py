@@ -14,11 +14,19 @@ which is also the smoother timestamp, so the window is counted in keyframes, not
 
 Bookkeeping (Kimera-VIO's ``updateLandmarkInGraph``, clone and replace): landmark id -> its
 in-window observations and the index of its factor in the smoother's graph. When a track is seen
-again, or when one of its observations belongs to the pose that leaves the window at this update,
-a new factor with all its in-window observations is added and the old one is removed through
-``factorsToRemove`` (indices read from ``getISAM2Result().getNewFactorsIndices()``, or by identity
-in the batch smoother's graph). So no smart factor ever references a pose the smoother
-marginalises; between factors and priors are marginalised by the smoother as usual.
+again, a new factor with all its in-window observations is added and the old one is removed
+through ``factorsToRemove`` (indices read from ``getISAM2Result().getNewFactorsIndices()``, or by
+identity in the batch smoother's graph). Only those tracks are rebuilt at a keyframe.
+
+Poses leaving the window (``leaving_observations``). ``'drop'`` is Kimera-VIO's rule: the
+leaving pose's observation is cut out of every smart factor before the pose is marginalised.
+Without an IMU that discards the only strong link between the window and the past: after each
+slide the window is re-anchored through the frontend's between factor alone, and the backend
+drifts like the frontend (measured: ``mvg-ros bench backend --leaving drop``). ``'marginalize'``
+(default) leaves the factor of such a track in place so the smoother marginalises it with the
+pose (its information kept as a linear marginal on the remaining poses); the track's bookkeeping
+restarts from its next observation, so no observation is used twice and, either way, no smart
+factor ever references a marginalised pose. Between factors and priors are marginalised as usual.
 
 Segments: ``Keyframe.reset`` or a missing ``T_prev_curr`` after the first keyframe starts a new
 segment: the smoother is recreated and anchored (prior) at the last optimised pose composed with
@@ -28,11 +36,12 @@ Failures: any exception GTSAM raises during an update (``IndeterminantLinearSyst
 cheirality, a degenerate landmark under ``IGNORE_DEGENERACY``/``HANDLE_INFINITY``, all surfacing in
 Python as ``RuntimeError``) is counted; then the offending landmarks (those whose triangulation at
 the current estimate is not valid) are dropped for good, a weak stabilising prior is put on the
-named pose (on every window pose from the second retry on), and the window is rebuilt in a fresh
-smoother from the bookkeeping (anchored at the oldest window pose), at most ``max_retries``
-times. If every retry fails, the keyframe keeps its initial guess and a new segment starts there.
-Nothing is raised out of :meth:`SmartStereoBackend.add_keyframe` for numerical trouble; input that
-breaks the frontend's contract (non-increasing ids, bad shapes) raises :class:`BackendError`.
+named pose (on every window pose if nothing is to blame, and from the second retry on), and the
+window is rebuilt in a fresh smoother from the bookkeeping (anchored at its oldest pose), at most
+``max_retries`` times. If every retry fails, the keyframe keeps its initial guess and a new
+segment starts there. Nothing is raised out of :meth:`SmartStereoBackend.add_keyframe` for
+numerical trouble; input that breaks the frontend's contract (non-increasing ids, bad shapes)
+raises :class:`BackendError`.
 
 Covariances are 6x6 in GTSAM's ``Pose3`` tangent order ``[rx, ry, rz, tx, ty, tz]`` (rad, m) for a
 right perturbation ``T = T_est @ Exp(xi)`` (the body frame), as in :mod:`mvg_ros.core.tracks`.
@@ -222,10 +231,10 @@ class BackendResult(NamedTuple):
     frame), NaN when not computed. ``update_ms`` = ``build_ms`` (Python bookkeeping and factor
     construction) + ``optimize_ms`` (smoother updates, estimate and covariance extraction).
     ``landmarks``: smart factors in the graph; ``factors``: all factors in the smoother's graph
-    (smart, between, priors, marginal factors). ``failures``: failed GTSAM updates since the
-    backend was made; ``failed``: at least one happened at this keyframe; ``recovered``: a retry
-    then succeeded. ``new_segment``: a new segment started here (first keyframe, reset, missing
-    motion, or retries exhausted).
+    (smart, between, priors, marginal factors). ``failures``: failed GTSAM calls (updates,
+    retries, covariances) since the backend was made; ``failed``: at least one happened at this
+    keyframe; ``recovered``: a retry then succeeded. ``new_segment``: a new segment started here
+    (first keyframe, reset, missing motion, or retries exhausted).
     """
 
     keyframe_id: int
@@ -289,7 +298,7 @@ def _check_pose(name: str, T: Any) -> FloatArray:
     if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or abs(np.linalg.det(R) - 1.0) > 1e-6:
         raise BackendError(f'{name}: rotation part is not a rotation (|R R^T - I| = '
                            f'{np.abs(R @ R.T - np.eye(3)).max():.3g})')
-    return arr
+    return _orthonormal(arr)  # text-file or float32 rotations: exact for GTSAM
 
 
 class SmartStereoBackend:
