@@ -143,13 +143,16 @@ class RigCheck:
     """What the left-right matches say about the rectification of one stereo pair.
 
     ``vertical_offset_px``: median ``v_right - v_left``; ``rotation_deg``: rotation of the right
-    camera relative to the left one from the left-right essential matrix (NaN if it could not
-    be estimated); ``negative_disparity_share``: share of matches with disparity < 0;
-    ``matches``: the number of matches used.
+    camera relative to the left one about the optical x (pitch) and z (roll) axes, from the
+    left-right essential matrix (NaN with too few matches); ``rotation_xyz_deg``: its components
+    about the left optical x, y, z axes (y, the yaw, is 0: see :func:`rig_check`);
+    ``negative_disparity_share``: share of matches with disparity < 0; ``matches``: how many
+    matches were used.
     """
 
     vertical_offset_px: float
     rotation_deg: float
+    rotation_xyz_deg: tuple[float, float, float]
     negative_disparity_share: float
     matches: int
 
@@ -159,17 +162,41 @@ def rig_check(
     uv_right: npt.NDArray[np.floating],
     K: F64,
     min_matches: int = 30,
-    threshold_px: float = 0.5,
 ) -> RigCheck:
-    """Check a rectified pair from matched features (left pixels, right pixels; see :class:`RigCheck`)."""
+    """Check a rectified pair from matched features (left pixels, right pixels; see :class:`RigCheck`).
+
+    The essential matrix of the pair is fitted with its translation fixed along the baseline,
+    ``E = [x]_x (I + [w]_x)`` for a small rotation ``w``: the epipolar constraint is then linear
+    in ``w``, ``y_l - y_r = w_x (1 + y_l y_r) - w_y x_l y_r - w_z x_l`` in normalised coordinates,
+    solved for the pitch ``w_x`` and the roll ``w_z`` by least squares, with a second pass
+    without the matches beyond 3 median absolute deviations. The yaw ``w_y`` is left out: it
+    moves matches along the rows, which the unknown depths absorb, and its only vertical trace
+    (the ``x y`` term) is second order and confounded with lens residuals (on the KITTI excerpt a
+    free 5-point essential matrix, and this fit with ``w_y``, both reported 0.55 deg of yaw for a
+    rig whose disparities are consistent to 0.3 px, i.e. 0.02 deg). A yaw shows as a constant
+    disparity offset instead, which the odometry estimates from motion
+    (:class:`mvg_ros.core.motion.OffsetEstimate`).
+    """
     n = len(uv_left)
+    nan3 = (math.nan, math.nan, math.nan)
     if n == 0:
-        return RigCheck(math.nan, math.nan, math.nan, 0)
+        return RigCheck(math.nan, math.nan, nan3, math.nan, 0)
     dy = uv_right[:, 1] - uv_left[:, 1]
-    disparity = uv_left[:, 0] - uv_right[:, 0]
-    rotation = math.nan
-    if n >= min_matches:
-        found = essential_pose(uv_left, uv_right, K, threshold_px=threshold_px, min_inliers=min_matches)
-        if found is not None:
-            rotation = math.degrees(rotation_angle_rad(found.R_prev_cur))
-    return RigCheck(float(np.median(dy)), rotation, float(np.mean(disparity < 0)), n)
+    share_negative = float(np.mean(uv_left[:, 0] - uv_right[:, 0] < 0))
+    if n < min_matches:
+        return RigCheck(float(np.median(dy)), math.nan, nan3, share_negative, n)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    xl = (uv_left[:, 0] - cx) / fx
+    yl = (uv_left[:, 1] - cy) / fy
+    yr = (uv_right[:, 1] - cy) / fy
+    A = np.column_stack([1.0 + yl * yr, -xl])
+    b = yl - yr
+    keep = np.ones(n, bool)
+    w = np.zeros(2)
+    for _ in range(2):
+        w, *_ = np.linalg.lstsq(A[keep], b[keep], rcond=None)
+        r = b - A @ w
+        mad = float(np.median(np.abs(r - np.median(r)))) + 1e-12
+        keep = np.abs(r - np.median(r)) <= 3.0 * 1.4826 * mad
+    pitch, roll = (-math.degrees(float(v)) for v in w)  # w rotates the right rays into the left: invert
+    return RigCheck(float(np.median(dy)), math.hypot(pitch, roll), (pitch, 0.0, roll), share_negative, n)

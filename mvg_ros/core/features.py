@@ -44,7 +44,7 @@ class FeatureParams:
 
     detector: str = spec('gftt', 'corner detector: gftt (Shi-Tomasi), fast or orb')
     max_features: int = spec(
-        1000, 'features kept over the image (tracked + new), spread over the grid', low=20, high=10000, step=1
+        600, 'features kept over the image (tracked + new), spread over the grid', low=20, high=10000, step=1
     )
     grid_cols: int = spec(
         12, 'columns of the detection grid (each cell keeps its share)', low=1, high=64, step=1
@@ -60,7 +60,8 @@ class FeatureParams:
     border_px: int = spec(
         12, 'no features closer than this to the image border (px)', low=0, high=200, step=1
     )
-    klt_window_px: int = spec(15, 'Lucas-Kanade window side (px, odd)', low=5, high=61, step=2)
+    klt_window_px: int = spec(
+        11, 'Lucas-Kanade window side (px, odd)', low=5, high=61, step=2)
     klt_levels: int = spec(
         3, 'Lucas-Kanade pyramid levels above the full image for temporal tracking', low=0, high=6, step=1
     )
@@ -76,8 +77,16 @@ class FeatureParams:
     )
     stereo_levels: int = spec(
         3,
-        'Lucas-Kanade pyramid levels for the left-right search (larger reaches larger disparities '
-        'without a guess)',
+        'Lucas-Kanade pyramid levels for the left-right search of a feature without a disparity guess '
+        '(new features; larger reaches larger disparities)',
+        low=0,
+        high=6,
+        step=1,
+    )
+    stereo_levels_guided: int = spec(
+        1,
+        'Lucas-Kanade pyramid levels for the left-right search of a feature with a disparity guess '
+        '(tracked features: the motion model predicts their disparity)',
         low=0,
         high=6,
         step=1,
@@ -143,14 +152,23 @@ def detect(gray: npt.NDArray[np.uint8], existing_uv: F32, params: FeatureParams)
         need -= np.bincount(_cells(existing_uv, w, h, params), minlength=n_cells)
     if need.max() <= 0:
         return np.zeros((0, 2), np.float32)
-    mask = np.zeros((h, w), np.uint8)
+    # detect only in the box around the cells that need features, masked to those cells
+    rows, cols = np.divmod(np.flatnonzero(need > 0), params.grid_cols)
+    x0, x1 = cols.min() * w // params.grid_cols, (cols.max() + 1) * w // params.grid_cols
+    y0, y1 = rows.min() * h // params.grid_rows, (rows.max() + 1) * h // params.grid_rows
     b = params.border_px
-    mask[b : h - b, b : w - b] = 255
-    for u, v in np.rint(existing_uv).astype(np.int32):
+    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
+        mask[
+            max(r * h // params.grid_rows, b) - y0 : min((r + 1) * h // params.grid_rows, h - b) - y0,
+            max(c * w // params.grid_cols, b) - x0 : min((c + 1) * w // params.grid_cols, w - b) - x0,
+        ] = 255
+    for u, v in np.rint(existing_uv - np.float32([x0, y0])).astype(np.int32):
         cv2.circle(mask, (int(u), int(v)), params.min_distance_px, 0, -1)
+    roi = gray[y0:y1, x0:x1]
     if params.detector == 'gftt':
         found = cv2.goodFeaturesToTrack(
-            gray,
+            roi,
             maxCorners=4 * params.max_features,
             qualityLevel=params.gftt_quality,
             minDistance=params.min_distance_px,
@@ -160,7 +178,9 @@ def detect(gray: npt.NDArray[np.uint8], existing_uv: F32, params: FeatureParams)
         uv = np.zeros((0, 2), np.float32) if found is None else found.reshape(-1, 2).astype(np.float32)
     else:
         if params.detector == 'fast':
-            detector = cv2.FastFeatureDetector_create(params.fast_threshold, nonmaxSuppression=True)  # type: ignore[attr-defined]
+            detector = cv2.FastFeatureDetector_create(  # type: ignore[attr-defined]
+                params.fast_threshold, nonmaxSuppression=True
+            )
         else:
             detector = cv2.ORB_create(  # type: ignore[attr-defined]
                 nfeatures=4 * params.max_features,
@@ -168,9 +188,10 @@ def detect(gray: npt.NDArray[np.uint8], existing_uv: F32, params: FeatureParams)
                 nlevels=1,
                 edgeThreshold=max(b, 1),
             )
-        keypoints = sorted(detector.detect(gray, mask), key=lambda k: -k.response)
+        keypoints = sorted(detector.detect(roi, mask), key=lambda k: -k.response)
         uv = np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2)
         uv = _thin(uv, params.min_distance_px)
+    uv += np.float32([x0, y0])
     if not len(uv):
         return uv
     cells = _cells(uv, w, h, params)
@@ -199,6 +220,19 @@ def _thin(uv: F32, min_distance: int) -> F32:
     return uv[keep]
 
 
+def _lk(
+    a: npt.NDArray[np.uint8], b: npt.NDArray[np.uint8], uv: F32, start: F32, params: FeatureParams, levels: int
+) -> tuple[F32, npt.NDArray[np.uint8]]:
+    """Pyramidal Lucas-Kanade of points uv of image a into b, started at ``start``: (N, 2), status (N,)."""
+    win = (params.klt_window_px, params.klt_window_px)
+    found, status, _ = cv2.calcOpticalFlowPyrLK(
+        a, b, np.ascontiguousarray(uv, np.float32).reshape(-1, 1, 2),
+        np.ascontiguousarray(start, np.float32).reshape(-1, 1, 2).copy(), winSize=win, maxLevel=levels,
+        criteria=params.criteria(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+    )
+    return np.asarray(found, np.float32).reshape(-1, 2), np.asarray(status, np.uint8).reshape(-1)
+
+
 def track(
     prev_gray: npt.NDArray[np.uint8],
     gray: npt.NDArray[np.uint8],
@@ -215,33 +249,11 @@ def track(
     n = len(uv)
     if n == 0:
         return np.zeros((0, 2), np.float32), np.zeros(0, bool)
-    win = (params.klt_window_px, params.klt_window_px)
-    start = np.ascontiguousarray(uv if guess_uv is None else guess_uv, np.float32).reshape(-1, 1, 2).copy()
-    flags = cv2.OPTFLOW_USE_INITIAL_FLOW
-    fwd, st1, _ = cv2.calcOpticalFlowPyrLK(
-        prev_gray,
-        gray,
-        uv.reshape(-1, 1, 2),
-        start,
-        winSize=win,
-        maxLevel=params.klt_levels,
-        criteria=params.criteria(),
-        flags=flags,
-    )
-    back, st2, _ = cv2.calcOpticalFlowPyrLK(
-        gray,
-        prev_gray,
-        fwd,
-        uv.reshape(-1, 1, 2).copy(),
-        winSize=win,
-        maxLevel=1,
-        criteria=params.criteria(),
-        flags=flags,
-    )
-    new = np.asarray(fwd, np.float32).reshape(-1, 2)
-    fb = np.linalg.norm(back.reshape(-1, 2) - uv, axis=1)
+    new, st1 = _lk(prev_gray, gray, uv, uv if guess_uv is None else guess_uv, params, params.klt_levels)
+    back, st2 = _lk(gray, prev_gray, new, uv, params, 1)
+    fb = np.linalg.norm(back - uv, axis=1)
     h, w = gray.shape[:2]
-    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb <= params.fb_max_px) & _inside(new, w, h, 1.0)
+    ok = (st1 == 1) & (st2 == 1) & (fb <= params.fb_max_px) & _inside(new, w, h, 1.0)
     return new, ok
 
 
@@ -279,39 +291,19 @@ def match_stereo(
     if n == 0:
         empty = np.zeros(0, np.float32)
         return StereoMatches(empty, empty, empty, np.zeros(0, bool), np.zeros(0, bool))
-    guess = np.zeros(n, np.float32) if disparity_guess is None else disparity_guess.astype(np.float32).copy()
-    unknown = ~np.isfinite(guess)
-    if unknown.any():
-        known = guess[~unknown]
-        guess[unknown] = np.median(known) if len(known) else 0.0
+    guess = np.full(n, np.nan, np.float32) if disparity_guess is None else disparity_guess.astype(np.float32)
+    guided = np.isfinite(guess)
     start = uv.copy()
-    start[:, 0] -= guess + np.float32(delta_cx)
-    win = (params.klt_window_px, params.klt_window_px)
-    flags = cv2.OPTFLOW_USE_INITIAL_FLOW
-    fwd, st1, _ = cv2.calcOpticalFlowPyrLK(
-        left,
-        right,
-        uv.reshape(-1, 1, 2),
-        start.reshape(-1, 1, 2),
-        winSize=win,
-        maxLevel=params.stereo_levels,
-        criteria=params.criteria(),
-        flags=flags,
-    )
-    back, st2, _ = cv2.calcOpticalFlowPyrLK(
-        right,
-        left,
-        fwd,
-        uv.reshape(-1, 1, 2).copy(),
-        winSize=win,
-        maxLevel=1,
-        criteria=params.criteria(),
-        flags=flags,
-    )
-    pr = np.asarray(fwd, np.float32).reshape(-1, 2)
-    lr = np.linalg.norm(back.reshape(-1, 2) - uv, axis=1)
+    start[:, 0] -= np.where(guided, guess, np.median(guess[guided]) if guided.any() else 0.0) + np.float32(delta_cx)
+    pr = np.empty((n, 2), np.float32)
+    st1 = np.zeros(n, np.uint8)
+    for rows, levels in ((guided, params.stereo_levels_guided), (~guided, params.stereo_levels)):
+        if rows.any():
+            pr[rows], st1[rows] = _lk(left, right, uv[rows], start[rows], params, levels)
+    back, st2 = _lk(right, left, pr, uv, params, 1)
+    lr = np.linalg.norm(back - uv, axis=1)
     h, w = right.shape[:2]
-    converged = (st1.ravel() == 1) & (st2.ravel() == 1) & (lr <= params.lr_max_px) & _inside(pr, w, h, 1.0)
+    converged = (st1 == 1) & (st2 == 1) & (lr <= params.lr_max_px) & _inside(pr, w, h, 1.0)
     dy = pr[:, 1] - uv[:, 1]
     disparity = uv[:, 0] - pr[:, 0] - np.float32(delta_cx)
     ok = (

@@ -205,6 +205,7 @@ def refine_stereo(
     iterations: int = 10,
     estimate_offset: bool = False,
     offset_prior_information: float = 0.0,
+    step_tolerance: float = 1e-7,
 ) -> StereoMotion:
     """Robust two-way stereo refinement of ``T_ref_cur`` (see module doc).
 
@@ -215,7 +216,8 @@ def refine_stereo(
     seventh unknown, the correction of ``cam.delta_cx``, is solved for too, with a prior of
     zero and ``offset_prior_information`` (1/px^2) that keeps it bounded when the motion does
     not observe it (no translation); the pose covariance is then the marginal one, and
-    ``offset_information`` the information the frame adds beyond the prior.
+    ``offset_information`` the information the frame adds beyond the prior. The iterations stop
+    when no component of a step exceeds ``step_tolerance`` (rad, m, px).
     """
     fwd, bwd = _Forward(obs_ref, obs_cur), _Backward(obs_cur, obs_ref)
     T = T_ref_cur.copy()
@@ -236,8 +238,9 @@ def refine_stereo(
         res, J, valid = linearise(T, c)
         norm = np.linalg.norm(res, axis=1)
         w = np.where(norm <= huber_px, 1.0, huber_px / np.maximum(norm, 1e-12)) * valid
-        H = np.einsum('n,nij,nik->jk', w, J, J)
-        g = np.einsum('n,nij,ni->j', w, J, res)
+        Jw = J * w[:, None, None]
+        H = Jw.reshape(-1, n_par).T @ J.reshape(-1, n_par)
+        g = Jw.reshape(-1, n_par).T @ res.reshape(-1)
         if estimate_offset:
             H[6, 6] += offset_prior_information
             g[6] += offset_prior_information * offset
@@ -248,7 +251,7 @@ def refine_stereo(
         T = T @ exp_se3(dx[:6])
         if estimate_offset:
             offset += float(dx[6])
-        if float(np.linalg.norm(dx)) < 1e-10:
+        if float(np.abs(dx).max()) < step_tolerance:
             break
     c = dataclasses.replace(cam, delta_cx=cam.delta_cx + offset)
     res, J, valid = linearise(T, c)

@@ -94,13 +94,6 @@ class OdometryParams:
     min_depth_m: float = spec(
         0.1, 'triangulated points nearer than this are not used (m)', low=0.0, high=1000.0
     )
-    max_depth_baselines: float = spec(
-        200.0,
-        'points farther than this many baselines are not used for metric motion (their '
-        'depth is too uncertain)',
-        low=1.0,
-        high=1e6,
-    )
     pnp_threshold_px: float = spec(2.0, 'PnP RANSAC inlier threshold (px)', low=0.1, high=50.0)
     pnp_iterations: int = spec(200, 'PnP RANSAC iterations', low=10, high=10000, step=1)
     refine_huber_px: float = spec(
@@ -169,13 +162,13 @@ class OdometryParams:
         high=1.0,
     )
     keyframe_parallax_px: float = spec(
-        30.0,
+        60.0,
         'new keyframe when the median feature motion since the keyframe exceeds this (px)',
         low=0.0,
         high=10000.0,
     )
     keyframe_max_distance_m: float = spec(
-        1.0, 'new keyframe after this distance travelled since the keyframe (m)', low=0.0, high=1e6
+        3.0, 'new keyframe after this distance travelled since the keyframe (m)', low=0.0, high=1e6
     )
     keyframe_max_rotation_deg: float = spec(
         5.0, 'new keyframe after this rotation since the keyframe (deg)', low=0.0, high=360.0
@@ -257,7 +250,7 @@ class FrameResult:
 
 # to ROS covariance order (x y z roll pitch yaw) from GTSAM's (rx ry rz tx ty tz)
 _SWAP = np.block([[np.zeros((3, 3)), np.eye(3)], [np.eye(3), np.zeros((3, 3))]])
-_FIELDS = ('ids', 'uv', 'uv_prev', 'obs', 'X', 'X_prev', 'kf_obs', 'kf_X', 'kf_uv')
+_FIELDS = ('ids', 'uv', 'uv_prev', 'obs', 'X', 'X_prev', 'kf_obs', 'kf_X', 'kf_uv', 'disparity_guess')
 
 
 class _Tracks:
@@ -279,6 +272,7 @@ class _Tracks:
         self.kf_obs = np.zeros((0, 3))
         self.kf_X = np.zeros((0, 3))
         self.kf_uv = np.zeros((0, 2), np.float32)
+        self.disparity_guess = np.zeros(0, np.float32)  # for this frame's stereo search (px, NaN: none)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -294,6 +288,7 @@ class _Tracks:
         nan2 = np.full((n, 2), np.nan, np.float32)
         nan3 = np.full((n, 3), np.nan)
         for name, value in (
+            ('disparity_guess', np.full(n, np.nan, np.float32)),
             ('ids', ids),
             ('uv', uv),
             ('uv_prev', nan2),
@@ -432,9 +427,8 @@ class StereoOdometry:
         tr = self._tracks
         stats['tracked'] = len(tr)
         t0 = time.perf_counter()
-        guess_d = (tr.obs[:, 0] - tr.obs[:, 2] - cam.delta_cx).astype(np.float32)
         tr.X_prev = tr.X
-        tr.obs, tr.X, rig = self._stereo(left, right, tr.uv, guess_d)
+        tr.obs, tr.X, rig = self._stereo(left, right, tr.uv, tr.disparity_guess, check_rig=True)
         times['stereo_ms'] = (time.perf_counter() - t0) * 1e3
         stats['stereo'] = int(np.isfinite(tr.X).all(axis=1).sum())
         t0 = time.perf_counter()
@@ -453,7 +447,7 @@ class StereoOdometry:
             if math.isfinite(angle) and angle > p.max_essential_pnp_deg:
                 # they disagree: the better supported one wins (inlier share of the features each used)
                 pnp_ratio = n_inl / max(int(tr.in_keyframe.sum()), 1)
-                if stats['essential_inlier_ratio'] >= pnp_ratio:
+                if stats['essential_inlier_ratio'] > pnp_ratio and essential is not None:
                     rejected = True
                     self.frames_rejected += 1
                 else:
@@ -465,7 +459,12 @@ class StereoOdometry:
         if first:
             state = TrackingState.RECOVERING if self._recovering else TrackingState.OK
             T_kf_cur, cov_kf_cur = np.eye(4), np.zeros((6, 6))
-        elif lost or rejected or motion is None:
+        elif rejected:
+            assert essential is not None and ess_cov is not None
+            state = TrackingState.FEW_FEATURES
+            T_kf_cur = self._T_kf_prev @ essential
+            cov_kf_cur = (self._cov_kf_prev + ess_cov) * p.degraded_covariance_factor
+        elif lost or motion is None:
             state = TrackingState.LOST if lost else TrackingState.FEW_FEATURES
             T_kf_cur = self._T_kf_prev @ T_prev_cur_pred
             cov_kf_cur = self._cov_kf_prev + np.diag(
@@ -527,7 +526,7 @@ class StereoOdometry:
             state=state,
             event=event,
             essential=essential,
-            essential_covariance=ess_cov,
+            essential_covariance=None if ess_cov is None else _SWAP @ ess_cov @ _SWAP.T,
             keyframe=keyframe,
             stats=stats,
             times_ms=times,
@@ -552,21 +551,32 @@ class StereoOdometry:
             return
         T_kf_pred = self._T_kf_prev @ T_prev_cur_pred
         guess = tr.uv.copy()
+        # disparity guess: the predicted keyframe point's, else the previous frame's (NaN: none)
+        tr.disparity_guess = (tr.obs[:, 0] - tr.obs[:, 2] - cam.delta_cx).astype(np.float32)
         has_kf = tr.in_keyframe
         Xc = (np.nan_to_num(tr.kf_X) - T_kf_pred[:3, 3]) @ T_kf_pred[:3, :3]
         front = has_kf & (Xc[:, 2] > self.params.min_depth_m)
         if front.any():
-            guess[front] = project_stereo(Xc[front], cam)[:, :2].astype(np.float32)
+            pred = project_stereo(Xc[front], cam)
+            guess[front] = pred[:, :2].astype(np.float32)
+            tr.disparity_guess[front] = (pred[:, 0] - pred[:, 2] - cam.delta_cx).astype(np.float32)
         h, w = left.shape[:2]
         np.clip(guess[:, 0], 0, w - 1, out=guess[:, 0])
         np.clip(guess[:, 1], 0, h - 1, out=guess[:, 1])
         new_uv, ok = track(self._prev_gray, left, tr.uv, self.features, guess)
+        if ok.mean() < 0.5:  # the motion model was wrong (a sudden turn): search wider from the mean flow
+            lost = ~ok
+            flow = np.median(new_uv[ok] - tr.uv[ok], axis=0) if ok.any() else np.zeros(2, np.float32)
+            wide = dataclasses.replace(self.features, klt_levels=self.features.klt_levels + 2)
+            again, ok_again = track(self._prev_gray, left, tr.uv[lost], wide, tr.uv[lost] + flow)
+            new_uv[lost], ok[lost] = again, ok_again
         tr.uv_prev = tr.uv
         tr.uv = new_uv
         tr.keep(ok)
 
     def _stereo(
-        self, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8], uv: F32, guess: F32 | None
+        self, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8], uv: F32, guess: F32 | None,
+        check_rig: bool = False,
     ) -> tuple[F64, F64, epipolar.RigCheck | None]:
         """Obs (N, 3) and X (N, 3) of features uv (NaN without a valid match), and the rig check."""
         cam, p = self.cam, self.params
@@ -576,11 +586,11 @@ class StereoOdometry:
             uv, np.where(m.ok, m.disparity, np.nan), cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline_m
         )
         with np.errstate(invalid='ignore'):
-            good = m.ok & (X[:, 2] >= p.min_depth_m) & (X[:, 2] <= p.max_depth_baselines * cam.baseline_m)
+            good = m.ok & (X[:, 2] >= p.min_depth_m)
         X[~good] = np.nan
         obs = np.column_stack([uv[:, 0], uv[:, 1], np.where(good, m.u_right, np.nan)]).astype(np.float64)
         rig = None
-        if m.converged.sum() >= 30:
+        if check_rig:
             uv_r = np.column_stack([m.u_right + np.float32(cam.delta_cx), uv[:, 1] + m.dy])
             rig = epipolar.rig_check(uv[m.converged], uv_r[m.converged], cam.K)
         return obs, X, rig
@@ -614,10 +624,9 @@ class StereoOdometry:
         rows = idx[refine(first.T_ref_cur, idx, 0).inliers]
         if len(rows) < 6:
             return None
-        final = refine(first.T_ref_cur, rows, p.refine_iterations)
+        final = refine(first.T_ref_cur, rows, p.refine_iterations, offset=p.estimate_disparity_offset)
         if p.estimate_disparity_offset:
-            with_offset = refine(final.T_ref_cur, rows[final.inliers], p.refine_iterations, offset=True)
-            self.offset.update(with_offset.offset_px, with_offset.offset_information)
+            self.offset.update(final.offset_px, final.offset_information)
             self._apply_offset()
         inl = np.zeros(len(tr), bool)
         inl[rows[final.inliers]] = True
@@ -627,7 +636,7 @@ class StereoOdometry:
         return final.T_ref_cur, cov, inl
 
     def _essential(self, T_prev_cur_pnp: F64, stats: dict[str, float]) -> tuple[F64 | None, F64 | None]:
-        """Essential-matrix ``T_prev_cur`` (scaled by stereo) and its covariance (ROS order); fills stats."""
+        """Essential-matrix ``T_prev_cur`` (scaled by stereo) and its covariance (GTSAM order); fills stats."""
         tr, cam, p = self._tracks, self.cam, self.params
         assert cam is not None
         both = np.isfinite(tr.uv_prev).all(axis=1)
@@ -654,7 +663,20 @@ class StereoOdometry:
         # rotation: pixel noise over the focal length and the inliers; translation: the scale's spread
         sigma_rot = p.pixel_sigma_px / cam.fx / math.sqrt(found.n_inliers)
         sigma_t = max(abs(scale) * 0.01, 1e-4)
-        return found.pose(scale), np.diag([sigma_t**2] * 3 + [sigma_rot**2] * 3)
+        return found.pose(scale), np.diag([sigma_rot**2] * 3 + [sigma_t**2] * 3)
+
+    def _neighbour_disparity(self, uv: F32, k: int = 5) -> F32 | None:
+        """Disparity guesses for new features: the median of the k nearest matched features' (px)."""
+        tr, cam = self._tracks, self.cam
+        assert cam is not None
+        have = np.isfinite(tr.obs[:, 2])
+        if have.sum() < k:
+            return None
+        known_uv = tr.uv[have]
+        known_d = (tr.obs[have, 0] - tr.obs[have, 2] - cam.delta_cx).astype(np.float32)
+        d2 = ((uv[:, None, :] - known_uv[None, :, :]) ** 2).sum(axis=2)
+        nearest = np.argpartition(d2, k - 1, axis=1)[:, :k]
+        return np.asarray(np.median(known_d[nearest], axis=1), np.float32)
 
     def _need_keyframe(self, T_kf_cur: F64, stamp_ns: int) -> bool:
         tr, p = self._tracks, self.params
@@ -687,7 +709,7 @@ class StereoOdometry:
         assert cam is not None
         new_uv = detect(left, tr.uv, self.features)
         if len(new_uv):
-            obs, X, _ = self._stereo(left, right, new_uv, None)
+            obs, X, _ = self._stereo(left, right, new_uv, self._neighbour_disparity(new_uv))
             ids = np.arange(self._next_landmark, self._next_landmark + len(new_uv), dtype=np.int64)
             self._next_landmark += len(new_uv)
             tr.append(ids, new_uv, obs, X)
