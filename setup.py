@@ -29,6 +29,7 @@ setup(
             'disparity_node = mvg_ros.ros.disparity_node:main',
             'point_cloud_node = mvg_ros.ros.point_cloud_node:main',
             'stereo_node = mvg_ros.ros.stereo_node:main',
+            'stereo_odometry_node = mvg_ros.ros.odometry_node:main',
         ],
     },
 )

@@ -58,6 +58,8 @@ CLOCK_TOPIC = '/clock'
 # Topics every rclpy node has; never recorded.
 EXCLUDED_TOPICS = frozenset({'/parameter_events', '/rosout'})
 _DISCOVERY_VAR = 'ROS_AUTOMATIC_DISCOVERY_RANGE'
+#: given to every node of a lockstep run: background work (the odometry backend) runs inline
+LOCKSTEP_PARAMETERS = {'backend_async': False}
 _TAIL_STEP_NS = 100_000_000  # sim clock step after the last bag message (run_bag tail_s)
 
 
@@ -584,7 +586,9 @@ def run_bag(
     """Feed ``bag`` through ``nodes`` in lockstep with sim time; record their outputs in ``out_bag``.
 
     ``nodes``: registry names or ``module:Class`` (list or ``'a,b'``). ``remaps``: ``from:=to``.
-    ``extra_parameters``: ``{name: value}`` given to every node (overrides ``params_file``).
+    ``extra_parameters``: ``{name: value}`` given to every node (overrides ``params_file``); on
+    top of them every node gets ``backend_async:=false`` (nodes that do not declare it ignore it):
+    a node's background work must run inline for a lockstep run to be deterministic.
     ``exclude``: node output topics not to record (e.g. ``/diagnostics``, whose processing times
     are wall-clock measurements and so differ between runs). ``tail_s``: after the last message
     the sim clock advances this many seconds more, so periodic outputs (the nodes' 1 Hz
@@ -615,7 +619,7 @@ def run_bag(
                     params_file,
                     namespace,
                     remaps,
-                    extra_parameters,
+                    {**(extra_parameters or {}), **LOCKSTEP_PARAMETERS},
                     delivery_timeout_s,
                     warn=lambda text: tqdm.write(text, file=sys.stderr),
                     exclude=exclude,

@@ -388,23 +388,26 @@ class StereoNodeBase(Node):
             )
 
 
-def config_text(node_name: str, classes: Sequence[type]) -> str:
-    """The commented params file of a stereo node: every parameter with its default (``/**/<node>``)."""
+def config_text(node_name: str, classes: Sequence[type], prefixes: Sequence[str] = ()) -> str:
+    """The commented params file of a node: every parameter with its default (``/**/<node>``).
+
+    ``prefixes[i]`` nests the parameters of ``classes[i]`` (``gtsam.window_keyframes``).
+    """
     header = (
         f'# Parameters of {node_name} with their defaults (description; range; read-only = start-up only).\n'
         '# Regenerate: python -c "import mvg_ros.ros.stereo_common as s; s.write_configs(\'config\')"\n'
     )
-    return header + params_yaml(f'/**/{node_name}', *(cls() for cls in classes))
+    return header + params_yaml(f'/**/{node_name}', *(cls() for cls in classes), prefixes=tuple(prefixes))
 
 
 def write_configs(directory: str) -> list[str]:
-    """Write config/<node>.yaml for the three stereo nodes; return the paths."""
-    from mvg_ros.ros import disparity_node, point_cloud_node, stereo_node  # the nodes import this module
+    """Write config/<node>.yaml for every node; return the paths."""
+    from mvg_ros.ros import disparity_node, odometry_node, point_cloud_node, stereo_node  # they import this
 
     paths = []
-    for module in (disparity_node, point_cloud_node, stereo_node):
+    for module in (disparity_node, point_cloud_node, stereo_node, odometry_node):
         path = f'{directory}/{module.NODE_NAME}.yaml'
         with open(path, 'w', encoding='utf-8') as f:
-            f.write(config_text(module.NODE_NAME, module.PARAM_CLASSES))
+            f.write(config_text(module.NODE_NAME, module.PARAM_CLASSES, getattr(module, 'PARAM_PREFIXES', ())))
         paths.append(path)
     return paths
