@@ -14,7 +14,8 @@ convention (pixel centres at integers), float32 arrays of shape (N, 2).
 - :func:`match_stereo` finds each left feature in the right image of a rectified pair with
   Lucas-Kanade (sub-pixel by construction; started from a disparity guess), checks left-right
   consistency (the right point tracked back to the left image lands within ``lr_max_px``), the
-  row (``|v_right - v_left| <= stereo_max_dy_px``) and the disparity range.
+  row (``v_right - v_left`` within ``stereo_max_dy_px`` of the pair's median row offset) and the
+  disparity range.
 - :func:`triangulate` turns matches into points of the left optical frame (x right, y down,
   z forward, metres).
 """
@@ -33,6 +34,7 @@ from mvg_ros.errors import ParameterError
 __all__ = ['DETECTORS', 'FeatureParams', 'StereoMatches', 'detect', 'track', 'match_stereo', 'triangulate']
 
 DETECTORS = ('gftt', 'fast', 'orb')
+_MIN_FOR_ROW_OFFSET = 20  # converged matches needed to estimate the pair's row offset
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 Mask = npt.NDArray[np.bool_]
@@ -60,8 +62,7 @@ class FeatureParams:
     border_px: int = spec(
         12, 'no features closer than this to the image border (px)', low=0, high=200, step=1
     )
-    klt_window_px: int = spec(
-        11, 'Lucas-Kanade window side (px, odd)', low=5, high=61, step=2)
+    klt_window_px: int = spec(11, 'Lucas-Kanade window side (px, odd)', low=5, high=61, step=2)
     klt_levels: int = spec(
         3, 'Lucas-Kanade pyramid levels above the full image for temporal tracking', low=0, high=6, step=1
     )
@@ -163,7 +164,7 @@ def detect(gray: npt.NDArray[np.uint8], existing_uv: F32, params: FeatureParams)
             max(r * h // params.grid_rows, b) - y0 : min((r + 1) * h // params.grid_rows, h - b) - y0,
             max(c * w // params.grid_cols, b) - x0 : min((c + 1) * w // params.grid_cols, w - b) - x0,
         ] = 255
-    for u, v in np.rint(existing_uv - np.float32([x0, y0])).astype(np.int32):
+    for u, v in np.rint(existing_uv - np.array([x0, y0], np.float32)).astype(np.int32):
         cv2.circle(mask, (int(u), int(v)), params.min_distance_px, 0, -1)
     roi = gray[y0:y1, x0:x1]
     if params.detector == 'gftt':
@@ -191,7 +192,7 @@ def detect(gray: npt.NDArray[np.uint8], existing_uv: F32, params: FeatureParams)
         keypoints = sorted(detector.detect(roi, mask), key=lambda k: -k.response)
         uv = np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2)
         uv = _thin(uv, params.min_distance_px)
-    uv += np.float32([x0, y0])
+    uv += np.array([x0, y0], np.float32)
     if not len(uv):
         return uv
     cells = _cells(uv, w, h, params)
@@ -221,14 +222,24 @@ def _thin(uv: F32, min_distance: int) -> F32:
 
 
 def _lk(
-    a: npt.NDArray[np.uint8], b: npt.NDArray[np.uint8], uv: F32, start: F32, params: FeatureParams, levels: int
+    a: npt.NDArray[np.uint8],
+    b: npt.NDArray[np.uint8],
+    uv: F32,
+    start: F32,
+    params: FeatureParams,
+    levels: int,
 ) -> tuple[F32, npt.NDArray[np.uint8]]:
     """Pyramidal Lucas-Kanade of points uv of image a into b, started at ``start``: (N, 2), status (N,)."""
     win = (params.klt_window_px, params.klt_window_px)
     found, status, _ = cv2.calcOpticalFlowPyrLK(
-        a, b, np.ascontiguousarray(uv, np.float32).reshape(-1, 1, 2),
-        np.ascontiguousarray(start, np.float32).reshape(-1, 1, 2).copy(), winSize=win, maxLevel=levels,
-        criteria=params.criteria(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        a,
+        b,
+        np.ascontiguousarray(uv, np.float32).reshape(-1, 1, 2),
+        np.ascontiguousarray(start, np.float32).reshape(-1, 1, 2).copy(),
+        winSize=win,
+        maxLevel=levels,
+        criteria=params.criteria(),
+        flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
     )
     return np.asarray(found, np.float32).reshape(-1, 2), np.asarray(status, np.uint8).reshape(-1)
 
@@ -263,8 +274,9 @@ class StereoMatches:
 
     ``u_right``, ``dy`` (``v_right - v_left``) are raw Lucas-Kanade results; ``converged`` marks
     matches that converged both ways, passed the left-right check and lie inside the image (the
-    rig self-check uses those); ``ok`` additionally passes the row and disparity limits (use
-    these for triangulation). ``disparity = u_left - u_right - delta_cx``.
+    rig self-check uses those); ``ok`` additionally passes the row limit (around the median row
+    offset of the converged matches) and the disparity limits (use these for triangulation).
+    ``disparity = u_left - u_right - delta_cx``.
     """
 
     u_right: F32
@@ -294,7 +306,9 @@ def match_stereo(
     guess = np.full(n, np.nan, np.float32) if disparity_guess is None else disparity_guess.astype(np.float32)
     guided = np.isfinite(guess)
     start = uv.copy()
-    start[:, 0] -= np.where(guided, guess, np.median(guess[guided]) if guided.any() else 0.0) + np.float32(delta_cx)
+    start[:, 0] -= np.where(guided, guess, np.median(guess[guided]) if guided.any() else 0.0) + np.float32(
+        delta_cx
+    )
     pr = np.empty((n, 2), np.float32)
     st1 = np.zeros(n, np.uint8)
     for rows, levels in ((guided, params.stereo_levels_guided), (~guided, params.stereo_levels)):
@@ -306,9 +320,12 @@ def match_stereo(
     converged = (st1 == 1) & (st2 == 1) & (lr <= params.lr_max_px) & _inside(pr, w, h, 1.0)
     dy = pr[:, 1] - uv[:, 1]
     disparity = uv[:, 0] - pr[:, 0] - np.float32(delta_cx)
+    # rows are compared around the pair's median row offset: a slightly mis-rectified (pitched) rig
+    # keeps its matches (and the rig self-check reports the offset)
+    dy_centre = float(np.median(dy[converged])) if converged.sum() >= _MIN_FOR_ROW_OFFSET else 0.0
     ok = (
         converged
-        & (np.abs(dy) <= params.stereo_max_dy_px)
+        & (np.abs(dy - dy_centre) <= params.stereo_max_dy_px)
         & (disparity >= params.min_disparity_px)
         & (disparity <= params.max_disparity_px)
     )

@@ -636,7 +636,7 @@ class StereoOdometry:
         return final.T_ref_cur, cov, inl
 
     def _essential(self, T_prev_cur_pnp: F64, stats: dict[str, float]) -> tuple[F64 | None, F64 | None]:
-        """Essential-matrix ``T_prev_cur`` (scaled by stereo) and its covariance (GTSAM order); fills stats."""
+        """Essential-matrix ``T_prev_cur`` scaled by stereo, its covariance (GTSAM order); fills stats."""
         tr, cam, p = self._tracks, self.cam, self.params
         assert cam is not None
         both = np.isfinite(tr.uv_prev).all(axis=1)

@@ -408,6 +408,7 @@ def write_configs(directory: str) -> list[str]:
     for module in (disparity_node, point_cloud_node, stereo_node, odometry_node):
         path = f'{directory}/{module.NODE_NAME}.yaml'
         with open(path, 'w', encoding='utf-8') as f:
-            f.write(config_text(module.NODE_NAME, module.PARAM_CLASSES, getattr(module, 'PARAM_PREFIXES', ())))
+            prefixes = getattr(module, 'PARAM_PREFIXES', ())
+            f.write(config_text(module.NODE_NAME, module.PARAM_CLASSES, prefixes))
         paths.append(path)
     return paths
