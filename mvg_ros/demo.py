@@ -1,8 +1,9 @@
 """`make demo`: the whole toolchain on a committed sample bag, end to end, headless.
 
-bags/corridor_straight -> stereo node (accuracy preset, lockstep replay with sim time)
--> out/demo/result (MCAP) -> disparity metrics against /ground_truth/disparity
--> out/demo/report/index.html (PNGs + PLY) -> a short summary on stdout.
+bags/corridor_straight -> stereo node (accuracy preset) + stereo visual odometry with the GTSAM
+backend (lockstep replay with sim time) -> out/demo/result (MCAP) -> disparity metrics against
+/ground_truth/disparity and trajectory metrics of /stereo/odom and /stereo/odom_optimized against
+/ground_truth/odom -> out/demo/report/index.html (PNGs + PLY) -> a short summary on stdout.
 
 Every step is the same `mvg-ros` command a user would type; the demo only chains them.
 """
@@ -51,17 +52,22 @@ def main() -> int:
     report = OUT / 'report'
 
     _step('info', ['info', str(SAMPLE_BAG)])
-    _step('run', ['run', str(SAMPLE_BAG), '--out', str(result), '--nodes', 'stereo',
+    _step('run', ['run', str(SAMPLE_BAG), '--out', str(result), '--nodes', 'stereo,odometry',
                   '--params', str(params), '--overwrite'])
-    metrics = _step('eval', ['eval', str(result), '--gt', str(SAMPLE_BAG), '--no-progress'])
+    summary = []
+    for topic in ('/stereo/odom', '/stereo/odom_optimized'):
+        argv = ['eval', str(result), '--gt', str(SAMPLE_BAG), '--topic', topic, '--no-progress']
+        text = _step('eval', argv)
+        if not summary:  # the disparity metrics are the same in both
+            summary += [line for line in text.splitlines() if line.startswith('disparity ')]
+        summary += [f'{topic} {line}' for line in text.splitlines() if line.startswith(('ATE', 'drift:'))]
     _step('inspect', ['inspect', str(result), str(SAMPLE_BAG), '--out', str(report)])
 
-    disparity = [line for line in metrics.splitlines() if line.startswith('disparity ')]
     print('\n== demo summary ==')
     print(f'input        {SAMPLE_BAG.relative_to(REPO)}')
     print(f'output bag   {result.relative_to(REPO)}')
     print(f'report       {(report / "index.html").relative_to(REPO)}')
-    for line in disparity:
+    for line in summary:
         print(f'accuracy     {line}')
     return 0
 
