@@ -48,7 +48,15 @@ from mvg_ros.topics import (
     LEFT_IMAGE_RECT,
 )
 
-__all__ = ['add_arguments', 'run', 'read_trajectory_topic', 'find_trajectory_topic', 'TRAJECTORY_TYPES']
+__all__ = [
+    'add_arguments',
+    'run',
+    'evaluate',
+    'trajectory_report',
+    'read_trajectory_topic',
+    'find_trajectory_topic',
+    'TRAJECTORY_TYPES',
+]
 
 TRAJECTORY_TYPES = ('nav_msgs/msg/Odometry', 'nav_msgs/msg/Path', 'geometry_msgs/msg/PoseStamped')
 RELATIVE_POSE_TYPE = 'geometry_msgs/msg/PoseWithCovarianceStamped'
@@ -625,8 +633,30 @@ def _essential_report(bag: Path, topic: str, gt: _GroundTruth, tol_ns: int) -> d
     return out
 
 
-def run(args: argparse.Namespace) -> int:
-    """Evaluate the result bag; print text lines (key=value) or one JSON object."""
+def evaluate(args: argparse.Namespace, timing: bool = True) -> dict[str, Any]:
+    """The report `mvg-ros eval` prints with ``--json``, as a dict (for tools such as `mvg-ros batch`).
+
+    ``args``: parsed with :func:`add_arguments`. Sections ``trajectory``, ``essential``,
+    ``disparity`` (each only when evaluated), ``skipped`` (notes) and, with ``timing``, ``timing``.
+    """
+    return _evaluate(args, timing)[0]
+
+
+def trajectory_report(args: argparse.Namespace, topic: str) -> dict[str, Any]:
+    """The ``trajectory`` section `mvg-ros eval --topic TOPIC` would report for ``args.bag``.
+
+    BagError if the ground truth named by ``args`` (``--gt``, ``--gt-topic``) is absent.
+    """
+    gt_path: Path = args.gt if args.gt is not None else args.bag
+    gt = _GroundTruth(args, gt_path, _is_bag(gt_path))
+    why = gt.absent()
+    if why is not None:
+        raise BagError(why)
+    topic, msgtype = find_trajectory_topic(args.bag, topic)
+    return _trajectory_report(args, args.bag, topic, msgtype, gt, round(args.tolerance_ms * 1e6))
+
+
+def _evaluate(args: argparse.Namespace, timing: bool) -> tuple[dict[str, Any], _GroundTruth]:
     bag: Path = args.bag
     topics = bag_topics(bag)
     gt_path: Path = args.gt if args.gt is not None else bag
@@ -684,7 +714,15 @@ def run(args: argparse.Namespace) -> int:
         else:
             report['disparity'] = evaluate_disparity(bag, disp_topic, gt_disp_bag, args.mask, tol_ns)
     report['skipped'] = skipped
-    report['timing'] = evaluate_timing(bag, gt_path if gt_is_bag else None, progress=not args.no_progress)
+    if timing:
+        report['timing'] = evaluate_timing(bag, gt_path if gt_is_bag else None, progress=not args.no_progress)
+    return report, gt
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate the result bag; print text lines (key=value) or one JSON object."""
+    report, gt = _evaluate(args, timing=True)
+    gt_path, skipped = gt.path, report['skipped']
     if args.json:
         print(json_text(report))
         return 0
