@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'export': ('mvg_ros.bag.export_cli', 'export a trajectory from a bag as TUM or KITTI text'),
     'inspect': ('mvg_ros.report.inspect', 'headless HTML report (PNGs, PLY, optional Rerun) of a bag'),
     'eval-stereo': ('mvg_ros.core.stereo_eval_cli', 'disparity accuracy on Middlebury pairs for a preset'),
+    'view': ('mvg_ros.viz.view', 'replay bags by log time to Foxglove over a WebSocket (raw CDR)'),
     'bench': ('mvg_ros.bench.cli', 'benchmarks: convert | synth | stereo (print ratios)'),
 }
 
