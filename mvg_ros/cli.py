@@ -28,7 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'inspect': ('mvg_ros.report.inspect', 'headless HTML report (PNGs, PLY, optional Rerun) of a bag'),
     'eval-stereo': ('mvg_ros.core.stereo_eval_cli', 'disparity accuracy on Middlebury pairs for a preset'),
     'view': ('mvg_ros.viz.view', 'replay bags by log time to Foxglove over a WebSocket (raw CDR)'),
-    'batch': ('mvg_ros.bag.batch_cli', 'run + eval many bags x parameter sets on Dask; results, report, regression gate'),
+    'batch': ('mvg_ros.bag.batch_cli', 'run + eval many bags x parameter sets on Dask, regression gate'),
     'bench': ('mvg_ros.bench.cli', 'benchmarks: convert | synth | stereo (print ratios)'),
 }
 
