@@ -421,6 +421,7 @@ class GraphRunner:
         delivery_timeout_s: float = 2.0,
         warn: Callable[[str], None] | None = None,
         exclude: Sequence[str] = (),
+        tf: bool | None = False,
     ) -> None:
         import rclpy
 
@@ -433,6 +434,8 @@ class GraphRunner:
         self.unfed: list[str] = []  # bag topics without an rclpy message class
         self._nodes: list[Any] = []
         self.graph: LockstepGraph | None = None
+        self._tf_option = tf
+        self.frames: Any = None  # mvg_ros.bag.frames.FrameDeriver when TF is derived
         default_to_loopback()
         self.context = rclpy.Context()
         with _discovery_range('OFF'):  # nothing outside this process can reach the run
@@ -499,6 +502,7 @@ class GraphRunner:
         self._recorded: set[str] = set()
         self._publisher_count = -1
         self._update_recorder()
+        self.frames = _frame_deriver(graph_nodes, self._tf_option)
 
     def _update_recorder(self) -> None:
         """Record every topic the nodes publish, including publishers created after start."""
@@ -515,6 +519,7 @@ class GraphRunner:
     def _recorder_callback(self, topic: str, msgtype: str) -> Callable[[bytes], None]:
         def record(data: bytes) -> None:
             self.writer.write_raw(topic, msgtype, data, self.now_ns)
+            self._derive(topic, msgtype, data)
 
         return record
 
@@ -527,6 +532,7 @@ class GraphRunner:
         _check_cdr(topic, data, self.fed[topic].msg_type, stamp_ns)
         self._update_recorder()
         self.now_ns = stamp_ns
+        self._derive(topic, msgtype_of(self.fed[topic].msg_type), data)
         self._clock_pub.publish(self._clock_cls(clock=ns_to_stamp(stamp_ns)))
         self.fed[topic].publish(data)
         assert self.graph is not None
@@ -534,6 +540,14 @@ class GraphRunner:
             self.graph.drain()
         except RuntimeError as exc:  # rclpy could not take (deserialise) the message
             raise BagError(f'{topic} at {stamp_ns} ns: message could not be delivered: {exc}') from exc
+
+    def _derive(self, topic: str, msgtype: str, data: bytes) -> None:
+        """Record the TF derived from this message (``/tf_static``, ``/tf``; see bag/frames.py)."""
+        if self.frames is not None:
+            from mvg_ros.bag.frames import TF_TYPE
+
+            for tf_topic, cdr in self.frames.observe(topic, msgtype, data, self.now_ns):
+                self.writer.write_raw(tf_topic, TF_TYPE, cdr, self.now_ns)
 
     def advance_clock(self, stamp_ns: int) -> None:
         """Publish /clock = stamp_ns with no message and run the graph until idle.
@@ -582,6 +596,8 @@ def run_bag(
     delivery_timeout_s: float = 2.0,
     exclude: Sequence[str] = (),
     tail_s: float = 1.0,
+    tf: bool | None = None,
+    compress: bool = False,
 ) -> RunSummary:
     """Feed ``bag`` through ``nodes`` in lockstep with sim time; record their outputs in ``out_bag``.
 
@@ -592,7 +608,9 @@ def run_bag(
     ``exclude``: node output topics not to record (e.g. ``/diagnostics``, whose processing times
     are wall-clock measurements and so differ between runs). ``tail_s``: after the last message
     the sim clock advances this many seconds more, so periodic outputs (the nodes' 1 Hz
-    /diagnostics) report the whole bag; 0 stops at the last message.
+    /diagnostics) report the whole bag; 0 stops at the last message. ``tf``: record the derived
+    ``/tf_static`` and ``/tf`` (:mod:`mvg_ros.bag.frames`); None = when a node publishes an ``odom``
+    nav_msgs/Odometry. ``compress``: zstd-chunked MCAP.
     The output bag is closed and readable after an error, SIGINT or SIGTERM (KeyboardInterrupt
     is re-raised after closing). Raises BagError / ParameterError on bad input.
     """
@@ -608,7 +626,9 @@ def run_bag(
     bar = None
     with (
         sigterm_as_interrupt(),
-        BagWriter(out_bag, storage=storage, keep_partial=True, overwrite=overwrite) as writer,
+        BagWriter(
+            out_bag, storage=storage, keep_partial=True, overwrite=overwrite, compress=compress
+        ) as writer,
     ):
         try:
             try:
@@ -623,6 +643,7 @@ def run_bag(
                     delivery_timeout_s,
                     warn=lambda text: tqdm.write(text, file=sys.stderr),
                     exclude=exclude,
+                    tf=tf,
                 )
             except BaseException:
                 writer.abort()  # the graph never started (bad --params, node, remap): leave no empty bag
@@ -742,6 +763,7 @@ def play_live(
     wait_s: float = 1.0,
     linger_s: float = 1.0,
     exclude: Sequence[str] = (),
+    compress: bool = False,
 ) -> RunSummary:
     """Publish ``bag`` over DDS at ``rate`` x real time with ``/clock`` (no lockstep), and record.
 
@@ -791,7 +813,7 @@ def play_live(
     try:
         with (
             sigterm_as_interrupt(),
-            BagWriter(out_bag, keep_partial=True, overwrite=overwrite) as writer,
+            BagWriter(out_bag, keep_partial=True, overwrite=overwrite, compress=compress) as writer,
         ):
             try:
                 try:
@@ -888,6 +910,27 @@ def _all_matched(feeder: Any, pubs: Mapping[str, Any], recorder: LiveRecorder) -
     return all(
         sub.get_publisher_count() >= recorder.node.count_publishers(t) for t, sub in recorder.subs.items()
     )
+
+
+def _frame_deriver(nodes: Sequence[Any], tf: bool | None) -> Any:
+    """A FrameDeriver with the odometry node's extrinsic and frames, or None when TF is off.
+
+    ``tf`` None: on when a node publishes nav_msgs/Odometry on a topic named ``odom``.
+    """
+    odometry = [
+        node
+        for node in nodes
+        for pub in node.publishers
+        if pub.topic_name.rsplit('/', 1)[-1] == 'odom' and msgtype_of(pub.msg_type) == 'nav_msgs/msg/Odometry'
+    ]
+    if not (tf or (tf is None and odometry)):
+        return None
+    from mvg_ros.bag.frames import FrameDeriver
+
+    params = getattr(odometry[0], 'node_params', None) if odometry else None
+    if params is None or not hasattr(params, 'T_base_cam'):
+        return FrameDeriver()
+    return FrameDeriver(params.T_base_cam(), params.base_frame, params.odom_frame)
 
 
 def _count(items: Iterable[Any]) -> int:

@@ -34,6 +34,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '--exclude', action='append', default=[], metavar='TOPIC', help='node output topic not to record'
     )
     parser.add_argument('--overwrite', action='store_true', help='replace an existing output bag')
+    parser.add_argument(
+        '--compress', action='store_true', help='zstd-compressed MCAP chunks (clouds shrink several-fold)'
+    )
+    parser.add_argument(
+        '--tf',
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help='record the derived /tf_static and /tf (default: when a node publishes odom; lockstep only)',
+    )
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument(
         '--linger',
@@ -74,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         overwrite=args.overwrite,
         exclude=args.exclude,
+        compress=args.compress,
     )
     if args.live:
         summary = play_live(
@@ -89,6 +99,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         if args.record or args.rate != 1.0:
             print('mvg-ros run: --rate/--record only apply with --live; ignored', file=sys.stderr)
-        summary = run_bag(args.bag, args.out, args.nodes or DEFAULT_NODES, tail_s=args.linger, **common)
+        summary = run_bag(
+            args.bag, args.out, args.nodes or DEFAULT_NODES, tail_s=args.linger, tf=args.tf, **common
+        )
     print(summary.format())
     return 0
