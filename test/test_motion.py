@@ -143,6 +143,7 @@ def test_noise_and_outliers():
 
 @pytest.mark.xfail(
     strict=True,
+    raises=AssertionError,
     reason='refine_stereo covariance is ~2x too small: mean NEES 10.7 over these 100 seeds, 12.5 over 300 '
     '(the two-way residuals count each feature twice; the same covariance x2 gives 5.4 / 6.3)',
 )
@@ -222,6 +223,7 @@ def test_offset_without_translation_stays_at_the_prior():
 
 @pytest.mark.xfail(
     strict=True,
+    raises=AssertionError,
     reason='refine_stereo adds offset_prior_information to a normal matrix scaled for 1 px residuals and '
     'reports 1/var - prior with the estimated residual variance: a still pair reports '
     'prior * (1/sigma^2 - 1) = 17.9 /px^2 of information it does not have (prior 4, rms 0.43 px)',
@@ -235,6 +237,7 @@ def test_offset_information_without_translation_is_zero():
 
 @pytest.mark.xfail(
     strict=True,
+    raises=AssertionError,
     reason='the offset prior acts as prior / sigma_residual^2: with a prior equal to the frame information '
     '(2778 /px^2, free estimate 0.238 px) the result is 0.066 px instead of 0.119 px',
 )
