@@ -131,7 +131,7 @@ def bag_names(bags: Sequence[Path]) -> list[str]:
 
     def name(i: int) -> str:
         bag = bags[i]
-        parts = [bag.stem if bag.is_file() else bag.name]
+        parts = [bag.stem if bag.suffix in BAG_SUFFIXES and not bag.is_dir() else bag.name]
         parent = bag.parent
         for _ in range(depth[i]):
             parts.insert(0, parent.name or '_')

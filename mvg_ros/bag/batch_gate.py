@@ -53,6 +53,7 @@ HIGHER_IS_BETTER = frozenset(
 TARGETS = {'scale': 1.0, 'essential_scale_ratio_median': 1.0}
 _PCT = re.compile(r'^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*%\s*$')
 WILDCARD = '*'
+_ROUNDING = 1e-12  # relative: a difference of binary rounding is not a regression
 
 
 @dataclass(frozen=True)
@@ -247,7 +248,7 @@ def compare(
                 regressions.append(Regression(key[0], key[1], metric, b, raw, allowed, 'no value now'))
                 continue
             worse = tol.worse_by(b, c)
-            if worse > allowed:
+            if worse > allowed + _ROUNDING * max(abs(b), abs(c), allowed):  # 1.0 -> 1.1 is within 0.1
                 how = f'target {tol.target:g}' if tol.better == 'target' else f'{tol.better} is better'
                 why = f'worse_by={worse:.6g} tolerance={allowed:.6g} ({how})'
                 regressions.append(Regression(key[0], key[1], metric, b, c, allowed, why))
