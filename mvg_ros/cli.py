@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'run': ('mvg_ros.bag.runner_cli', 'replay a bag through nodes in one process (sim time), record outputs'),
     'up': ('mvg_ros.ros.up', 'start nodes live in one process on a multi-threaded executor'),
     'info': ('mvg_ros.bag.info', 'print topics, types, counts, rates and time span of a bag'),
+    'repair': ('mvg_ros.bag.repair', 'recover the intact messages of an MCAP cut short (kill -9) or damaged'),
     'synth': ('mvg_ros.bag.synth_bag', 'render a synthetic stereo sequence with ground truth into a bag'),
     'convert': ('mvg_ros.bag.convert_cli', 'convert a KITTI / EuRoC / Middlebury folder into a bag'),
     'eval': ('mvg_ros.bag.eval_cli', 'trajectory and disparity metrics of a result bag against ground truth'),

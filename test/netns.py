@@ -30,6 +30,7 @@ __all__ = [
     'netns_available',
     'require_netns',
     'netns_command',
+    'netns_tmpfs_command',
     'child_env',
     'popen_in_netns',
     'run_in_netns',
@@ -67,6 +68,16 @@ def require_netns() -> None:
 def netns_command(cmd: Sequence[str]) -> list[str]:
     """argv running ``cmd`` in a fresh network namespace with loopback up (exec: same PID)."""
     return ['unshare', '-n', 'sh', '-c', _SETUP, 'sh', *map(str, cmd)]
+
+
+def netns_tmpfs_command(cmd: Sequence[str], mount_dir, size: str) -> list[str]:
+    """argv running ``cmd`` in a fresh network *and mount* namespace with a ``size`` tmpfs at ``mount_dir``.
+
+    The tmpfs (e.g. ``'2m'``: a small disk that fills up) exists only inside the namespace and
+    vanishes with it, so ``cmd`` must copy out whatever the test wants to keep.
+    """
+    setup = f'ip link set lo up && mount -t tmpfs -o size={size} tmpfs "$0" && exec "$@"'
+    return ['unshare', '-m', '-n', 'sh', '-c', setup, str(mount_dir), *map(str, cmd)]
 
 
 def child_env(**extra: str) -> dict[str, str]:

@@ -220,7 +220,8 @@ def test_truncated_bag(tmp_path):
     storage = path / 'bag.mcap'
     raw = storage.read_bytes()
     storage.write_bytes(raw[: len(raw) // 2])
-    with pytest.raises(BagError, match='bag: truncated or corrupted bag'):
+    unfinished = r'bag: recording was not finished \(no footer in bag.mcap.*recover it with `mvg-ros repair'
+    with pytest.raises(BagError, match=unfinished):
         list(read_messages(path))
 
 

@@ -63,4 +63,4 @@ def test_info_bad_bag_is_one_line_exit_1(tmp_path, capsys):
     assert main(['info', str(tmp_path / 'bag'), '--no-progress']) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
-    assert 'bag: truncated or corrupted bag' in err
+    assert 'bag: recording was not finished' in err and '`mvg-ros repair' in err

@@ -224,7 +224,7 @@ def test_corrupted_message_names_topic(tmp_path):
         BagError, match=r'/stereo/left/image_rect: message at 42 ns: cannot deserialise 13 bytes'
     ):
         run_bag(tmp_path / 'in', tmp_path / 'out', NODE, progress=False)
-    assert list(read_messages(tmp_path / 'out')) == []  # closed and readable
+    assert not (tmp_path / 'out').exists()  # unreadable input: no output bag
 
 
 def test_node_error_keeps_what_was_recorded(bag, tmp_path):

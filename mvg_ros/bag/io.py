@@ -45,6 +45,7 @@ from mvg_ros.errors import BagError
 __all__ = [
     'TYPESTORE',
     'BagWriter',
+    'BagWriteError',
     'BagMessage',
     'read_messages',
     'deserialize',
@@ -53,6 +54,7 @@ __all__ = [
     'bag_topics',
     'has_header',
     'header_stamp_ns',
+    'check_output_outside',
 ]
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -71,6 +73,8 @@ _READ_ERRORS = (
     KeyError,
     IndexError,
     OSError,
+    OverflowError,  # a corrupted record length (rosbags seeks by it)
+    MemoryError,  # ... or one that asks for more bytes than there are
 )
 _STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 
@@ -131,6 +135,10 @@ def deserialize(data: bytes, msgtype: str) -> Any:
         raise BagError(f'cannot deserialise {len(data)} bytes as {msgtype}: {exc}') from exc
 
 
+class BagWriteError(BagError):
+    """Writing a bag failed (a full disk, an I/O error); the messages written before stay on disk."""
+
+
 class BagWriter:
     """Write a rosbag2 directory (MCAP by default); use as a context manager.
 
@@ -163,6 +171,8 @@ class BagWriter:
         self._tmpdir: Path | None = None
         self._connections: dict[str, Connection] = {}
         self._lock = threading.Lock()
+        self._failed: OSError | None = None  # the write error that stopped the bag
+        self._writer_failed: Writer | None = None  # its writer, closed as far as the disk allows
 
     def __enter__(self) -> BagWriter:
         self.open()
@@ -184,7 +194,7 @@ class BagWriter:
         if self.path.exists():
             if not self.overwrite:
                 raise BagError(f'{self.path}: exists already; not overwriting')
-            if not (self.path.is_dir() and (self.path / 'metadata.yaml').exists()):
+            if not _replaceable_bag(self.path):
                 raise BagError(f'{self.path}: exists and is not a rosbag2 directory; not overwriting')
         self.path.parent.mkdir(parents=True, exist_ok=True)
         target = self.path
@@ -237,7 +247,18 @@ class BagWriter:
                 canonical = TYPESTORE.serialize_cdr(TYPESTORE.deserialize_cdr(bytes(data), msgtype), msgtype)
             except (SerdeError, ValueError, IndexError, struct.error) as exc:
                 raise BagError(f'{self.path}: topic {topic}: bytes are not a valid {msgtype}: {exc}') from exc
-            self._writer.write(conn, int(stamp_ns), canonical)
+            try:
+                self._writer.write(conn, int(stamp_ns), canonical)
+            except OSError as exc:  # e.g. ENOSPC: keep what is on disk, refuse further writes
+                self._failed = exc
+                self._writer_failed = self._writer
+                self._writer = None
+                written = sum(self.counts.values())
+                raise BagWriteError(
+                    f'{self.path}: cannot write (topic {topic}, after {written} messages): '
+                    f'{exc.strerror or exc}; the messages written before stay on disk: recover them with '
+                    f'`mvg-ros repair {self.path} REPAIRED_BAG`'
+                ) from exc
             self.counts[topic] += 1
 
     def close(self) -> None:
@@ -245,11 +266,20 @@ class BagWriter:
         with self._lock:
             writer, self._writer = self._writer, None
         if writer is None:
+            failed, self._writer_failed = self._writer_failed, None
+            if failed is not None:  # a write failed: close the file, keep what is on disk
+                with contextlib.suppress(WriterError, OSError):
+                    failed.close()
             return
         try:
             writer.close()
         except (WriterError, OSError) as exc:
             self._remove_tmp()
+            if self._tmpdir is None and self.path.exists():
+                raise BagWriteError(
+                    f'{self.path}: cannot finish bag: {exc}; the chunks written before stay on disk: '
+                    f'recover them with `mvg-ros repair {self.path} REPAIRED_BAG`'
+                ) from exc
             raise BagError(f'{self.path}: cannot finish bag: {exc}') from exc
         if self._tmpdir is not None:
             if self.path.exists():
@@ -262,8 +292,11 @@ class BagWriter:
         with self._lock:
             writer, self._writer = self._writer, None
         if writer is None:
+            writer, self._writer_failed = self._writer_failed, None
+        if writer is None:
             return
-        writer.abort()
+        with contextlib.suppress(WriterError, OSError):
+            writer.abort()
         if self._tmpdir is None:  # written in place: open() created the directory, remove it
             shutil.rmtree(self.path, ignore_errors=True)
         self._remove_tmp()
@@ -274,10 +307,53 @@ class BagWriter:
             self._tmpdir = None
 
 
+def check_output_outside(out: str | Path, inp: str | Path, what: str = 'output') -> None:
+    """BagError if ``out`` is the input ``inp``, lies inside it, or contains it (it would be replaced)."""
+    out_r, in_r = Path(out).resolve(), Path(inp).resolve()
+    if out_r == in_r:
+        raise BagError(f'{what} {out} is the input {inp}; give another path')
+    if in_r in out_r.parents:
+        raise BagError(f'{what} {out} is inside the input {inp}; give a path outside it')
+    if out_r in in_r.parents:
+        raise BagError(f'{what} {out} contains the input {inp}; give a path that does not')
+
+
+def _footerless(path: Path) -> BagError | None:
+    """The error for an MCAP recording that was never finished (no metadata.yaml or no footer)."""
+    from mvg_ros.bag.repair import MAGIC, has_footer
+
+    files = sorted(path.glob('*.mcap')) if path.is_dir() else [path] if path.suffix == '.mcap' else []
+    for file in files:
+        with file.open('rb') as f:
+            if f.read(len(MAGIC)) != MAGIC:
+                continue
+        missing = ['metadata.yaml'] if path.is_dir() and not (path / 'metadata.yaml').exists() else []
+        missing += [] if has_footer(file) else [f'footer in {file.name}']
+        if missing:
+            return BagError(
+                f'{path}: recording was not finished (no {" and no ".join(missing)}: kill -9, a power loss '
+                f'or a full disk?); recover it with `mvg-ros repair {path} REPAIRED_BAG`'
+            )
+    return None
+
+
+def _replaceable_bag(path: Path) -> bool:
+    """A rosbag2 directory, or the directory of a recording that never finished (storage files only)."""
+    if not path.is_dir():
+        return False
+    if (path / 'metadata.yaml').exists():
+        return True
+    entries = list(path.iterdir())
+    storage = ('.mcap', '.db3', '.db3-wal', '.db3-shm', '.db3-journal')
+    return bool(entries) and all(p.is_file() and p.name.endswith(storage) for p in entries)
+
+
 def _is_ros1(path: Path) -> bool:
     """True for a ROS 1 .bag, False for a rosbag2 directory or storage file; BagError for anything else."""
     if not path.exists():
         raise BagError(f'{path}: no such bag (file or rosbag2 directory)')
+    if (unfinished := _footerless(path)) is not None:
+        raise unfinished
     if path.is_dir() and not (path / 'metadata.yaml').exists():
         raise BagError(f'{path}: not a bag (directory without metadata.yaml)')
     if path.is_file() and path.suffix == '.bag':
@@ -289,7 +365,10 @@ def _is_ros1(path: Path) -> bool:
 
 def _bad(path: Path, exc: BaseException) -> BagError:
     detail = ' '.join(str(exc).split())  # one line, even for multi-line YAML errors
-    return BagError(f'{path}: truncated or corrupted bag ({type(exc).__name__}: {detail})')
+    hint = ''
+    if path.suffix == '.mcap' or (path.is_dir() and any(path.glob('*.mcap'))):
+        hint = f'; `mvg-ros repair {path} REPAIRED_BAG` recovers its intact chunks'
+    return BagError(f'{path}: truncated or corrupted bag ({type(exc).__name__}: {detail}){hint}')
 
 
 def _check_topics(path: Path, present: Iterable[str], topics: Iterable[str] | None) -> None:

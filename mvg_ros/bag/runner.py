@@ -37,7 +37,16 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from mvg_ros.bag.io import BagWriter, bag_topics, deserialize, message_class, msgtype_of, read_messages
+from mvg_ros.bag.io import (
+    BagWriteError,
+    BagWriter,
+    bag_topics,
+    check_output_outside,
+    deserialize,
+    message_class,
+    msgtype_of,
+    read_messages,
+)
 from mvg_ros.errors import BagError
 from mvg_ros.ros.convert import ns_to_stamp
 from mvg_ros.topics import NAMESPACE
@@ -619,6 +628,7 @@ def run_bag(
     from mvg_ros.ros.up import parse_node_list
 
     names = parse_node_list(nodes)
+    check_output_outside(out_bag, bag, what='--out')
     types_counts = bag_topics(bag)
     summary = RunSummary(str(bag), str(out_bag), names)
     start = time.monotonic()
@@ -655,11 +665,18 @@ def run_bag(
             )
             if runner.fed:
                 last_ns = None
-                for msg in read_messages(bag, topics=sorted(runner.fed)):
-                    runner.feed(msg.topic, msg.data, msg.stamp_ns)
-                    summary.messages_in[msg.topic] = summary.messages_in.get(msg.topic, 0) + 1
-                    bar.update()
-                    last_ns = msg.stamp_ns
+                try:
+                    for msg in read_messages(bag, topics=sorted(runner.fed)):
+                        runner.feed(msg.topic, msg.data, msg.stamp_ns)
+                        summary.messages_in[msg.topic] = summary.messages_in.get(msg.topic, 0) + 1
+                        bar.update()
+                        last_ns = msg.stamp_ns
+                except BagError as exc:
+                    # unreadable input (a damaged chunk, a corrupted message): no output bag; a
+                    # failed output (full disk) keeps what it holds
+                    if not isinstance(exc, BagWriteError):
+                        writer.abort()
+                    raise
                 if last_ns is not None and tail_s > 0:
                     # in 0.1 s steps, as a player's /clock would: each timer fires at its due time
                     # (one jump to the end fired a 1 Hz timer once, late, with a stretched rate window)
@@ -791,6 +808,7 @@ def play_live(
     if not rate > 0:
         raise ParameterError(f'--rate {rate}: must be > 0')
     names = parse_node_list(nodes) if nodes else []
+    check_output_outside(out_bag, bag, what='--out')
     types_counts = bag_topics(bag)
     classes: dict[str, Any] = {}
     for topic, (msgtype, _) in sorted(types_counts.items()):
