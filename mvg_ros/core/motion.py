@@ -153,6 +153,9 @@ class _Side:
         self.mask = np.isfinite(obs_b) & self.rows[:, None]  # residual components that exist
         self.obs_a = np.where(np.isfinite(obs_a), obs_a, 0.0)
         self.obs_b = np.where(np.isfinite(obs_b), obs_b, 0.0)
+        self._cam: Pinhole | None = None  # the calibration _X (and _static) were made with
+        self._X = np.zeros((0, 3))
+        self._static: F64 | None = None  # the part of _dY_dxi that depends on _X only
 
     def residuals(self, R: F64, t: F64, cam: Pinhole, estimate_offset: bool) -> tuple[F64, F64, Mask]:
         """Residuals (N, 3), Jacobians (N, 3, 6 or 7) and the rows in front of camera B.
@@ -160,8 +163,11 @@ class _Side:
         The points of A are moved into B by ``X_b = R X_a + t``, where R, t are such that the
         pose perturbation ``xi`` enters as in :func:`refine_stereo`.
         """
-        X = triangulate_obs(self.obs_a, cam)
-        X = np.where(self.rows[:, None] & np.isfinite(X), X, np.array([0.0, 0.0, 1.0]))
+        if cam != self._cam:  # A's points change only with the calibration (the offset estimate)
+            X = triangulate_obs(self.obs_a, cam)
+            self._X = np.where(self.rows[:, None] & np.isfinite(X), X, np.array([0.0, 0.0, 1.0]))
+            self._cam, self._static = cam, None
+        X = self._X
         Y = X @ R.T + t
         front = self.rows & (Y[:, 2] > 1e-6)
         Y[:, 2] = np.where(front, Y[:, 2], 1.0)
@@ -174,7 +180,7 @@ class _Side:
             dr = np.einsum('nij,nj->ni', Jp, dX @ R.T)
             dr[:, 2] -= 1.0  # u_right = u - f b / z - delta_cx
             cols.append(dr[:, :, None])
-        J = np.concatenate(cols, axis=2) * self.mask[:, :, None]
+        J = (np.concatenate(cols, axis=2) if len(cols) > 1 else cols[0]) * self.mask[:, :, None]
         return res, J, front
 
     def _dY_dxi(self, Y: F64, X: F64, R: F64) -> F64:  # noqa: N802
@@ -185,14 +191,19 @@ class _Forward(_Side):
     """Reference points into the current frame: ``X_c = T^-1 X_r``, ``d X_c / d xi = [skew(X_c), -I]``."""
 
     def _dY_dxi(self, Y: F64, X: F64, R: F64) -> F64:  # noqa: N802
-        return np.concatenate([skew(Y), -np.broadcast_to(np.eye(3), (len(Y), 3, 3))], axis=2)
+        out = np.empty((len(Y), 3, 6))
+        out[:, :, :3] = skew(Y)
+        out[:, :, 3:] = -np.eye(3)
+        return out
 
 
 class _Backward(_Side):
     """Current points into the reference frame: ``X_r = T X_c``, ``d X_r / d xi = R [-skew(X_c), I]``."""
 
     def _dY_dxi(self, Y: F64, X: F64, R: F64) -> F64:  # noqa: N802
-        return R @ np.concatenate([-skew(X), np.broadcast_to(np.eye(3), (len(X), 3, 3))], axis=2)
+        if self._static is None:  # X (= self._X) is constant while the calibration is
+            self._static = np.concatenate([-skew(X), np.broadcast_to(np.eye(3), (len(X), 3, 3))], axis=2)
+        return R @ self._static
 
 
 def refine_stereo(

@@ -674,7 +674,7 @@ class StereoOdometry:
             return None
         known_uv = tr.uv[have]
         known_d = (tr.obs[have, 0] - tr.obs[have, 2] - cam.delta_cx).astype(np.float32)
-        d2 = ((uv[:, None, :] - known_uv[None, :, :]) ** 2).sum(axis=2)
+        d2 = (uv[:, None, 0] - known_uv[None, :, 0]) ** 2 + (uv[:, None, 1] - known_uv[None, :, 1]) ** 2
         nearest = np.argpartition(d2, k - 1, axis=1)[:, :k]
         return np.asarray(np.median(known_d[nearest], axis=1), np.float32)
 
