@@ -137,6 +137,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--remap', action='append', default=[], metavar='FROM:=TO', help='topic remapping')
     parser.add_argument('--use-sim-time', action='store_true', help='nodes follow /clock')
     parser.add_argument('--threads', type=int, default=None, help='executor threads (default: CPU count)')
+    parser.add_argument(
+        '--foxglove',
+        metavar='[HOST:]PORT',
+        help='also serve the graph to Foxglove over a WebSocket (e.g. 8765 = 127.0.0.1:8765; mvg_ros/viz)',
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -154,12 +159,18 @@ def run(args: argparse.Namespace) -> int:
     node_cli_args(args.params, args.remap)
     if args.threads is not None and args.threads < 1:
         raise ParameterError(f'--threads {args.threads}: must be >= 1')
+    foxglove = None
+    if getattr(args, 'foxglove', None) is not None:
+        from mvg_ros.viz.foxglove import parse_address
+
+        foxglove = parse_address(args.foxglove)
     default_to_loopback()
     with stop_on_signals() as stop:
         context = rclpy.Context()
         rclpy.init(args=[], context=context, signal_handler_options=SignalHandlerOptions.NO)
         nodes: list[Any] = []
         executor = None
+        server = bridge = None
         try:
             nodes = create_nodes(
                 names, context, args.namespace, args.params, args.remap, use_sim_time=args.use_sim_time
@@ -167,12 +178,24 @@ def run(args: argparse.Namespace) -> int:
             executor = MultiThreadedExecutor(num_threads=args.threads, context=context)
             for node in nodes:
                 executor.add_node(node)
+            if foxglove is not None:
+                from mvg_ros.viz.bridge import FoxgloveBridge
+                from mvg_ros.viz.foxglove import FoxgloveServer
+
+                server = FoxgloveServer(*foxglove, name='mvg-ros up', time=args.use_sim_time)
+                bridge = FoxgloveBridge(context, server, nodes, use_sim_time=args.use_sim_time)
+                executor.add_node(bridge.node)
+                print(f'mvg-ros up: Foxglove WebSocket on {server.url}', file=sys.stderr, flush=True)
             listing = ', '.join(node.get_fully_qualified_name() for node in nodes)
             print(f'mvg-ros up: running {listing} (Ctrl-C to stop)', file=sys.stderr, flush=True)
             spin_until(executor, stop)
         finally:
             if executor is not None:
                 executor.shutdown(timeout_sec=2.0)
+            if bridge is not None:
+                bridge.destroy()
+            if server is not None:
+                server.stop()
             for node in nodes:
                 node.destroy_node()
             context.try_shutdown()

@@ -4,7 +4,11 @@ Give an input bag and its result bag together (``mvg-ros view in out``): their m
 merged by log time, so the images, the disparity, the cloud and the odometry of one frame
 arrive together. Every topic is advertised at start with its ``ros2msg`` schema and sent as the
 bag's CDR bytes (see :mod:`mvg_ros.viz.foxglove`); nothing is decoded. The clients' clock
-follows the bag (Time capability).
+follows the bag (Time capability). When no bag holds ``/tf_static`` (an input bag alone, or a
+run without the odometry node), the derived ``/tf_static`` and ``/tf`` of
+:mod:`mvg_ros.bag.frames` are served (camera frames from the camera_info with the default
+extrinsic, ground truth as ``odom_gt``); a result bag of `mvg-ros run` with the odometry node
+carries its own, which are forwarded as they are.
 
 Playback starts when the first client subscribes to a topic (``--no-wait``: at once), runs at
 ``--rate`` x the bag's speed, and with ``--loop`` starts over at the end (the clients' time
@@ -26,6 +30,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mvg_ros.bag.frames import TF_STATIC_TOPIC, TF_TOPIC, TF_TYPE, FrameDeriver
 from mvg_ros.errors import BagError, ParameterError
 from mvg_ros.viz.foxglove import DEFAULT_HOST, DEFAULT_PORT, FoxgloveServer, parse_address
 
@@ -123,9 +128,15 @@ def serve_bags(
     stop = stop or threading.Event()
     summary = ViewSummary([str(b) for b in bags])
     start = time.monotonic()
+    frames = None
+    if TF_STATIC_TOPIC not in types:
+        frames = FrameDeriver()
     with FoxgloveServer(host, port, name='mvg-ros view', time=True, backlog=backlog) as server:
         for topic, msgtype in sorted(types.items()):
             server.advertise(topic, msgtype)
+        if frames is not None:
+            server.advertise(TF_STATIC_TOPIC, TF_TYPE, latched=True)
+            server.advertise(TF_TOPIC, TF_TYPE)
         summary.url = server.url
         if on_ready is not None:
             on_ready(server)
@@ -141,6 +152,7 @@ def serve_bags(
             t0_wall = time.monotonic()
             last_time_ns = None
             for topic, stamp_ns, data in _merged(bags):
+                derived = frames.observe(topic, types[topic], data, stamp_ns) if frames else []
                 if t0_bag is None:
                     t0_bag = stamp_ns
                 if not _sleep_until(t0_wall + (stamp_ns - t0_bag) / 1e9 / rate, server, stop):
@@ -149,6 +161,8 @@ def serve_bags(
                     server.broadcast_time(stamp_ns)
                     last_time_ns = stamp_ns
                 server.forward(topic, data, stamp_ns)
+                for tf_topic, cdr in derived:
+                    server.forward(tf_topic, cdr, stamp_ns)
                 summary.messages += 1
             if not loop:
                 break
