@@ -55,6 +55,7 @@ table.sortable th[data-order=asc]::after { content: ' \\25B2'; }
 table.sortable th[data-order=desc]::after { content: ' \\25BC'; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; }
 tr.error td { background: #fde0e0; }
+td.err { max-width: 32em; overflow: hidden; text-overflow: ellipsis; }
 .charts { display: flex; flex-wrap: wrap; gap: 1em; }
 .chart { border: 1px solid #ddd; padding: 4px; }
 .scroll { overflow-x: auto; max-height: 70vh; }
@@ -76,6 +77,11 @@ def _cell(value: Any) -> str:
     if isinstance(value, int) and not isinstance(value, bool):
         return f'<td class="num" data-v="{value}">{value}</td>'
     return f'<td>{html.escape(str(value))}</td>'
+
+
+def _error_cell(text: Any) -> str:
+    t = html.escape(str(text))
+    return f'<td class="err" title="{t}">{t}</td>'
 
 
 def metric_chart(
@@ -158,7 +164,10 @@ def write_index(
         cls = ' class="error"' if r.get('status') != 'ok' else ''
         out.append(
             f'<tr{cls}>'
-            + ''.join(_cell(r[c]) if c in r else '<td data-v=""></td>' for c in columns)
+            + ''.join(
+                _error_cell(r[c]) if c == 'error' else _cell(r[c]) if c in r else '<td data-v=""></td>'
+                for c in columns
+            )
             + '</tr>'
         )
     out.append('</tbody></table></div>')
