@@ -354,3 +354,27 @@ def test_dashboard_only_on_loopback(tmp_path):
     with pytest.raises(ParameterError, match='loopback'):
         with batch.open_client(1, dashboard='0.0.0.0:8787'):
             pass
+
+
+def test_existing_scheduler(corpus, tmp_path, capsys):
+    from distributed import LocalCluster
+
+    bag = corpus / 'corridor'
+    args = ['batch', bag, '--out', tmp_path / 'o', '--nodes', 'disparity', '--no-progress']
+    kw = dict(n_workers=1, threads_per_worker=1, host='127.0.0.1', dashboard_address=None)
+    with LocalCluster(**kw) as cluster:
+        rc, text = _main(args + ['--scheduler', cluster.scheduler_address])
+    assert rc == 0 and 'ran=1 skipped=0 ok=1 errors=0 workers=1' in text
+    assert _rows(tmp_path / 'o')['corridor']['status'] == 'ok'
+    assert cli.main([str(a) for a in args] + ['--scheduler', 'tcp://127.0.0.1:1', '--workers', '2']) == 1
+    assert 'not with --scheduler' in capsys.readouterr().err
+
+
+def test_bench_batch_prints_speedup(capsys):
+    from mvg_ros.bench import cli as bench_cli
+
+    argv = ['batch', '--bags', '2', '--frames', '3', '--width', '96', '--height', '72', '--control-s', '0.1']
+    assert cli.main(['bench', *argv]) == 0
+    out = capsys.readouterr().out
+    assert 'speedup=' in out and 'startup_overhead_s=' in out and 'machine_speedup=' in out
+    assert 'batch' in bench_cli.BENCHES

@@ -45,6 +45,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '--workers', type=int, default=2, help='the larger worker count (default %(default)s)'
     )
     parser.add_argument('--goal', type=float, default=1.6, help='speed-up goal (default %(default)s)')
+    parser.add_argument(
+        '--control-s',
+        type=float,
+        default=1.0,
+        help='seconds of each machine_speedup loop (default %(default)s)',
+    )
     parser.add_argument('--keep', type=Path, default=None, help='keep corpus and outputs in this directory')
 
 
@@ -74,14 +80,14 @@ def _spin(seconds: float = 1.0) -> float:
             return n / (time.perf_counter() - t0)
 
 
-def _machine_speedup(client: Any) -> float:
+def _machine_speedup(client: Any, seconds: float) -> float:
     """Pure CPU work done per second by every worker at once / by one worker alone, right now.
 
     The ceiling any batch speed-up can reach on this machine under its current load.
     """
     addresses = list(client.scheduler_info(n_workers=-1)['workers'])
-    alone = sum(client.run(_spin, workers=addresses[:1]).values())
-    together = sum(client.run(_spin, workers=addresses).values())
+    alone = sum(client.run(_spin, seconds, workers=addresses[:1]).values())
+    together = sum(client.run(_spin, seconds, workers=addresses).values())
     return together / alone
 
 
@@ -106,7 +112,7 @@ def _lpt_makespan(durations: list[float], workers: int) -> float:
     return max(loads)
 
 
-def _one(tasks: list[Any], workers: int) -> dict[str, Any]:
+def _one(tasks: list[Any], workers: int, control_s: float) -> dict[str, Any]:
     from mvg_ros.bag import batch
 
     load_before = os.getloadavg()[0]
@@ -123,7 +129,7 @@ def _one(tasks: list[Any], workers: int) -> dict[str, Any]:
         rows = client.gather(client.map(batch.run_task, tasks, pure=False))
         tasks_s = time.monotonic() - t2
         cpu = _cpu_s(pids) - cpu0
-        machine = _machine_speedup(client) if workers > 1 else None
+        machine = _machine_speedup(client, control_s) if workers > 1 else None
     bad = [r for r in rows if r['status'] != 'ok']
     if bad:
         raise ParameterError(f'bench batch: a task failed: {bad[0]["bag"]}: {bad[0]["error"]}')
@@ -149,8 +155,8 @@ def run(args: argparse.Namespace) -> int:
     from mvg_ros.core.synth import SynthConfig
     from mvg_ros.ros.up import parse_node_list
 
-    if args.bags < 1 or args.frames < 2 or args.workers < 2:
-        raise ParameterError('bench batch: need --bags >= 1, --frames >= 2, --workers >= 2')
+    if args.bags < 1 or args.frames < 2 or args.workers < 2 or not args.control_s > 0:
+        raise ParameterError('bench batch: need --bags >= 1, --frames >= 2, --workers >= 2, --control-s > 0')
     nodes = parse_node_list(args.nodes)
     with tempfile.TemporaryDirectory(prefix='mvg-bench-batch-') as tmp:
         root = args.keep if args.keep is not None else Path(tmp)
@@ -166,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
         results = []
         for workers in (1, args.workers):
             tasks = batch.make_tasks(bags, root / f'out{workers}', nodes, sets)
-            results.append(_one(tasks, workers))
+            results.append(_one(tasks, workers, args.control_s))
     one, many = results
     speedup = one['tasks_s'] / many['tasks_s']
     speedup_total = one['total_s'] / many['total_s']
