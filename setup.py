@@ -14,13 +14,19 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
-        ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
+        ('share/' + PACKAGE + '/config', sorted(glob('config/*.yaml') + glob('config/*.json'))),
+        ('share/' + PACKAGE + '/launch', sorted(glob('launch/*.launch.py'))),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='mvg_ros developers',
     maintainer_email='mvg_ros@example.com',
-    description='Stereo and visual-odometry nodes for ROS 2 Jazzy.',
+    description=(
+        'Stereo disparity, depth and point-cloud nodes (a superset of stereo_image_proc) and a stereo '
+        'visual-odometry node with a GTSAM fixed-lag backend for ROS 2 Jazzy; a bag replay runner, '
+        'synthetic data with ground truth, dataset converters, evaluation, headless reports and a '
+        'Foxglove WebSocket server for live viewing.'
+    ),
     license='Apache-2.0',
     python_requires='>=3.10',
     entry_points={

@@ -1,7 +1,7 @@
 """Package layout (issue 2): ament_python files, console scripts, pins, CI command, DDS default.
 
 The pip path is checked on the installed distribution (the editable install in the test venv);
-the colcon path is not buildable inside the suite (README section colcon says what was verified).
+the colcon path is built in tmp_path by test_workspace.py.
 """
 
 from __future__ import annotations
@@ -83,7 +83,8 @@ def test_setup_installs_package_xml_marker_and_every_config_file():
     text = (REPO / 'setup.py').read_text()
     assert "('share/ament_index/resource_index/packages', ['resource/' + PACKAGE])" in text
     assert "('share/' + PACKAGE, ['package.xml'])" in text
-    assert "('share/' + PACKAGE + '/config', glob('config/*.yaml'))" in text
+    assert "('share/' + PACKAGE + '/config', sorted(glob('config/*.yaml') + glob('config/*.json')))" in text
+    assert "('share/' + PACKAGE + '/launch', sorted(glob('launch/*.launch.py')))" in text
     configs = {p.stem for p in (REPO / 'config').glob('*.yaml')}
     assert set(_landed_scripts()) <= configs  # config/<console script>.yaml
     cfg = configparser.ConfigParser()
