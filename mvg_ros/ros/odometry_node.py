@@ -29,7 +29,15 @@ The backend runs inline (``backend_async: false``; deterministic: ``mvg-ros run`
 byte-identical ``odom_optimized``) or in a child process (``backend_async: true``, the
 default for live use): keyframes go to it through a pipe and ``odom_optimized`` uses the newest
 result that has arrived, so ``odom`` is never delayed by an update still running (GTSAM holds
-Python's GIL during an update, so a thread would delay it).
+Python's GIL during an update, so a thread would delay it). If the child process ends (killed,
+crashed), the ``backend`` condition goes to ERROR with its exit code, keyframes are no longer
+sent, and ``odom_optimized`` continues from the last optimised keyframe with the frontend's
+motion; the frontend is not affected.
+
+A synchronised pair stamped like the pair processed just before it (a repeated frame, e.g. a
+driver or a bag sending one frame twice) is skipped and counted (``frames_repeated``); a stamp
+older than the previous one still resets the odometry (a bag loop, see
+:mod:`mvg_ros.core.odometry`).
 """
 
 from __future__ import annotations
@@ -211,6 +219,7 @@ class _Backend:
         self._conn: multiprocessing.connection.Connection | None = None
         self._proc: Any = None
         self.pending = 0
+        self.error = ''  # why the child process is gone ('' while it runs, and inline)
         if asynchronous:
             ctx = multiprocessing.get_context('spawn')  # never fork a process holding DDS threads
             parent, child = ctx.Pipe()
@@ -221,30 +230,68 @@ class _Backend:
         else:
             self.inline = SmartStereoBackend(rig, params)
 
+    @property
+    def pid(self) -> int | None:
+        """Process id of the child process (None inline)."""
+        return None if self._proc is None else int(self._proc.pid)
+
+    def _lost(self, exc: BaseException) -> None:
+        """The child process is gone: stop using it and say why in :attr:`error`."""
+        assert self._conn is not None
+        self._proc.join(timeout=1.0)
+        self.error = (
+            f'backend process {self._proc.pid} ended (exit code {self._proc.exitcode}; '
+            f'{type(exc).__name__} on its pipe) with {self.pending} keyframe(s) pending'
+        )
+        self._conn.close()
+        self._conn = None
+        self.pending = 0
+
     def submit(self, kf: Keyframe) -> list[Any]:
         """Hand a keyframe over; return the results that are ready (inline: this one)."""
         if self.inline is not None:
             return [self.inline.add_keyframe(kf)]
-        assert self._conn is not None
-        self._conn.send(kf)
+        if self._conn is None:  # the child process is gone (see error)
+            return []
+        try:
+            self._conn.send(kf)
+        except (OSError, EOFError) as exc:  # BrokenPipeError, ConnectionResetError
+            self._lost(exc)
+            return []
         self.pending += 1
         return self.poll()
 
     def poll(self) -> list[Any]:
         """Results that arrived from the child process (inline: none)."""
         out = []
-        while self._conn is not None and self._conn.poll():
-            result, _ = self._conn.recv()
-            self.pending -= 1
-            out.append(result)
+        try:
+            while self._conn is not None and self._conn.poll():
+                result, _ = self._conn.recv()
+                self.pending -= 1
+                out.append(result)
+        except (OSError, EOFError) as exc:
+            self._lost(exc)
         return out
+
+    def ready(self, timeout_s: float = 0.0) -> bool:
+        """True when a result of the child process waits to be polled (waits up to ``timeout_s``).
+
+        Nothing is consumed. Inline, or with the child process gone: False.
+        """
+        try:
+            return self._conn is not None and self._conn.poll(timeout_s)
+        except (OSError, EOFError):
+            return False
 
     def reset(self) -> None:
         """Forget the graph (a new trajectory starts)."""
         if self.inline is not None:
             self.inline.reset()
         elif self._conn is not None:
-            self._conn.send('reset')
+            try:
+                self._conn.send('reset')
+            except (OSError, EOFError) as exc:
+                self._lost(exc)
 
     def close(self) -> None:
         """Stop the child process."""
@@ -296,11 +343,13 @@ class StereoOdometryNode(StereoNodeBase):
         # newest optimised keyframe: (T_odom_base optimised, its ROS covariance, frontend pose, frontend cov)
         self._opt_anchor: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         self._kf_frontend: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._last_stamp_ns: int | None = None  # of the last pair processed (repeated frames are skipped)
         for key in (
             'keyframes',
             'resets',
             'losses',
             'frames_rejected',
+            'frames_repeated',
             'essential_rejected',
             'backend_failures',
             'backend_updates',
@@ -310,12 +359,14 @@ class StereoOdometryNode(StereoNodeBase):
         self.start(STEREO_INPUTS)
 
     def _set_features(self, params: FeatureParams) -> None:
-        self.vo.features = params
+        self.vo.features = self.feature_params = params
 
     def _set_odometry(self, params: OdometryParams) -> None:
-        self.vo.params = params
+        self.vo.params = self.odometry_params = params
 
     def _set_node_params(self, params: OdometryNodeParams) -> None:
+        if params.rig_window_frames != self._rig_history.maxlen:
+            self._rig_history = deque(self._rig_history, maxlen=params.rig_window_frames)
         self.node_params = params
 
     def destroy_node(self) -> None:
@@ -330,6 +381,14 @@ class StereoOdometryNode(StereoNodeBase):
         frame = self.stereo_frame(*msgs[:4])
         if frame is None:
             return False
+        if frame.stamp_ns == self._last_stamp_ns:
+            self.diag.count('frames_repeated')
+            self.get_logger().warning(
+                f'pair stamped {frame.stamp_ns} ns received again (a repeated frame): skipped',
+                throttle_duration_sec=5.0,
+            )
+            return False
+        self._last_stamp_ns = frame.stamp_ns
         m = frame.model
         cam = Pinhole(m.fx, m.fy, m.cx, m.cy, m.baseline_m, m.delta_cx)
         result = self.vo.process(frame.left_gray, frame.right_gray, frame.stamp_ns, cam)
@@ -412,6 +471,19 @@ class StereoOdometryNode(StereoNodeBase):
         self._kf_frontend[kf.keyframe_id] = (kf.T_odom_base, result.pose_covariance)
         for res in self.backend.submit(kf):
             self._on_backend_result(res)
+        self._check_backend()
+
+    def _check_backend(self) -> None:
+        """ERROR in diagnostics (and the log, once) when the backend's child process is gone."""
+        assert self.backend is not None
+        if not self.backend.error or self.diag.condition('backend')[0] == ERROR:
+            return
+        text = (
+            f'{self.backend.error}: no more optimisation; odom_optimized continues from the last '
+            "optimised keyframe with the frontend's motion"
+        )
+        self.diag.set_condition('backend', ERROR, text)
+        self.get_logger().error(text)
 
     def _on_backend_result(self, res: Any) -> None:
         self.diag.count('backend_updates')
@@ -451,6 +523,7 @@ class StereoOdometryNode(StereoNodeBase):
         if self.backend is not None:
             for res in self.backend.poll():
                 self._on_backend_result(res)
+            self._check_backend()
         if self._opt_anchor is None:
             T, cov = result.T_odom_base, result.pose_covariance
         else:
