@@ -4,7 +4,9 @@ Trajectory: the estimate topic (``--topic``; default: the only nav_msgs/Odometry
 or geometry_msgs/PoseStamped topic outside ``/ground_truth/``) against ``--gt-topic``
 (``/ground_truth/odom``) of the result bag, of ``--gt BAG``, or a TUM / KITTI file (``--gt FILE``;
 a KITTI file has no stamps and pairs by index). Header stamps are associated one-to-one in
-integer ns within ``--tolerance-ms`` (10 ms). Metrics: see :mod:`mvg_ros.core.metrics`.
+integer ns within ``--tolerance-ms`` (10 ms). Metrics: see :mod:`mvg_ros.core.metrics`; the
+``displacement`` line (largest and RMS displacement error over the matched poses, and the
+ground truth's largest displacement from its start) fits nothing, ``--sim3`` included.
 Disparity: ``--disparity-topic`` (``/stereo/disparity``) against ``/ground_truth/disparity``
 matched by header stamp, on the mask ``--mask`` (``nonocc`` when ``/ground_truth/mask/nonocc``
 exists, else ``gt-valid`` = pixels with finite ground truth); missing estimates count as bad.
@@ -260,6 +262,14 @@ def evaluate_trajectory(
         'ate_median_m': ate.median,
         'ate_max_m': ate.max,
     }
+    disp = M.displacement_errors(ref, cur)  # no fit, no scale: the raw estimate from its first pose
+    out.update(
+        {
+            'displacement_err_max_m': float(disp.max()),
+            'displacement_err_rms_m': float(np.sqrt(np.mean(disp**2))),
+            'displacement_gt_max_m': float(np.linalg.norm(ref[:, :3, 3] - ref[0, :3, 3], axis=1).max()),
+        }
+    )
     delta = rpe_delta_m if rpe_delta_m is not None else (lengths[0] if lengths else None)
     if delta is not None and path_m > 0:
         rt, rr = M.rpe(ref, cur_scaled, delta)
@@ -290,6 +300,7 @@ def evaluate_trajectory(
 
 
 _PER_LENGTH = ('drift_trans_pct', 'drift_rot_deg_per_m', 'drift_segments')
+DISPLACEMENT_KEYS = ('displacement_err_max_m', 'displacement_err_rms_m', 'displacement_gt_max_m')
 
 
 def _per_length_keys(t: dict[str, Any]) -> list[str]:
@@ -763,6 +774,7 @@ def run(args: argparse.Namespace) -> int:
         )
         if _per_length_keys(t):
             print(_line('drift per length', t, _per_length_keys(t)))
+        print(_line('displacement', t, DISPLACEMENT_KEYS))
         if 'note' in t:
             print(f'note: {t["note"]}')
     if 'essential' in report:

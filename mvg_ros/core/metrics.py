@@ -14,6 +14,11 @@ Definitions (the same as evo's, checked in test/test_metrics.py against evo 1.38
   ``Q_{k-1}^-1 Q_k`` between the reference sample k matched to its stamp and the one before;
   rotation error = angle(R_ref^T R_est) deg, direction error = angle between the translations deg,
   scale ratio = |t_est| / |t_ref| (the last two only where |t_ref| >= a minimum, 1 mm).
+- Displacement: with the estimate moved rigidly so that its first pose equals the reference's
+  first pose (no fit), per pose k the distance between the two displacements from the start,
+  ``|(p_est_k - p_est_0) rotated by R_ref_0 R_est_0^T - (p_ref_k - p_ref_0)|`` (m); the criterion
+  of a rig that stands almost still (EuRoC: "differs from the ground truth's by <= 1 cm at every
+  frame"), where a fitted alignment would absorb most of the error.
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ __all__ = [
     'RelativePoseErrors',
     'reference_steps',
     'relative_pose_errors',
+    'displacement_errors',
     'read_trajectory',
     'write_tum',
     'write_kitti',
@@ -387,6 +393,21 @@ def relative_pose_errors(
     return RelativePoseErrors(
         np.asarray(rot, dtype=np.float64), np.where(moving, direction, nan), np.where(moving, ratio, nan)
     )
+
+
+def displacement_errors(T_ref: FloatArray, T_est: FloatArray) -> FloatArray:
+    """Per pose, |displacement of the estimate - displacement of the reference| from the first pose (m).
+
+    The estimate is moved rigidly by ``T_ref[0] @ inv(T_est[0])`` (its first pose onto the
+    reference's first pose, nothing fitted), so its displacement ``p_est_k - p_est_0`` is
+    rotated by ``R_ref_0 R_est_0^T`` before the reference's ``p_ref_k - p_ref_0`` is subtracted.
+    Element 0 is 0. A heading error of the first pose therefore shows, growing with the distance.
+    """
+    _check_pair(T_ref, T_est, 1)
+    R0 = T_ref[0, :3, :3] @ T_est[0, :3, :3].T
+    d_est = (T_est[:, :3, 3] - T_est[0, :3, 3]) @ R0.T
+    d_ref = T_ref[:, :3, 3] - T_ref[0, :3, 3]
+    return np.asarray(np.linalg.norm(d_est - d_ref, axis=1), dtype=np.float64)
 
 
 # ------------------------------------------------------------------------------------------ files
