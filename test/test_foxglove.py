@@ -263,3 +263,10 @@ def test_latched_topic_reaches_a_late_subscriber():
 
         client = asyncio.run(scenario())
     assert client.payloads(tf_static) == [(5, data)]
+
+
+def test_bench_view_prints_rates_and_ratio(capsys):
+    assert cli_main(['bench', 'view', '--count', '2', '--repeat', '1']) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 4 and lines[-1].startswith('summary:') and 'ratio=' in lines[-1]
+    assert all('MB/s' in line and 'received 2/2' in line for line in lines[:3])
