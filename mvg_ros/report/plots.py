@@ -71,15 +71,30 @@ class StripRow:
 
 
 def robust_range(values: Sequence[np.ndarray | None]) -> tuple[float, float]:
-    """1st..99th percentile of the finite values of all arrays (0, 1 if none): a shared colour range."""
+    """A shared colour range of the finite values of all arrays that a few extreme values cannot stretch.
+
+    Tukey's fences (Q1 - 1.5 IQR, Q3 + 1.5 IQR), kept within the 1st..99th percentile: a KITTI
+    depth image, median 16 m with a tail to 200 m from near-zero disparities, gets about 3-60 m
+    instead of 0-200 m; a disparity image, which has no such tail, keeps its 1..99 % range.
+    (0, 1) if there is no finite value. Values outside the range show in the end colours.
+    """
     finite = [v[np.isfinite(v)] for v in values if v is not None]
     allv = np.concatenate(finite) if finite else np.zeros(0)
     if allv.size == 0:
         return 0.0, 1.0
-    lo, hi = np.percentile(allv, [1.0, 99.0])
+    p1, q1, q3, p99 = np.percentile(allv, [1.0, 25.0, 75.0, 99.0])
+    iqr = q3 - q1
+    lo, hi = max(p1, q1 - 1.5 * iqr), min(p99, q3 + 1.5 * iqr)
     if hi <= lo:
         hi = lo + 1.0
     return float(lo), float(hi)
+
+
+def _robust_limits(values: np.ndarray, margin: float = 0.05) -> tuple[float, float]:
+    """Axis limits holding the bulk of ``values`` (robust_range, plus a margin)."""
+    lo, hi = robust_range([values])
+    pad = (hi - lo) * margin
+    return lo - pad, hi + pad
 
 
 def plot_image_strip(
@@ -224,13 +239,30 @@ def plot_errors(
 
 
 def _scatter(ax: Axes, a: np.ndarray, b: np.ndarray, colour: np.ndarray, fig: Figure, label: str) -> None:
-    """Scatter a, b coloured by RGB uint8 (N,3) or by a value (N,) with a colour bar labelled label."""
+    """Scatter a, b coloured by RGB uint8 (N,3) or by a value (N,) with a colour bar labelled label.
+
+    A value colour uses :func:`robust_range` limits, so a few far points do not wash it out.
+    """
     size = float(np.clip(120000.0 / max(a.size, 1), 0.5, 12.0))  # marker area [pt^2] ~ axes area / points
     if colour.ndim == 2:
         ax.scatter(a, b, c=colour / 255.0, s=size, marker='o', linewidths=0)
     else:
-        sc = ax.scatter(a, b, c=colour, cmap='viridis_r', s=size, marker='o', linewidths=0)
-        fig.colorbar(sc, ax=ax, label=label)
+        lo, hi = robust_range([colour])
+        sc = ax.scatter(a, b, c=colour, cmap='viridis_r', vmin=lo, vmax=hi, s=size, marker='o', linewidths=0)
+        fig.colorbar(sc, ax=ax, label=label, extend='both')
+
+
+def _limit_axes(ax: Axes, a: np.ndarray, b: np.ndarray, include_origin: bool) -> int:
+    """Set robust x/y limits for a scatter of a, b; return the points outside them.
+
+    With an equal aspect (``adjustable='box'``) the axes box takes the shape of these limits.
+    """
+    (x0, x1), (y0, y1) = _robust_limits(a), _robust_limits(b)
+    if include_origin:
+        x0, x1, y0, y1 = min(x0, 0.0), max(x1, 0.0), min(y0, 0.0), max(y1, 0.0)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    return int(np.count_nonzero((a < x0) | (a > x1) | (b < y0) | (b > y1)))
 
 
 def plot_cloud_views(
@@ -268,18 +300,24 @@ def plot_cloud_views(
     ax_top, ax_cam = fig.subplots(1, 2)
     fr = f' ({frame})' if frame else ''
     _scatter(ax_top, right, fwd, colours if colours is not None else up, fig, f'{names[1]} up [m]')
-    ax_top.set_aspect('equal', adjustable='datalim')
+    ax_top.set_aspect('equal', adjustable='box')
+    outside_top = _limit_axes(ax_top, right, fwd, include_origin=True)
     ax_top.set_xlabel(f'{names[0]} right [m]{fr}')
     ax_top.set_ylabel(f'{names[2]} forward [m]{fr}')
-    ax_top.set_title('From above' + (' (point colours)' if colours is not None else ''))
+    ax_top.set_title(
+        'From above'
+        + (' (point colours)' if colours is not None else '')
+        + (f', {outside_top} far points off the axes' if outside_top else '')
+    )
     ax_top.plot([0.0], [0.0], 'r^', markersize=8, label='camera')
     ax_top.legend(fontsize=8, loc='upper right')
     ax_top.grid(True, alpha=0.3)
     front = fwd > 1e-3
-    _scatter(
-        ax_cam, right[front] / fwd[front], up[front] / fwd[front], fwd[front], fig, 'forward distance [m]'
-    )
-    ax_cam.set_aspect('equal', adjustable='datalim')
+    tan_right, tan_up = right[front] / fwd[front], up[front] / fwd[front]
+    _scatter(ax_cam, tan_right, tan_up, fwd[front], fig, 'forward distance [m]')
+    ax_cam.set_aspect('equal', adjustable='box')
+    if tan_right.size:
+        _limit_axes(ax_cam, tan_right, tan_up, include_origin=False)
     ax_cam.set_xlabel(f'{names[0]} / {names[2]}  (right, tangent of the angle)')
     ax_cam.set_ylabel(f'{names[1]} / {names[2]}  (up, tangent of the angle)')
     ax_cam.set_title(f'From the camera (pinhole view, {int(front.sum())} points in front)')
@@ -287,6 +325,10 @@ def plot_cloud_views(
     fig.suptitle(f'{title}: {pts.shape[0]} points shown', fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
+
+
+#: diagnostic level -> colour of its stretches in the level panel (OK has none)
+LEVEL_COLOURS = {1: 'tab:orange', 2: 'tab:red', 3: 'tab:purple'}
 
 
 def plot_diagnostics(
@@ -318,10 +360,17 @@ def plot_diagnostics(
         ax.grid(True, alpha=0.3)
     if levels is not None:
         ax = axes[len(keys)]
-        ax.step(levels[0], levels[1], where='post', color='tab:red')
+        t_lvl, lvl = np.asarray(levels[0], dtype=float), np.asarray(levels[1])
+        ax.step(t_lvl, lvl, where='post', color='tab:gray', linewidth=1.0)
+        end = t_lvl[-1] + (t_lvl[-1] - t_lvl[0]) * 0.01 if t_lvl.size else 0.0
+        for i, level in enumerate(lvl):  # each non-OK stretch in its level's colour
+            if int(level) in LEVEL_COLOURS:
+                t_next = t_lvl[i + 1] if i + 1 < t_lvl.size else end
+                ax.axvspan(t_lvl[i], t_next, color=LEVEL_COLOURS[int(level)], alpha=0.35, linewidth=0)
         ax.set_yticks([0, 1, 2, 3], ['OK', 'WARN', 'ERROR', 'STALE'], fontsize=7)
         ax.set_ylim(-0.3, 3.3)
-        ax.set_title('level', fontsize=9)
+        bad = int(np.count_nonzero(lvl != 0))
+        ax.set_title('level' + (f' ({bad} of {lvl.size} not OK)' if bad else ' (always OK)'), fontsize=9)
         ax.set_xlabel('time since first stamp [s]', fontsize=8)
         ax.tick_params(labelsize=7)
         ax.grid(True, alpha=0.3)
@@ -380,7 +429,7 @@ def plot_image_grid(
     for ax in axes:
         ax.set_xticks([])
         ax.set_yticks([])
-    for ax in axes[len(images):]:
+    for ax in axes[len(images) :]:
         ax.set_visible(False)
     if title:
         fig.suptitle(title, fontsize=10)
