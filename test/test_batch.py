@@ -373,7 +373,8 @@ def test_existing_scheduler(corpus, tmp_path, capsys):
 def test_bench_batch_prints_speedup(capsys):
     from mvg_ros.bench import cli as bench_cli
 
-    argv = ['batch', '--bags', '2', '--frames', '3', '--width', '96', '--height', '72', '--control-s', '0.1']
+    argv = ['batch', '--bags', '2', '--frames', '3', '--rounds', '1', '--width', '96', '--height', '72']
+    argv += ['--control-s', '0.1']
     assert cli.main(['bench', *argv]) == 0
     out = capsys.readouterr().out
     assert 'speedup=' in out and 'startup_overhead_s=' in out and 'machine_speedup=' in out

@@ -1,19 +1,22 @@
 """`mvg-ros bench batch`: the same small corpus through `mvg-ros batch`'s tasks on 1 and on 2 workers.
 
 The corpus (``--bags`` synthetic bags, different seeds) is rendered first and not timed. Then,
-for each worker count, a fresh LocalCluster (127.0.0.1, no dashboard) is started and timed
-(``startup_s``: until every worker is up; ``warmup_s``: every worker imports rclpy, the runner
-and the nodes, in parallel), and every task (:func:`mvg_ros.bag.batch.run_task`: run + eval,
-results written) is submitted at once; ``tasks_s`` is the time from the first submit to the last
-result. ``speedup`` = tasks_s(1 worker) / tasks_s(2 workers), both measured in this run;
+``--rounds`` times, alternately with 1 and with 2 workers, a fresh LocalCluster (127.0.0.1, no
+dashboard) is started and timed (``startup_s``: until every worker is up; ``warmup_s``: every
+worker imports rclpy, the runner and the nodes, in parallel), and every task
+(:func:`mvg_ros.bag.batch.run_task`: run + eval, results written) is submitted at once;
+``tasks_s`` is the time from the first submit to the last result. ``speedup`` =
+tasks_s(1 worker) / tasks_s(2 workers) of the same round, the median over the rounds printed;
 ``speedup_total`` counts start-up and warm-up too.
 
 What bounds the speed-up is printed beside it: ``cpu_util`` (CPU seconds of the worker processes
 / tasks_s: 1.0 = one core busy), ``task_slowdown`` (mean task time on 2 workers / on 1: above 1
-the tasks compete for cores, with each other or with other load), ``balance_bound`` (the best
+the tasks got less CPU each, from each other or from other load), ``balance_bound`` (the best
 makespan ratio the measured 1-worker task times allow on 2 workers), ``machine_speedup`` (pure
 Python CPU work done per second by 2 workers at once / by one alone, measured on the 2-worker
-cluster right after its tasks: the ceiling the machine's current load leaves) and the load
+cluster right after its tasks: the ceiling the machine's current load leaves),
+``speedup_if_idle`` (2 x CPU seconds on 1 worker / CPU seconds on 2, capped by the balance
+bound: the speed-up if each worker had a core, i.e. the batch's own overhead only) and the load
 averages.
 """
 
@@ -45,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '--workers', type=int, default=2, help='the larger worker count (default %(default)s)'
     )
     parser.add_argument('--goal', type=float, default=1.6, help='speed-up goal (default %(default)s)')
+    parser.add_argument(
+        '--rounds', type=int, default=3, help='alternating 1- and 2-worker rounds (default %(default)s)'
+    )
     parser.add_argument(
         '--control-s',
         type=float,
@@ -141,6 +147,7 @@ def _one(tasks: list[Any], workers: int, control_s: float) -> dict[str, Any]:
         'tasks_s': tasks_s,
         'total_s': startup + warmup + tasks_s,  # closing the cluster and the control loop not counted
         'task_s': [r['wall_s'] for r in rows],
+        'cpu_s': cpu,
         'cpu_util': cpu / tasks_s if tasks_s > 0 else 0.0,
         'machine_speedup': machine,
         'load1_before': load_before,
@@ -155,8 +162,10 @@ def run(args: argparse.Namespace) -> int:
     from mvg_ros.core.synth import SynthConfig
     from mvg_ros.ros.up import parse_node_list
 
-    if args.bags < 1 or args.frames < 2 or args.workers < 2 or not args.control_s > 0:
-        raise ParameterError('bench batch: need --bags >= 1, --frames >= 2, --workers >= 2, --control-s > 0')
+    if args.bags < 1 or args.frames < 2 or args.workers < 2 or args.rounds < 1 or not args.control_s > 0:
+        raise ParameterError(
+            'bench batch: need --bags >= 1, --frames >= 2, --workers >= 2, --rounds >= 1, --control-s > 0'
+        )
     nodes = parse_node_list(args.nodes)
     with tempfile.TemporaryDirectory(prefix='mvg-bench-batch-') as tmp:
         root = args.keep if args.keep is not None else Path(tmp)
@@ -169,32 +178,48 @@ def run(args: argparse.Namespace) -> int:
         synth_s = time.monotonic() - t0
         bags = batch.find_bags([corpus])
         sets = batch.param_sets(None)
-        results = []
-        for workers in (1, args.workers):
-            tasks = batch.make_tasks(bags, root / f'out{workers}', nodes, sets)
-            results.append(_one(tasks, workers, args.control_s))
-    one, many = results
-    speedup = one['tasks_s'] / many['tasks_s']
-    speedup_total = one['total_s'] / many['total_s']
-    slowdown = statistics.mean(many['task_s']) / statistics.mean(one['task_s'])
-    balance = sum(one['task_s']) / _lpt_makespan(one['task_s'], args.workers)
+        rounds = []
+        for k in range(args.rounds):  # alternate, so a change of the machine's load hits both
+            pair = []
+            for workers in (1, args.workers):
+                tasks = batch.make_tasks(bags, root / f'out{k}_{workers}', nodes, sets)
+                pair.append(_one(tasks, workers, args.control_s))
+            rounds.append(pair)
     print(
         f'batch corpus: {args.bags} synthetic bags x {args.frames} frames {args.width}x{args.height}, '
         f'nodes {",".join(nodes)} (rendered in {synth_s:.1f} s, not timed); {os.cpu_count()} CPUs'
     )
-    for r in results:
+    figures: dict[str, list[float]] = {k: [] for k in ('speedup', 'total', 'idle', 'slow', 'machine', 'over')}
+    for k, (one, many) in enumerate(rounds):
+        for r in (one, many):
+            print(
+                f'round {k + 1} {r["workers"]} worker(s): startup_s={r["startup_s"]:.2f} '
+                f'warmup_s={r["warmup_s"]:.2f} tasks_s={r["tasks_s"]:.2f} total_s={r["total_s"]:.2f} '
+                f'task_mean_s={statistics.mean(r["task_s"]):.3f} cpu_s={r["cpu_s"]:.2f} '
+                f'cpu_util={r["cpu_util"]:.2f} load1_before={r["load1_before"]:.2f} '
+                f'load1_after={r["load1_after"]:.2f}'
+            )
+        balance = sum(one['task_s']) / _lpt_makespan(one['task_s'], args.workers)
+        figures['speedup'].append(one['tasks_s'] / many['tasks_s'])
+        figures['total'].append(one['total_s'] / many['total_s'])
+        figures['idle'].append(min(args.workers * one['cpu_s'] / many['cpu_s'], balance))
+        figures['slow'].append(statistics.mean(many['task_s']) / statistics.mean(one['task_s']))
+        figures['machine'].append(many['machine_speedup'])
+        figures['over'].append(many['startup_s'] + many['warmup_s'])
         print(
-            f'batch {r["workers"]} worker(s): startup_s={r["startup_s"]:.2f} warmup_s={r["warmup_s"]:.2f} '
-            f'tasks_s={r["tasks_s"]:.2f} total_s={r["total_s"]:.2f} '
-            f'task_mean_s={statistics.mean(r["task_s"]):.3f} cpu_util={r["cpu_util"]:.2f} '
-            f'load1_before={r["load1_before"]:.2f} load1_after={r["load1_after"]:.2f}'
+            f'round {k + 1}: speedup={figures["speedup"][-1]:.2f} '
+            f'machine_speedup={figures["machine"][-1]:.2f} '
+            f'task_slowdown={figures["slow"][-1]:.2f} balance_bound={balance:.2f}'
         )
-    met = speedup >= args.goal
+    med = {k: statistics.median(v) for k, v in figures.items()}
+    met = med['speedup'] >= args.goal
     print(
-        f'batch summary: {args.workers} workers vs 1 on the same tasks: speedup={speedup:.2f} '
-        f'speedup_total={speedup_total:.2f} (start-up and warm-up included) goal={args.goal:g} '
-        f'goal_met={str(met).lower()} startup_overhead_s={many["startup_s"] + many["warmup_s"]:.2f} '
-        f'task_slowdown={slowdown:.2f} balance_bound={balance:.2f} '
-        f'machine_speedup={many["machine_speedup"]:.2f} load1={os.getloadavg()[0]:.2f}'
+        f'batch summary: {args.workers} workers vs 1 on the same tasks, median of {args.rounds} rounds: '
+        f'speedup={med["speedup"]:.2f} '
+        f'(min {min(figures["speedup"]):.2f}, max {max(figures["speedup"]):.2f}) '
+        f'speedup_total={med["total"]:.2f} (start-up and warm-up included) goal={args.goal:g} '
+        f'goal_met={str(met).lower()} startup_overhead_s={med["over"]:.2f} task_slowdown={med["slow"]:.2f} '
+        f'machine_speedup={med["machine"]:.2f} speedup_if_idle={med["idle"]:.2f} '
+        f'load1={os.getloadavg()[0]:.2f}'
     )
     return 0
