@@ -77,6 +77,7 @@ def _print_row_error(row: dict[str, Any]) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the batch, write the results, apply the gate; print a summary."""
     from mvg_ros.bag import batch
+    from mvg_ros.bag.runner import sigterm_as_interrupt
     from mvg_ros.ros.up import parse_node_list
 
     if (args.baseline is None) != (args.tolerance is None):
@@ -107,15 +108,16 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     start = time.monotonic()
-    result = batch.run_batch(
-        tasks,
-        workers=workers,
-        scheduler=args.scheduler,
-        force=args.force,
-        progress=not args.no_progress,
-        dashboard=args.dashboard,
-        on_error=_print_row_error,
-    )
+    with sigterm_as_interrupt():  # SIGTERM too closes the cluster (finished tasks keep their results)
+        result = batch.run_batch(
+            tasks,
+            workers=workers,
+            scheduler=args.scheduler,
+            force=args.force,
+            progress=not args.no_progress,
+            dashboard=args.dashboard,
+            on_error=_print_row_error,
+        )
     meta = batch.task_summary(tasks)
     paths = batch.write_results(out, result.rows, meta)
     for row in result.errors:
