@@ -11,6 +11,7 @@ import argparse
 import importlib
 import json
 import math
+import signal
 import sys
 from typing import Any
 
@@ -74,9 +75,15 @@ def main(argv: list[str] | None = None) -> int:
     except MvgError as exc:
         print(f'mvg-ros {name}: error: {exc}', file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print(f'mvg-ros {name}: interrupted', file=sys.stderr)
-        return 130
+    except OSError as exc:  # a read-only or full file system, a missing directory, ...
+        where = f'{exc.filename}: ' if exc.filename else ''
+        print(f'mvg-ros {name}: error: {where}{exc.strerror or exc}', file=sys.stderr)
+        return 1
+    except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM turned into one (``signum`` set): 128 + signal
+        signum = int(getattr(exc, 'signum', signal.SIGINT))
+        what = '' if signum == signal.SIGINT else f' ({signal.Signals(signum).name})'
+        print(f'mvg-ros {name}: interrupted{what}', file=sys.stderr)
+        return 128 + signum
 
 
 if __name__ == '__main__':

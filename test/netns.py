@@ -70,13 +70,15 @@ def netns_command(cmd: Sequence[str]) -> list[str]:
     return ['unshare', '-n', 'sh', '-c', _SETUP, 'sh', *map(str, cmd)]
 
 
-def netns_tmpfs_command(cmd: Sequence[str], mount_dir, size: str) -> list[str]:
+def netns_tmpfs_command(cmd: Sequence[str], mount_dir, size: str, read_only: bool = False) -> list[str]:
     """argv running ``cmd`` in a fresh network *and mount* namespace with a ``size`` tmpfs at ``mount_dir``.
 
-    The tmpfs (e.g. ``'2m'``: a small disk that fills up) exists only inside the namespace and
-    vanishes with it, so ``cmd`` must copy out whatever the test wants to keep.
+    The tmpfs (e.g. ``'2m'``: a small disk that fills up; ``read_only``: a read-only file
+    system) exists only inside the namespace and vanishes with it, so ``cmd`` must copy out
+    whatever the test wants to keep.
     """
-    setup = f'ip link set lo up && mount -t tmpfs -o size={size} tmpfs "$0" && exec "$@"'
+    options = f'size={size}' + (',ro' if read_only else '')
+    setup = f'ip link set lo up && mount -t tmpfs -o {options} tmpfs "$0" && exec "$@"'
     return ['unshare', '-m', '-n', 'sh', '-c', setup, str(mount_dir), *map(str, cmd)]
 
 

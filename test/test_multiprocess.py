@@ -138,7 +138,7 @@ def test_up_stops_cleanly_on_sigint(tmp_path):
 @pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
 def test_live_run_signal_leaves_readable_bag(tmp_path, signum):
     # `mvg-ros run --live` records what its in-process node publishes; a signal mid-run ends it
-    # with exit 130 and a closed, readable bag holding every relayed message intact
+    # with exit 130 (SIGINT) / 143 (SIGTERM) and a closed, readable bag holding every relayed message intact
     n = 200
     bag = make_bag(tmp_path / 'in', n=n)
     params = tmp_path / 'announce.yaml'
@@ -148,7 +148,7 @@ def test_live_run_signal_leaves_readable_bag(tmp_path, signum):
     # until the node has relayed a few images
     status, err = signal_after_line([*cmd, '--params', str(params), '--rate', '1', '--no-progress'],
                                     'handled 5', signum)
-    assert status == 130 and 'interrupted' in err, err
+    assert status == 128 + signum and 'interrupted' in err, err
     inverted = outputs(out)['/stereo/inverted']
     assert 4 <= len(inverted) < n
     stamps = [_stamp_ns(img.header.stamp) for _, img in inverted]

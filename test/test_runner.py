@@ -207,8 +207,9 @@ def test_signal_leaves_readable_bag(tmp_path, signum):
     cmd = python_cmd('-m', 'mvg_ros.cli', 'run', str(bag), '--out', str(out), '--nodes', NODE)
     # wait until the node has handled a few images
     status, err = signal_after_line([*cmd, '--params', str(params), '--no-progress'], 'handled 5', signum)
-    assert status == 130, err
+    assert status == 128 + signum, err  # 130 for SIGINT, 143 for SIGTERM
     assert 'interrupted' in err
+    assert 'run INTERRUPTED' in err and 'messages_in=' in err  # the summary, even with --no-progress
     records = outputs(out)['/stereo/inverted']
     assert 4 <= len(records) < n  # the 5th may still be in flight when the signal lands
     check_inverted(records, n=len(records))  # every message before the signal is there, intact

@@ -536,7 +536,13 @@ def evaluate_timing(result: Path, input_bag: Path | None, progress: bool = False
     if diag:
         out['diagnostics'] = {
             name: {
-                k: {'last': v[-1], 'mean': float(np.mean(v)), 'max': float(np.max(v)), 'count': len(v)}
+                k: {
+                    'last': v[-1],
+                    'mean': float(np.mean(v)),
+                    'median': float(np.median(v)),
+                    'max': float(np.max(v)),
+                    'count': len(v),
+                }
                 for k, v in kvs.items()
             }
             for name, kvs in sorted(diag.items())
@@ -625,6 +631,12 @@ def _trajectory_report(
     lengths = _segments(args.segments)
     traj = evaluate_trajectory((st, T), gt_poses, tol_ns, args.sim3, args.rpe_delta, lengths)
     traj.update({'topic': topic, 'frame_id': frame, 'child_frame_id': child})
+    if empty := [L for L in traj.get('drift_lengths_m', []) if traj.get(f'drift_segments_{L:g}m') == 0]:
+        short = (
+            f'no drift segment of {", ".join(f"{L:g}" for L in empty)} m: the ground-truth path is '
+            f'{traj["gt_path_m"]:.3g} m long, so those drift values are NaN (give --segments shorter than it)'
+        )
+        note = f'{note}; {short}' if note else short
     if note:
         traj['note'] = note
     return traj
@@ -808,5 +820,7 @@ def run(args: argparse.Namespace) -> int:
             parts.append(f'{k}={_fmt(v["last"])}')
             if k.endswith('_ms'):  # durations: also their mean and max over the bag
                 parts.append(f'{k}_mean={_fmt(v["mean"])} {k}_max={_fmt(v["max"])}')
+            if k.endswith('_hz'):  # the last sample covers only the last second (the tail after the bag)
+                parts.append(f'{k}_median={_fmt(v["median"])} {k}_max={_fmt(v["max"])}')
         print(f'diagnostics {name}: ' + ' '.join(parts))
     return 0

@@ -35,6 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument('--out', required=True, type=Path, metavar='FILE', help='output text file')
     parser.add_argument('--times', type=Path, default=None, help='kitti format: also write stamps (s) here')
+    parser.add_argument('--overwrite', action='store_true', help='replace existing output files')
 
 
 def _atomic(path: Path, write: object) -> None:
@@ -57,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
     for option, path in (('--out', args.out), ('--times', args.times)):
         if path is not None and path.is_dir():
             raise MvgError(f'{option} {path}: is a directory; give a file name')
+        if path is not None and path.exists() and not args.overwrite:
+            raise MvgError(f'{option} {path}: exists already; give --overwrite to replace it')
     topic, msgtype = find_trajectory_topic(args.bag, args.topic)
     stamps, T, frame, child = read_trajectory_topic(args.bag, topic, msgtype)
     if args.format == 'tum':

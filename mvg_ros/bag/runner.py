@@ -88,6 +88,9 @@ class RunSummary:
     wall_s: float = 0.0
     interrupted: bool = False
     live: bool = False  # live playback: no lockstep, losses are not counted
+    warnings: list[str] = field(default_factory=list)  # params-file keys / parameters / remaps unused
+    silent: list[str] = field(default_factory=list)  # nodes that published nothing but /diagnostics
+    node_status: dict[str, str] = field(default_factory=dict)  # node -> why silent / non-OK diagnostics
 
     @property
     def total_in(self) -> int:
@@ -114,8 +117,12 @@ class RunSummary:
         if self.skipped:
             lines.append(f'  not fed (no rclpy message class): {sum(self.skipped.values())} messages')
             lines += [f'       {topic:<40} {n}' for topic, n in sorted(self.skipped.items())]
+        lines += [f'  warning: {text}' for text in self.warnings]
         lines.append(f'  out: {sum(self.messages_out.values())} messages')
         lines += [f'       {topic:<40} {n}' for topic, n in sorted(self.messages_out.items())]
+        for node, text in sorted(self.node_status.items()):
+            silent = 'NO OUTPUT (published nothing but /diagnostics); ' if node in self.silent else ''
+            lines.append(f'  node {node}: {silent}{text}')
         lost = sum(self.lost.values())
         if self.live:
             lines.append('  lost: not counted (live playback)')
@@ -199,6 +206,7 @@ class LockstepGraph:
         self._routes: dict[int, tuple[Any, list[_Inbound]]] = {}  # id(publisher) -> (publisher, routes)
         self._timers: dict[int, Any] = {}
         self._shape: tuple[int, ...] = ()
+        self.published: Counter[int] = Counter()  # id(publisher) -> messages published
         self.executor = SingleThreadedExecutor(context=context)
         for node in self._nodes:
             self.executor.add_node(node)
@@ -259,6 +267,7 @@ class LockstepGraph:
         # ``pub.publish``: a node may have bound ``pub.publish`` before the graph was built.
         def before() -> None:
             self._seq += 1
+            self.published[id(pub)] += 1
             for ib in routes:
                 ib.expected.append(self._seq)
 
@@ -406,7 +415,9 @@ def sigterm_as_interrupt() -> Iterator[None]:
         return
 
     def handler(signum: int, frame: FrameType | None) -> None:
-        raise KeyboardInterrupt(f'signal {signum}')
+        exc = KeyboardInterrupt(f'signal {signum}')
+        exc.signum = signum  # type: ignore[attr-defined]  # the CLI exits 128 + signum (143)
+        raise exc
 
     old = signal.signal(signal.SIGTERM, handler)
     try:
@@ -443,6 +454,7 @@ class GraphRunner:
         self.unfed: list[str] = []  # bag topics without an rclpy message class
         self._nodes: list[Any] = []
         self.graph: LockstepGraph | None = None
+        self.warnings: list[str] = []  # params-file entries and remaps no node uses
         self._tf_option = tf
         self.frames: Any = None  # mvg_ros.bag.frames.FrameDeriver when TF is derived
         default_to_loopback()
@@ -470,12 +482,14 @@ class GraphRunner:
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
         from rosgraph_msgs.msg import Clock
 
+        from mvg_ros.ros.graph_check import graph_warnings
         from mvg_ros.ros.up import create_nodes
 
         graph_nodes = create_nodes(
             self.node_names, self.context, namespace, params_file, remaps, extra_parameters, True
         )
         self._nodes += graph_nodes
+        self.warnings = graph_warnings(graph_nodes, params_file, remaps)
         feeder = rclpy.create_node('mvg_ros_bag_feeder', context=self.context)
         self._nodes.append(feeder)
         recorder = rclpy.create_node('mvg_ros_bag_recorder', context=self.context)
@@ -580,6 +594,35 @@ class GraphRunner:
         subscribed = {sub.topic_name for node in self._graph_nodes for sub in node.subscriptions}
         return sorted(subscribed - published - {CLOCK_TOPIC, '/parameter_events'})
 
+    def node_report(self) -> tuple[list[str], dict[str, str]]:
+        """(nodes that published nothing but diagnostics, node -> diagnostic state worth showing).
+
+        The state is the node's own DiagnosticStatus when not OK (calibration error, sync warning)
+        and, for a silent node, its synchroniser's explanation (``sync_explanation()``), which
+        names offsets and missing inputs even before the sync warning is due.
+        """
+        from mvg_ros.ros.diagnostics import LEVEL_NAMES, OK
+
+        assert self.graph is not None
+        quiet_topics = EXCLUDED_TOPICS | {'/diagnostics'}
+        silent, status = [], {}
+        for node in self._graph_nodes:
+            name = node.get_fully_qualified_name()
+            pubs = [p for p in node.publishers if p.topic_name not in quiet_topics]
+            out = sum(self.graph.published[id(p)] for p in pubs)
+            parts = []
+            diag = getattr(node, 'diag', None)
+            if diag is not None and diag.level != OK:
+                parts.append(f'{LEVEL_NAMES[diag.level]} {diag.status().message}')
+            if out == 0:
+                silent.append(name)
+                explain = getattr(node, 'sync_explanation', None)
+                if callable(explain) and (text := explain()):
+                    parts.append(f'sync: {text}')
+            if parts or out == 0:
+                status[name] = '; '.join(parts) or 'no diagnostics to explain it'
+        return silent, status
+
     def close(self) -> None:
         """Destroy every node and shut the context down (idempotent)."""
         if self.graph is not None:
@@ -659,6 +702,8 @@ def run_bag(
                 writer.abort()  # the graph never started (bad --params, node, remap): leave no empty bag
                 raise
             summary.skipped = {t: types_counts[t][1] for t in runner.unfed}
+            for text in runner.warnings:
+                print(f'mvg-ros run: warning: {text}', file=sys.stderr)
             total = sum(types_counts[t][1] for t in runner.fed)
             bar = tqdm(
                 total=total, unit='msg', desc='run', file=sys.stderr, disable=not progress, leave=False
@@ -691,13 +736,15 @@ def run_bag(
                 bar.close()
             if runner is not None:
                 summary.lost = dict(runner.graph.lost) if runner.graph is not None else {}
+                summary.warnings = list(runner.warnings)
                 if runner.graph is not None:
                     summary.unsubscribed = runner.unsubscribed()
                     summary.missing = runner.missing()
+                    summary.silent, summary.node_status = runner.node_report()
                 runner.close()
             summary.messages_out = dict(writer.counts)
             summary.wall_s = time.monotonic() - start
-            if summary.interrupted and progress:
+            if summary.interrupted:  # with or without --no-progress: what was done so far
                 print(summary.format(), file=sys.stderr)
     return summary
 
@@ -916,7 +963,7 @@ def play_live(
             node.destroy_node()
         context.try_shutdown()
         summary.wall_s = time.monotonic() - start
-        if summary.interrupted and progress:
+        if summary.interrupted:  # with or without --no-progress: what was done so far
             print(summary.format(), file=sys.stderr)
     return summary
 

@@ -12,7 +12,7 @@ import argparse
 import sys
 
 from mvg_ros.errors import ParameterError
-from mvg_ros.ros.up import DEFAULT_NODES
+from mvg_ros.ros.up import DEFAULT_NODES, check_namespace, parse_node_list
 from mvg_ros.topics import NAMESPACE
 
 __all__ = ['add_arguments', 'run']
@@ -76,6 +76,9 @@ def run(args: argparse.Namespace) -> int:
     for option in ('linger', 'wait'):
         if getattr(args, option) < 0:
             raise ParameterError(f'--{option} {getattr(args, option)}: must be >= 0 s')
+    if args.nodes is not None:  # an empty --nodes '' names nothing: refused, not the defaults
+        parse_node_list(args.nodes)
+    check_namespace(args.namespace)
     common = dict(
         params_file=args.params,
         namespace=args.namespace,
@@ -100,7 +103,19 @@ def run(args: argparse.Namespace) -> int:
         if args.record or args.rate != 1.0:
             print('mvg-ros run: --rate/--record only apply with --live; ignored', file=sys.stderr)
         summary = run_bag(
-            args.bag, args.out, args.nodes or DEFAULT_NODES, tail_s=args.linger, tf=args.tf, **common
+            args.bag,
+            args.out,
+            DEFAULT_NODES if args.nodes is None else args.nodes,
+            tail_s=args.linger,
+            tf=args.tf,
+            **common,
         )
     print(summary.format())
+    if summary.silent and not summary.live:  # the diagnostics above say why
+        print(
+            f'mvg-ros run: error: no output from {", ".join(summary.silent)} (only /diagnostics); '
+            'see its diagnostics in the summary',
+            file=sys.stderr,
+        )
+        return 1
     return 0

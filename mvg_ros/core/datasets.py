@@ -372,6 +372,12 @@ def _euroc_images(cam_dir: Path) -> tuple[dict[int, Path], list[str]]:
     found: dict[int, Path] = {}
     missing: list[str] = []
     for row in rows:
+        # a row that cannot name an image is malformed, not a missing image
+        if not row[0].isdigit() or not row[1] or Path(row[1]).name != row[1]:
+            raise DatasetError(
+                f'{cam_dir / "data.csv"}: malformed row {",".join(row)!r}: expected '
+                f'timestamp_ns,filename (integer nanoseconds, a file name in data/)'
+            )
         path = cam_dir / 'data' / row[1]
         if path.is_file():
             found[_stamp(cam_dir / 'data.csv', row[0])] = path

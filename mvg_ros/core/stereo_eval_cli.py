@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import sys
 import time
 from typing import Any
 
@@ -19,6 +20,7 @@ import numpy as np
 
 from mvg_ros.cli import json_text
 from mvg_ros.core.disparity_metrics import score_disparity
+from mvg_ros.core.disparity_range import gt_range_warning
 from mvg_ros.core.middlebury import MASKS, find_scenes, load_scene
 from mvg_ros.core.stereo import PRESETS, StereoMatcher, StereoParams
 from mvg_ros.errors import ParameterError
@@ -71,6 +73,7 @@ def evaluate(root: str, params: StereoParams, mask: str = 'nonocc') -> dict[str,
     """{'scenes': {name: {bad1_pct, bad2_pct, epe_px, density_pct}}, 'mean': {...}, ...} for `params`."""
     matcher = StereoMatcher(params)
     scenes: dict[str, dict[str, float]] = {}
+    warnings: list[str] = []  # scenes whose ground truth leaves the search range
     seconds = 0.0
     for scene_dir in find_scenes(root):
         scene = load_scene(scene_dir)
@@ -79,6 +82,10 @@ def evaluate(root: str, params: StereoParams, mask: str = 'nonocc') -> dict[str,
         seconds += time.perf_counter() - t0
         s = score_disparity(disparity_px, scene.disparity_px, scene.masks[mask])
         scenes[scene.name] = {k: round(float(getattr(s, k)), 3) for k in _KEYS}
+        gt, in_mask = scene.disparity_px, scene.masks[mask]
+        text = gt_range_warning(gt, in_mask, params.min_disparity, params.disparity_range)
+        if text is not None:
+            warnings.append(f'{scene.name}: {text}')
     mean = {k: round(float(np.mean([v[k] for v in scenes.values()])), 3) for k in _KEYS}
     return {
         'dataset': 'middlebury_v2',
@@ -89,6 +96,7 @@ def evaluate(root: str, params: StereoParams, mask: str = 'nonocc') -> dict[str,
         'mean': mean,
         'worst_bad1_pct': max(v['bad1_pct'] for v in scenes.values()),
         'matching_ms_per_pair': round(1000.0 * seconds / len(scenes), 1),
+        'warnings': warnings,
     }
 
 
@@ -103,6 +111,8 @@ def run(args: argparse.Namespace) -> int:
     result = evaluate(args.dir, params, args.mask)
     if overrides:
         result['overrides'] = overrides
+    for text in result['warnings']:
+        print(f'mvg-ros eval-stereo: warning: {text}', file=sys.stderr)
     if args.json:
         print(json_text(result))  # strict JSON: NaN (no estimate at all) as null
         return 0

@@ -1059,6 +1059,8 @@ def run(args: argparse.Namespace) -> int:
         raise ParameterError('give either BAG(s) or --live (with --duration S), not both or neither')
     if args.live and not args.duration > 0:
         raise ParameterError(f'--duration {args.duration}: must be > 0 s')
+    if not args.max_dt_ms >= 0:
+        raise ParameterError(f'--max-dt-ms {args.max_dt_ms}: must be >= 0 ms')
     if args.rerun:
         from mvg_ros.report.rerun_export import check_available
 

@@ -14,6 +14,11 @@ start-up fields given a value other than their default (params file, overrides) 
 preset (so the full ``config/disparity_node.yaml`` plus ``preset: accuracy`` gives the accuracy
 preset), and at run time fields set in the same call as ``preset`` win. The ROS parameters are then updated so
 ``ros2 param get`` shows the values in force.
+
+On its first pair and every ``RANGE_CHECK_EVERY``-th the node measures the pair's disparities
+with sparse feature matches (:mod:`mvg_ros.core.disparity_range`); when more than 5 % of them lie
+outside ``min_disparity .. min_disparity + disparity_range - 1`` a ``range`` WARN (diagnostics and
+a log line) says so and which ``disparity_range`` would cover them.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image
 from stereo_msgs.msg import DisparityImage
 
+from mvg_ros.core.disparity_range import observed_range_warning
 from mvg_ros.core.stereo import (
     StereoMatcher,
     StereoParams,
@@ -35,6 +41,7 @@ from mvg_ros.core.stereo import (
     valid_window,
 )
 from mvg_ros.ros import convert
+from mvg_ros.ros.diagnostics import WARN
 from mvg_ros.ros.node_main import spin_node
 from mvg_ros.ros.params import declare_params, on_params_change
 from mvg_ros.ros.stereo_common import StereoFrame, StereoIOParams, StereoNodeBase
@@ -43,6 +50,8 @@ __all__ = ['DisparityNode', 'STEREO_INPUTS', 'NODE_NAME', 'PARAM_CLASSES', 'main
 
 _FIELDS = [f.name for f in dataclasses.fields(StereoParams)]
 NODE_NAME = 'disparity_node'
+#: pairs between two checks of the observed disparities against the search range (first pair too)
+RANGE_CHECK_EVERY = 100
 PARAM_CLASSES = (StereoIOParams, StereoParams)
 
 STEREO_INPUTS: list[tuple[str, type]] = [
@@ -82,6 +91,7 @@ class DisparityNode(StereoNodeBase):
         self.pub_disparity_image = self.create_output(Image, 'disparity/image')
         # refilled in place for every pair (publish copies it): no per-pair image-size allocation
         self._disparity_msg = DisparityImage()
+        self._range_pairs = 0  # pairs since the last search-range check
         if subscribe:
             self.start(STEREO_INPUTS)
 
@@ -92,8 +102,8 @@ class DisparityNode(StereoNodeBase):
     def _sync_ros_params(self) -> None:
         """Write the values a preset change set back to the ROS parameters (after the set call)."""
         pending, self._param_sync = self._param_sync, []
-        if pending:
-            self.set_parameters(pending)
+        if pending:  # in one call: set_parameters would run the callback once per parameter
+            self.set_parameters_atomically(pending)
 
     def _apply_params(self, requested: StereoParams) -> None:
         """Validated change of the algorithm parameters; a preset change applies the preset."""
@@ -101,6 +111,8 @@ class DisparityNode(StereoNodeBase):
         if requested.preset != self.params.preset:
             params = StereoParams.for_preset(requested.preset, **_fields_set(requested, self.params))
             self._param_sync = self._ros_updates(requested, params)
+        if params == self.params:  # e.g. the preset's values written back to the ROS parameters
+            return
         self.matcher = StereoMatcher(params)
         self.params = params
         self.get_logger().info(f'stereo parameters changed (preset {params.preset!r})')
@@ -117,6 +129,21 @@ class DisparityNode(StereoNodeBase):
         else:
             self.publish_disparity(frame, self.match(frame))
         return True
+
+    def _check_range(self, frame: StereoFrame) -> None:
+        """On the first pair and every RANGE_CHECK_EVERY-th: WARN if disparities leave the search range."""
+        self._range_pairs -= 1
+        if self._range_pairs > 0:
+            return
+        self._range_pairs = RANGE_CHECK_EVERY
+        p = self.params
+        text = observed_range_warning(frame.left_gray, frame.right_gray, p.min_disparity, p.disparity_range)
+        if text is None:
+            self.diag.clear_condition('range')
+            return
+        if self.diag.condition('range') != (WARN, text):
+            self.get_logger().warning(f'range: {text}')
+        self.diag.set_condition('range', WARN, text)
 
     def match(self, frame: StereoFrame) -> np.ndarray:
         """Disparity in pixels (float32 HxW, NaN invalid) of a rectified grey pair."""
@@ -135,6 +162,7 @@ class DisparityNode(StereoNodeBase):
         pass; the float image is then made only if depth or the colour view is subscribed.
         """
         p = self.params
+        self._check_range(frame)
         min_d, max_d = float(p.min_disparity), float(p.max_disparity)
         m = frame.model
         if disparity_x16 is not None:

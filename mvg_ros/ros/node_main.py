@@ -26,7 +26,7 @@ from rclpy.signals import SignalHandlerOptions
 from mvg_ros.errors import MvgError
 from mvg_ros.ros.dds import default_to_loopback
 
-__all__ = ['spin_node', 'spin_until', 'stop_on_signals']
+__all__ = ['spin_node', 'spin_until', 'stop_on_signals', 'node_help']
 
 
 @contextmanager
@@ -60,6 +60,23 @@ def spin_until(executor: Any, stop: threading.Event, period_s: float = 0.1) -> N
         pass
 
 
+def node_help(node_cls: Any, script: str) -> str:
+    """The ``--help`` text of a node's console script (printed without starting anything)."""
+    from pathlib import Path
+
+    doc = (node_cls.__doc__ or '').strip().split('\n\n')[0]
+    config = Path(__file__).resolve().parents[2] / 'config' / f'{script}.yaml'
+    where = str(config) if config.is_file() else f'share/mvg_ros/config/{script}.yaml'
+    return (
+        f'usage: {script} [--ros-args [-r __ns:=/stereo] [-r FROM:=TO ...] [-p NAME:=VALUE ...] '
+        f'[--params-file FILE.yaml]]\n\n'
+        f'{" ".join(doc.split())}\n\n'
+        f'A ROS 2 node ({node_cls.__module__}.{node_cls.__name__}): runs until SIGINT or SIGTERM.\n'
+        f'Parameters, each with its default, range and description: {where}\n'
+        f'In one process with other nodes: mvg-ros up --nodes ...; over a bag: mvg-ros run BAG --nodes ...'
+    )
+
+
 def spin_node(node_cls: Any, args: list[str] | None = None, **node_kwargs: Any) -> int:
     """Run one node until SIGINT / SIGTERM / external shutdown; return 0 (exit 1 on MvgError).
 
@@ -68,6 +85,13 @@ def spin_node(node_cls: Any, args: list[str] | None = None, **node_kwargs: Any) 
     """
     from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
+    argv = sys.argv if args is None else args
+    user_args = argv[1 : argv.index('--ros-args')] if '--ros-args' in argv else argv[1:]
+    if '-h' in user_args or '--help' in user_args:  # help only: no rclpy, no DDS participant
+        from pathlib import Path
+
+        print(node_help(node_cls, Path(argv[0]).name if argv else node_cls.__name__))
+        return 0
     default_to_loopback()
     name = getattr(node_cls, '__name__', str(node_cls))
     with stop_on_signals() as stop:

@@ -352,6 +352,10 @@ class StereoNodeBase(Node):
         )
 
     # ---------------------------------------------------------------- diagnostics
+    def sync_explanation(self) -> str:
+        """Why sets do or do not synchronise (offsets, missing inputs); '' while not subscribed."""
+        return self._synced.sync.explain() if self._synced is not None else ''
+
     def _now_ns(self) -> int:
         return int(self.get_clock().now().nanoseconds)
 

@@ -25,6 +25,7 @@ __all__ = [
     'parse_node_list',
     'node_cli_args',
     'create_nodes',
+    'check_namespace',
     'add_arguments',
     'run',
 ]
@@ -97,6 +98,21 @@ def _check_params_file(path: Path) -> Path:
     return path.resolve()
 
 
+def check_namespace(namespace: str) -> None:
+    """ParameterError (one line) unless ``namespace`` is a valid ROS namespace (relative ones get a '/')."""
+    from rclpy.exceptions import InvalidNamespaceException
+    from rclpy.validate_namespace import validate_namespace
+
+    full = namespace if namespace.startswith('/') else f'/{namespace}'
+    if full == '/':
+        return
+    try:
+        validate_namespace(full)
+    except InvalidNamespaceException as exc:
+        reason = str(exc).splitlines()[0].removeprefix('Invalid namespace: ').rstrip(':')
+        raise ParameterError(f'--namespace {namespace!r}: {reason}') from exc
+
+
 def create_nodes(
     names: Iterable[str],
     context: Any,
@@ -113,6 +129,7 @@ def create_nodes(
     from mvg_ros.ros.registry import load_node_class
 
     names = list(names)
+    check_namespace(namespace)
     classes = [load_node_class(name) for name in names]  # fail before creating anything
     cli_args = node_cli_args(params_file, remaps, extra_parameters, use_sim_time)
     nodes: list[Any] = []
@@ -157,6 +174,7 @@ def run(args: argparse.Namespace) -> int:
     for name in names:  # bad names / files fail before any DDS participant exists
         load_node_class(name)
     node_cli_args(args.params, args.remap)
+    check_namespace(args.namespace)
     if args.threads is not None and args.threads < 1:
         raise ParameterError(f'--threads {args.threads}: must be >= 1')
     foxglove = None
