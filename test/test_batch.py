@@ -5,6 +5,8 @@ import csv
 import io
 import json
 import shutil
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -329,9 +331,16 @@ def test_each_task_runs_isolated_on_loopback(corpus, tmp_path):
             for conn in proc.net_connections(kind='inet'):
                 if conn.status == psutil.CONN_LISTEN:
                     listening.append(conn.laddr.ip)
+        http = client.run_on_scheduler(
+            lambda dask_scheduler: (dask_scheduler.http_server.address, dask_scheduler.http_server.port)
+        )
+        with pytest.raises(urllib.error.HTTPError, match='404'):  # no dashboard, no info pages
+            direct = urllib.request.build_opener(urllib.request.ProxyHandler({}))  # never a proxy
+            direct.open(f'http://127.0.0.1:{http[1]}/status', timeout=5)
         futures = client.map(batch.run_task, tasks, pure=False)
         rows = client.gather(futures)
     assert listening and set(listening) == {'127.0.0.1'}
+    assert http[0] == '127.0.0.1' and http[1] != 8787
     assert [r['status'] for r in rows] == ['ok'] * 4, rows
     seen = []
     for task in tasks:

@@ -522,6 +522,7 @@ def open_client(workers: int, scheduler: str | None = None, dashboard: str | Non
     """
     import logging
 
+    import dask
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
@@ -544,14 +545,24 @@ def open_client(workers: int, scheduler: str | None = None, dashboard: str | Non
             import bokeh  # noqa: F401
         except ImportError as exc:
             raise MvgError('--dashboard needs the bokeh package (not in requirements.txt)') from exc
-    cluster = LocalCluster(
-        n_workers=workers,
-        threads_per_worker=1,
-        processes=True,
-        host='127.0.0.1',
-        dashboard_address=dashboard,
-        silence_logs=logging.ERROR,
-    )
+    # Scheduler and workers always start an HTTP server; with dashboard_address=None the
+    # scheduler's is port 8787 on 127.0.0.1 serving info / JSON / metrics pages. Without
+    # --dashboard: no routes, a free port, the dashboard off.
+    quiet: dict[str, Any] = {}
+    no_routes: dict[str, Any] = {}
+    if dashboard is None:
+        quiet = {'dashboard': False, 'dashboard_address': '127.0.0.1:0'}
+        no_routes = {'distributed.scheduler.http.routes': [], 'distributed.worker.http.routes': []}
+    with dask.config.set(no_routes):
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            host='127.0.0.1',
+            dashboard_address=dashboard,
+            silence_logs=logging.ERROR,
+            scheduler_kwargs=quiet,
+        )
     try:
         client = Client(cluster)
         try:
