@@ -270,3 +270,25 @@ def test_bench_view_prints_rates_and_ratio(capsys):
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 4 and lines[-1].startswith('summary:') and 'ratio=' in lines[-1]
     assert all('MB/s' in line and 'received 2/2' in line for line in lines[:3])
+
+
+def test_view_serves_the_derived_tf_of_bags_without_tf(tmp_path):
+    from test_frames import _make_bag, _transforms
+
+    bag = _make_bag(tmp_path / 'in')
+    view = _View([bag], rate=50.0, linger_s=30.0, wait_for_client=False)
+
+    async def scenario():
+        client = await connect(view.port)
+        assert await client.wait_for(lambda: {'/tf', '/tf_static'} <= set(client.channels))
+        assert client.channels['/tf_static']['schemaName'] == 'tf2_msgs/msg/TFMessage'
+        await asyncio.sleep(0.5)  # the bag has played: /tf_static is latched, a late subscriber gets it
+        await client.subscribe(['/tf_static'])
+        assert await client.wait_for(lambda: client.payloads('/tf_static'))
+        await client.ws.close()
+        return client
+
+    client = asyncio.run(scenario())
+    view.close()
+    static = _transforms(client.payloads('/tf_static')[-1][1])
+    assert set(static) == {('base_link', 'cam_l'), ('cam_l', 'cam_r'), ('odom', 'odom_gt')}
