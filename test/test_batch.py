@@ -370,7 +370,10 @@ def test_existing_scheduler(corpus, tmp_path, capsys):
 
     bag = corpus / 'corridor'
     args = ['batch', bag, '--out', tmp_path / 'o', '--nodes', 'disparity', '--no-progress']
-    kw = dict(n_workers=1, threads_per_worker=1, host='127.0.0.1', dashboard_address=None)
+    quiet = {'dashboard': False, 'dashboard_address': '127.0.0.1:0'}  # not the info pages on :8787
+    kw = dict(
+        n_workers=1, threads_per_worker=1, host='127.0.0.1', dashboard_address=None, scheduler_kwargs=quiet
+    )
     with LocalCluster(**kw) as cluster:
         rc, text = _main(args + ['--scheduler', cluster.scheduler_address])
     assert rc == 0 and 'ran=1 skipped=0 ok=1 errors=0 workers=1' in text
