@@ -9,8 +9,8 @@ reports) and, written last, ``result.json`` (the result row and the task's finge
 task whose ``result.json`` exists with the same fingerprint is done and is not run again.
 
 The cluster is a :class:`distributed.LocalCluster` of worker processes bound to 127.0.0.1
-(one thread each, no dashboard unless asked) or an existing scheduler. Nothing here imports
-rclpy in the client process; workers import it when their first task runs.
+(one thread each, no dashboard unless asked) or an existing scheduler. The client process
+never creates a ROS context; only the workers do, one task at a time each.
 """
 
 from __future__ import annotations
