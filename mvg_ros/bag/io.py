@@ -196,11 +196,15 @@ class BagWriter:
                 raise BagError(f'{self.path}: exists already; not overwriting')
             if not _replaceable_bag(self.path):
                 raise BagError(f'{self.path}: exists and is not a rosbag2 directory; not overwriting')
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         target = self.path
-        if not self.keep_partial or self.path.exists():
-            self._tmpdir = Path(tempfile.mkdtemp(prefix=f'.{self.path.name}.partial-', dir=self.path.parent))
-            target = self._tmpdir / self.path.name
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            if not self.keep_partial or self.path.exists():
+                prefix = f'.{self.path.name}.partial-'
+                self._tmpdir = Path(tempfile.mkdtemp(prefix=prefix, dir=self.path.parent))
+                target = self._tmpdir / self.path.name
+        except OSError as exc:  # a read-only or full file system, a parent that is a file, ...
+            raise BagError(f'{self.path}: cannot create bag: {exc.strerror or exc}') from exc
         self._writer = Writer(target, version=Writer.VERSION_LATEST, storage_plugin=_STORAGES[self.storage])
         if self.compress:
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)

@@ -888,6 +888,11 @@ def play_live(
                 except BaseException:
                     writer.abort()  # no node started (bad --params, node, remap): leave no empty bag
                     raise
+                from mvg_ros.ros.graph_check import graph_warnings
+
+                summary.warnings = graph_warnings(graph_nodes, params_file, remaps) if names else []
+                for text in summary.warnings:
+                    print(f'mvg-ros run: warning: {text}', file=sys.stderr)
                 feeder = rclpy.create_node('mvg_ros_bag_player', context=context)
                 graph_nodes.append(feeder)
                 recorder_node = rclpy.create_node('mvg_ros_bag_recorder', context=context)

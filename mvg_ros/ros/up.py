@@ -193,6 +193,10 @@ def run(args: argparse.Namespace) -> int:
             nodes = create_nodes(
                 names, context, args.namespace, args.params, args.remap, use_sim_time=args.use_sim_time
             )
+            from mvg_ros.ros.graph_check import graph_warnings
+
+            for text in graph_warnings(nodes, args.params, args.remap):  # entries no node uses
+                print(f'mvg-ros up: warning: {text}', file=sys.stderr, flush=True)
             executor = MultiThreadedExecutor(num_threads=args.threads, context=context)
             for node in nodes:
                 executor.add_node(node)
