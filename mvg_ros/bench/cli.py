@@ -18,6 +18,7 @@ BENCHES = {
     'view': 'Foxglove WebSocket forwarding (MB/s) to a real client against a plain bytes copy',
     'odometry': 'VO frontend per stage on KITTI-size and 640x480 frames, the odometry node against it, '
     'and (--graph) the whole replay graph against real time',
+    'soak': 'stereo, odometry and GTSAM backend over a synthetic loop of N frames: memory, frames lost',
 }
 
 
