@@ -621,7 +621,15 @@ def run_batch(
         with open_client(min(workers, len(todo)), scheduler, dashboard) as client:
             if scheduler is None:
                 client.wait_for_workers(min(workers, len(todo)))
-            result.workers = len(client.scheduler_info(n_workers=-1)['workers'])
+            info = client.scheduler_info(n_workers=-1)['workers']
+            result.workers = len(info)
+            threaded = sorted(a for a, w in info.items() if w.get('nthreads', 1) > 1)
+            if threaded:
+                print(
+                    f'batch: note: {len(threaded)} workers have several threads; each runs one ROS graph '
+                    'at a time (start workers with --nthreads 1 and more processes)',
+                    file=sys.stderr,
+                )
             result.startup_s = time.monotonic() - t0
             t1 = time.monotonic()
             futures = {
