@@ -197,6 +197,7 @@ class _Recovery:
         self.schemas: dict[int, str] = {}  # schema id -> message type name
         self.channels: dict[int, tuple[str, str]] = {}  # channel id -> (topic, msgtype)
         self.unusable: Counter[str] = Counter()  # topic -> messages of a non-CDR / unknown type
+        self.done = 0  # bytes of the files already read (progress)
 
     # -- records ---------------------------------------------------------------------------
     def schema(self, body: bytes | memoryview) -> None:
@@ -208,9 +209,12 @@ class _Recovery:
     def channel(self, body: bytes | memoryview) -> None:
         from mcap.records import Channel
 
+        from mvg_ros.bag.io import TYPESTORE
+
         rec = _parse(Channel, body)
         msgtype = self.schemas.get(rec.schema_id, '')
-        self.channels[rec.id] = (rec.topic, msgtype if rec.message_encoding == 'cdr' else '')
+        usable = rec.message_encoding == 'cdr' and msgtype in TYPESTORE.fielddefs
+        self.channels[rec.id] = (rec.topic, msgtype if usable else '')
 
     def message(self, body: bytes | memoryview) -> None:
         from mcap.records import Message
@@ -228,11 +232,13 @@ class _Recovery:
         if not msgtype:
             self.unusable[topic] += 1
             return
+        from mvg_ros.bag.io import BagWriteError
+
         try:
             self.writer.write_raw(topic, msgtype, data, log_time)
-        except BagError as exc:
-            if 'cannot create' in str(exc) or 'not open' in str(exc):
-                raise
+        except BagWriteError:  # the output failed (full disk): stop, nothing is counted wrongly
+            raise
+        except BagError:  # the bytes are not a valid message of the channel's type
             self.report.messages_damaged += 1
             return
         self.report.messages[topic] = self.report.messages.get(topic, 0) + 1
@@ -322,7 +328,7 @@ def _scan_file(path: Path, rec: _Recovery) -> bool:
             raise BagError(f'{path}: not an MCAP file (no MCAP magic at its start)')
         pos = len(MAGIC)
         while pos < size:
-            rec.bar.update(pos - rec.bar.n)
+            rec.bar.update(rec.done + pos - rec.bar.n)
             if pos + 9 > size:
                 report.notes.append(
                     f'{path.name}: {size - pos} byte(s) of a record header at the end dropped'
@@ -333,6 +339,11 @@ def _scan_file(path: Path, rec: _Recovery) -> bool:
             fits = end <= size and (op in _KNOWN_OPS or op >= 0x80)
             if op == _CHUNK and (chunk := _chunk_header(buf, pos, size)) is not None:
                 pos = _chunk(buf, pos, size, chunk, rec, path)
+                continue
+            if op == _CHUNK and fits:  # a chunk whose header does not add up: skip it whole
+                report.chunks_damaged += 1
+                report.notes.append(f'{path.name}: chunk at byte {pos} has a damaged header; skipped')
+                pos = end
                 continue
             if not fits:
                 nxt = _resync(buf, pos, size)
@@ -444,6 +455,7 @@ def repair_bag(
         rec = _Recovery(writer, report, bar)
         for path in files:
             footers.append(_scan_file(path, rec))
+            rec.done += path.stat().st_size
         for topic, n in sorted(rec.unusable.items()):
             report.notes.append(f'{topic}: {n} message(s) not CDR or of an unknown type; not written')
         if report.total == 0:
