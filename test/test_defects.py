@@ -184,6 +184,8 @@ def test_read_only_outputs_are_one_line(synth_bag, tmp_path):
         lines.append(f'{cmd} 2> {tmp_path / (name + ".err")}; echo "{name}=$?" >> {tmp_path / "status"}')
     cmd = netns_tmpfs_command(['sh', '-c', '\n'.join(lines)], ro, '1m', read_only=True)
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=child_env(), check=False)
+    if not (tmp_path / 'status').exists():  # the mount itself failed (no mount namespace here)
+        pytest.skip(f'read-only tmpfs not available: {proc.stderr.strip()}')
     status = dict(line.split('=') for line in (tmp_path / 'status').read_text().split())
     for name in cases:
         err = (tmp_path / f'{name}.err').read_text()
