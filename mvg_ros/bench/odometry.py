@@ -21,6 +21,8 @@ detection only, nothing to track) is left out. One line per stage of ``FrameResu
 (track, stereo, motion, essential, keyframe), ``other`` (total minus the stages: bookkeeping
 and output conversions) and ``total``, each ending in ``median_ms=<float> p95_ms=<float>``;
 the total line also gives ``goal_ratio`` = median / 30 ms (goal <= 1 on this 2-core machine).
+``mean_ms`` is printed too: the keyframe stage is bimodal (detection runs on keyframes only,
+about every second KITTI frame), so its median hides its share of the time.
 
 **Node** (:class:`mvg_ros.ros.odometry_node.StereoOdometryNode`, in this process on a private
 context with discovery off, ``backend: none``, reliable input QoS): a feeder node publishes the
@@ -247,9 +249,11 @@ def _print_stages(fs: FrameSet, result: dict[str, Any]) -> float:
         if stage == 'total':
             total_med = med
             goal = f' goal_ms={GOAL_MS:g} goal_ratio={med / GOAL_MS:.3f}'
+        mean = float(np.mean(times[stage]))
         print(
-            f'odometry {fs.source} {fs.size} {stage:<9}: {med:6.2f} ms per frame, p95 {p95:6.2f}  '
-            f'source={fs.source} size={fs.size} stage={stage} frames={n}{goal} '
+            f'odometry {fs.source} {fs.size} {stage:<9}: {med:6.2f} ms per frame, p95 {p95:6.2f}, '
+            f'mean {mean:6.2f}  '
+            f'source={fs.source} size={fs.size} stage={stage} frames={n}{goal} mean_ms={mean:.3f} '
             f'median_ms={med:.3f} p95_ms={p95:.3f}'
         )
     return total_med
