@@ -120,7 +120,7 @@ class DisparityNode(StereoNodeBase):
     def process(self, msgs: tuple[Any, ...]) -> bool:
         """Match one synchronised pair and publish disparity, depth and the colour view."""
         frame = self.stereo_frame(*msgs[:4])
-        if frame is None:
+        if frame is None or self.skip_repeated(frame.stamp_ns):
             return False
         if self.matcher.fixed_point_only:  # OpenCV's int16 result goes straight into the message
             self.publish_disparity(

@@ -87,9 +87,9 @@ class PointCloudNode(StereoNodeBase):
         """Build and publish the cloud of one synchronised (image, infos, disparity) set."""
         image_msg, left_info, right_info, disparity_msg = msgs
         model = self.stereo_model(left_info, right_info, image_msg.header.frame_id)
-        if model is None:
+        if model is None or self.skip_repeated(convert.stamp_to_ns(disparity_msg.header.stamp)):
             return False
-        disparity_px, _ = convert.msg_to_disparity(disparity_msg)
+        disparity_px, _ = convert.msg_to_disparity(disparity_msg, topic=self.topic_name('disparity'))
         image = self.image_array(image_msg, 'left/image_rect_color', model, 'left')
         if disparity_px.shape != image.shape[:2]:
             raise ConversionError(

@@ -184,7 +184,8 @@ class StereoNodeBase(Node):
         # node-clock times; 0 = not started (sim time before the first /clock)
         self._last_pair_ns = self._now_ns()
         self._rate_window: tuple[int, int] = (self._last_pair_ns, 0)
-        for key in ('pairs_processed', 'pairs_rejected_calibration', 'messages_bad'):
+        self._last_set_ns: int | None = None  # stamp of the last set skip_repeated() let through
+        for key in ('pairs_processed', 'pairs_rejected_calibration', 'messages_bad', 'frames_repeated'):
             self.diag.counters[key] = 0
         self.diag.set_value('calibration', 'no camera_info yet')
         self.diag.set_value('subscribed', 'false')
@@ -256,6 +257,21 @@ class StereoNodeBase(Node):
             self.diag.count('pairs_processed')
             self.diag.set_value('last_processing_ms', f'{(time.perf_counter() - t0) * 1e3:.2f}')
             self.diag.clear_condition('input')  # a bad message is reported once, then counted
+
+    def skip_repeated(self, stamp_ns: int) -> bool:
+        """True if ``stamp_ns`` is the stamp of the set let through last (a frame sent twice); counted.
+
+        A driver or a bag that sends a frame twice would otherwise give two outputs with one stamp.
+        """
+        if stamp_ns == self._last_set_ns:
+            self.diag.count('frames_repeated')
+            self.get_logger().warning(
+                f'set stamped {stamp_ns} ns received again (a repeated frame): skipped',
+                throttle_duration_sec=_LOG_THROTTLE_S,
+            )
+            return True
+        self._last_set_ns = stamp_ns
+        return False
 
     def report_bad_input(self, text: str) -> None:
         """Count a bad message, log it (throttled) and mark the input condition."""
@@ -363,6 +379,7 @@ class StereoNodeBase(Node):
         if self._synced is not None:
             self.diag.set_value('pairs_matched', self._synced.sync.matched)
             self.diag.set_value('messages_dropped', self._synced.sync.dropped)
+            self.diag.set_value('messages_unmatched', self._synced.sync.unmatched)
 
     def _refresh_diagnostics(self) -> None:
         now = self._now_ns()

@@ -61,7 +61,7 @@ class StereoNode(DisparityNode):
     def process(self, msgs: tuple[Any, ...]) -> bool:
         """Match one pair; publish disparity, depth, colour view and the cloud."""
         frame = self.stereo_frame(*msgs[:4])
-        if frame is None:
+        if frame is None or self.skip_repeated(frame.stamp_ns):
             return False
         disparity_px = self.match(frame)
         self.publish_disparity(frame, disparity_px)

@@ -70,6 +70,7 @@ class _Sync:
         self.dropped_per_input = [0] * n
         self.unmatched_per_input = [0] * n
         self.matched = 0
+        self.since_match = [0] * n  # messages received per input since the last emitted set
         self.last_matched_ns: tuple[int, ...] | None = None
         self.recent_spread_ns: deque[int] = deque(maxlen=history)  # max - min stamp of emitted sets
         self._stamps: list[deque[int]] = [deque(maxlen=history) for _ in range(n)]
@@ -82,6 +83,7 @@ class _Sync:
             raise IndexError(f'input index {index} out of range 0..{len(self.names) - 1}')
         stamp_ns = int(stamp_ns)
         self.received[index] += 1
+        self.since_match[index] += 1
         self._stamps[index].append(stamp_ns)
         out: list[tuple[Any, ...]] = []
         self._add(index, (stamp_ns, next(self._seq), item), out)
@@ -93,6 +95,7 @@ class _Sync:
     def _emit(self, entries: Sequence[Entry], out: list[tuple[Any, ...]]) -> None:
         stamps = tuple(e[0] for e in entries)
         self.matched += 1
+        self.since_match = [0] * len(self.names)
         self.last_matched_ns = stamps
         self.recent_spread_ns.append(max(stamps) - min(stamps))
         out.append(tuple(e[2] for e in entries))
@@ -153,6 +156,17 @@ class _Sync:
             return (
                 f'no message yet on {", ".join(missing)} (received: {counts}); check the topic names, '
                 f'remappings and that the publisher QoS (reliability) is compatible'
+            )
+        since = list(zip(self.names, self.since_match, strict=True))
+        stopped = [name for name, n in since if n == 0]
+        flowing = [(name, n) for name, n in since if n > self.queue_size]
+        if stopped and flowing:  # a one-sided stream: offsets to old stamps and queue drops would mislead
+            others = ', '.join(f'{name} {n}' for name, n in flowing)
+            return (
+                f'no message on {", ".join(stopped)} since the last synchronised set, while {others} '
+                f'arrived (queue_size={self.queue_size}: the older ones were dropped): that input has '
+                f'stopped (its publisher, topic name or QoS) ({self.matched} sets matched, '
+                f'received: {counts})'
             )
         parts = []
         rows = self._offset_summary()
