@@ -559,6 +559,12 @@ CASES: dict[str, Case] = {
         'calibration',
         'left P[0,3] = -5.0 must be 0',
     ),
+    'singular_R_with_rectify': Case(  # raw input to rectify, but R cannot rectify (was: cv2.error, node down)
+        replace_fault(at(LEFT_CAMERA_INFO, set_field('r', 0, 0.0))),
+        'calibration',
+        'no rectification maps from K, D, R, P',
+        params={'rectify': True},
+    ),
     'negative_principal_point': Case(  # valid numbers (only fx, fy and sizes must be > 0): processed
         replace_fault(_negative_cx), 'processed', '', processed=all_stamps
     ),

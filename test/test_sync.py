@@ -244,7 +244,7 @@ def test_make_sync_picks_the_stereo_image_proc_policy():
         make_sync(['a', 'b'], 0, False, 0.0)
     with pytest.raises(ParameterError, match='at least 2 inputs'):
         make_sync(['a'], 5, False, 0.0)
-    with pytest.raises(IndexError, match='input index 2 out of range 0..1'):
+    with pytest.raises(ParameterError, match='input index 2 out of range 0..1'):
         ExactTimeSync(['a', 'b'], 5).add(2, 0, None)
 
 

@@ -88,7 +88,10 @@ class CameraModel:
         object.__setattr__(self, 'K', _matrix('K', self.K, (3, 3), owner))
         object.__setattr__(self, 'R', _matrix('R', self.R, (3, 3), owner))
         object.__setattr__(self, 'P', _matrix('P', self.P, (3, 4), owner))
-        d = np.array(self.D, dtype=np.float64).reshape(-1)
+        try:
+            d = np.array(self.D, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise CalibrationError(f'{owner}: D is not numeric: {self.D!r}') from exc
         object.__setattr__(self, 'D', _matrix('D', d, (d.size,), owner))
         for name, mat in (('K', self.K), ('P', self.P)):
             for label, idx in (('fx', (0, 0)), ('fy', (1, 1))):
@@ -154,7 +157,10 @@ class CameraModel:
         return bool(np.all(self.D == 0) and np.allclose(self.R, np.eye(3), rtol=0, atol=1e-12))
 
     def rectification_maps(self) -> tuple[Map, Map]:
-        """(map_x, map_y) float32 (H,W) for cv2.remap from raw to rectified pixels; cached."""
+        """(map_x, map_y) float32 (H,W) for cv2.remap from raw to rectified pixels; cached.
+
+        CalibrationError when OpenCV cannot build them (a singular R or new camera matrix).
+        """
         cached = self._maps
         if cached is None:
             size = (self.width, self.height)
@@ -162,7 +168,12 @@ class CameraModel:
                 make: Any = cv2.fisheye.initUndistortRectifyMap
             else:
                 make = cv2.initUndistortRectifyMap
-            cached = make(self.K, self.D, self.R, self.P, size, cv2.CV_32FC1)
+            try:
+                cached = make(self.K, self.D, self.R, self.P, size, cv2.CV_32FC1)
+            except cv2.error as exc:  # e.g. a singular R or P: a camera_info that cannot rectify
+                owner = f'camera {self.frame_id!r}' if self.frame_id else 'camera'
+                reason = ' '.join(str(exc).split()).split(' error: ')[-1]
+                raise CalibrationError(f'{owner}: no rectification maps from K, D, R, P: {reason}') from exc
             for m in cached:
                 m.setflags(write=False)
             object.__setattr__(self, '_maps', cached)

@@ -321,7 +321,10 @@ class StereoNodeBase(Node):
             return _Calibration(None, (str(exc),))
         problems = tuple(model.calibration_problems(left_frame, right_frame))
         if not problems and self.io.rectify and not model.is_rectified:
-            model.rectification_maps()  # built once per camera_info pair, cached in the model
+            try:
+                model.rectification_maps()  # built once per camera_info pair, cached in the model
+            except CalibrationError as exc:  # e.g. a singular R: OpenCV cannot rectify with it
+                return _Calibration(None, (f'{topics}: {exc}',))
         self.diag.set_value('camera_info_rectified', str(model.is_rectified).lower())
         return _Calibration(model, problems)
 

@@ -80,7 +80,7 @@ class _Sync:
     def add(self, index: int, stamp_ns: int, item: Any) -> list[tuple[Any, ...]]:
         """Feed one message of input ``index``; return the sets completed by it (usually 0 or 1)."""
         if not 0 <= index < len(self.names):
-            raise IndexError(f'input index {index} out of range 0..{len(self.names) - 1}')
+            raise ParameterError(f'input index {index} out of range 0..{len(self.names) - 1}')
         stamp_ns = int(stamp_ns)
         self.received[index] += 1
         self.since_match[index] += 1
@@ -457,6 +457,8 @@ def make_sync(names: Sequence[str], queue_size: int, approximate: bool, toleranc
         raise ParameterError(f'approximate_sync_tolerance_seconds {tolerance_s} must be finite and >= 0')
     if tolerance_s == 0:
         return ApproximateTimeSync(names, queue_size)
+    if tolerance_s * 1e9 >= 2**63:  # no stamp difference is that large: an error, not "no limit"
+        raise ParameterError(f'approximate_sync_tolerance_seconds {tolerance_s} is too large (>= 2^63 ns)')
     return ApproximateEpsilonSync(names, queue_size, round(tolerance_s * 1e9))
 
 
