@@ -866,3 +866,165 @@ def test_odometry_node_fault(name, corridor, tmp_path, capfd):
     else:
         assert sorted(stamps.tolist()) == sent  # every frame processed
         assert last['messages_bad'] == '0' and last['pairs_rejected_calibration'] == '0'
+
+
+# ------------------------------------------------------------------------------ over real DDS (live)
+# The same faults where DDS timing matters: queues that overflow in a burst, bad messages in a live
+# stream. `mvg-ros run --live` counts every loss per edge (player -> node in DDS, the node's sync
+# queue, node -> recorder) from the nodes' own counts; with reliable QoS end to end nothing is lost.
+def live_frames() -> list[Frame]:
+    """30 pairs in one burst (one log time), a pair with an unknown encoding, then 10 at 10 Hz."""
+    burst = [dot_frame(i)._replace(log_ns=stamp(0)) for i in range(30)]
+    bad = on(dot_frame(30), LEFT_IMAGE_RECT, retyped('yuv422'))
+    return burst + [bad] + [dot_frame(i) for i in range(31, 41)]
+
+
+def player_report(out_bag) -> dict[str, str]:
+    from mvg_ros.ros.flow import PLAYER_STATUS
+
+    reports = [
+        s
+        for _, arr in read_bag(out_bag).get('/diagnostics', [])
+        for s in arr.status
+        if s.name == PLAYER_STATUS
+    ]
+    assert len(reports) == 1
+    return values_of(reports[0])
+
+
+@pytest.mark.parametrize('reliable', [False, True], ids=['best_effort', 'reliable'])
+def test_live_losses_are_counted_per_edge_and_balance(reliable, tmp_path):
+    # in this process (DDS on loopback): the player publishes the burst, the bad pair and 10 paced
+    # pairs over DDS to disparity_node. Every message is accounted for, per input:
+    # sent = lost in DDS + received, received = matched + sync dropped + sync unmatched (+ pending),
+    # and the node's outputs = what the recorder got. Best effort (the node's default input,
+    # depth 5): the burst overflows the DDS queue (counted on the edge player -> node). Reliable
+    # keep-all end to end: nothing is lost in DDS (a burst of 30 can still overflow the sync's own
+    # queue_size 5, which is counted and named too). The bad pair is rejected and counted; the
+    # paced pairs after it are processed, with the right content.
+    from mvg_ros.bag.runner import play_live
+
+    bag = write(tmp_path / 'bag', live_frames(), 'disparity')
+    summary = play_live(
+        bag,
+        tmp_path / 'out',
+        nodes=['disparity'],
+        rate=1.0,
+        wait_s=0.5,
+        linger_s=0.5,
+        progress=False,
+        reliable=reliable,
+    )
+    print(summary.format())
+    out = read_bag(tmp_path / 'out')
+    last = counters(statuses(out, 'disparity')[-1])
+    node = FQN['disparity']
+    for topic in (LEFT_IMAGE_RECT, RIGHT_IMAGE_RECT, LEFT_CAMERA_INFO, RIGHT_CAMERA_INFO):
+        received = int(last[f'received {topic}'])
+        assert summary.messages_in[topic] == 41 == summary.lost[f'{topic} -> {node}'] + received
+        dropped, unmatched = (summary.lost[f'{topic} @ {node} sync {k}'] for k in ('dropped', 'unmatched'))
+        assert (dropped, unmatched) == (int(last[f'dropped {topic}']), int(last[f'unmatched {topic}']))
+        assert received == int(last['pairs_matched']) + dropped + unmatched  # nothing left pending
+        if reliable:
+            assert summary.lost[f'{topic} -> {node}'] == 0
+    assert int(last['pairs_processed']) == int(last['pairs_matched']) - 1 and last['messages_bad'] == '1'
+    report = player_report(tmp_path / 'out')  # the same accounting on /diagnostics, kept in the bag
+    assert int(report['lost']) == sum(summary.lost.values())
+    assert {k: int(v) for k, v in report.items() if k.startswith('lost ')} == {
+        f'lost {edge}': n for edge, n in summary.lost.items()
+    }
+    assert f'lost: {sum(summary.lost.values())}' in summary.format()
+    assert summary.lost[f'{DISPARITY} -> recorder'] == 0
+    done = output_stamps(out, 'disparity')
+    assert len(done) == int(last['pairs_processed']) == int(last[f'published {DISPARITY}'])
+    assert set(range(31, 41)) <= {(s - T0_NS) // PERIOD_NS for s in done}
+    for _, msg in out[DISPARITY]:
+        check_disparity(msg, Truth(W, H, FX, B, D))
+    if not reliable:
+        assert summary.lost[f'{LEFT_IMAGE_RECT} -> {node}'] > 0  # the burst overflowed the DDS queue
+
+
+def paced_frames() -> list[Frame]:
+    """40 pairs at 10 Hz, the 20th with an unknown encoding."""
+    frames = [dot_frame(i) for i in range(40)]
+    frames[20] = on(frames[20], LEFT_IMAGE_RECT, retyped('yuv422'))
+    return frames
+
+
+DRIVER = """
+import json, signal, subprocess, sys, threading
+py, bag, out = sys.argv[1:4]
+cli = [py, '-m', 'mvg_ros.cli']
+result = {}
+up = subprocess.Popen(cli + ['up', '--nodes', 'disparity', '--use-sim-time', '--reliable'],
+                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+lines, ready = [], threading.Event()
+
+def read():
+    for line in up.stderr:
+        lines.append(line)
+        if 'running /stereo/disparity_node' in line:
+            ready.set()
+
+threading.Thread(target=read, daemon=True).start()
+try:
+    result['ready'] = ready.wait(timeout=30)
+    if result['ready']:
+        live = subprocess.run(cli + ['run', bag, '--live', '--reliable', '--out', out, '--record',
+                                     '/stereo/disparity', '--record', '/diagnostics', '--wait', '20',
+                                     '--linger', '1', '--rate', '2', '--no-progress'],
+                              capture_output=True, text=True, timeout=60)
+        result.update(live_rc=live.returncode, live_out=live.stdout, live_err=live.stderr)
+finally:
+    up.send_signal(signal.SIGTERM)
+    try:
+        result['up_rc'] = up.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        up.kill()
+        result['up_rc'] = 'killed'
+    result['up_err'] = ''.join(lines)
+    print(json.dumps(result))
+"""
+
+
+def test_live_between_processes_loses_nothing_with_reliable_qos(tmp_path):
+    # two processes in a private network namespace: `mvg-ros up --nodes disparity --reliable` and
+    # `mvg-ros run --live --reliable --rate 2` playing 40 pairs (20 pairs/s, which the node
+    # sustains), one of them with an unknown encoding. Nothing is lost on any edge (the player's
+    # report, from the node's own counts in /diagnostics), the bad pair is rejected and counted by
+    # the node, every good pair gives its disparity (content checked), and `up` prints the same
+    # accounting when it stops.
+    import json
+
+    from netns import python_cmd, run_in_netns
+
+    bag = write(tmp_path / 'bag', paced_frames(), 'disparity')
+    driver = tmp_path / 'driver.py'
+    driver.write_text(DRIVER)
+    proc = run_in_netns(
+        python_cmd(str(driver), python_cmd()[0], str(bag), str(tmp_path / 'out')), timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result['ready'] and result['live_rc'] == 0, result
+    assert result['up_rc'] == 0, result['up_err']
+    assert 'lost: 0 (' in result['live_out'], result['live_out']
+    report = player_report(tmp_path / 'out')
+    assert report['lost'] == '0' and all(
+        report[f'sent {t}'] == '40' for t in (LEFT_IMAGE_RECT, RIGHT_IMAGE_RECT)
+    )
+    edges = [k for k in report if k.startswith('lost /')]
+    assert (
+        f'lost {LEFT_IMAGE_RECT} -> /stereo/disparity_node' in edges
+        and f'lost {DISPARITY} -> recorder' in edges
+    )
+    out = read_bag(tmp_path / 'out')
+    node = [s for _, arr in out['/diagnostics'] for s in arr.status if s.name == FQN['disparity']]
+    assert node and values_of(node[-1])['messages_bad'] == '1'
+    assert any(status_level(s) == WARN and "field encoding = 'yuv422'" in s.message for s in node)
+    done = sorted((s - T0_NS) // PERIOD_NS for s in output_stamps(out, 'disparity'))
+    assert done == [i for i in range(40) if i != 20]
+    for _, msg in out[DISPARITY]:
+        check_disparity(msg, Truth(W, H, FX, B, D))
+    assert 'lost 0 (' in result['up_err'] and "against the live player's sent counts" in result['up_err']
+    assert f'{LEFT_IMAGE_RECT}=40 (sent 40)' in result['up_err'], result['up_err']

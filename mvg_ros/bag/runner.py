@@ -84,10 +84,10 @@ class RunSummary:
     unsubscribed: list[str] = field(default_factory=list)  # fed topics no node subscribed to
     missing: list[str] = field(default_factory=list)  # topics nodes subscribe to that nothing publishes
     messages_out: dict[str, int] = field(default_factory=dict)  # recorded topic -> messages
-    lost: dict[str, int] = field(default_factory=dict)  # subscribed topic -> publications never received
+    lost: dict[str, int] = field(default_factory=dict)  # topic (live: edge, see flow.losses) -> messages lost
     wall_s: float = 0.0
     interrupted: bool = False
-    live: bool = False  # live playback: no lockstep, losses are not counted
+    live: bool = False  # live playback: no lockstep; losses counted per edge from the nodes' counts
     warnings: list[str] = field(default_factory=list)  # params-file keys / parameters / remaps unused
     silent: list[str] = field(default_factory=list)  # nodes that published nothing but /diagnostics
     node_status: dict[str, str] = field(default_factory=dict)  # node -> why silent / non-OK diagnostics
@@ -124,8 +124,10 @@ class RunSummary:
             silent = 'NO OUTPUT (published nothing but /diagnostics); ' if node in self.silent else ''
             lines.append(f'  node {node}: {silent}{text}')
         lost = sum(self.lost.values())
-        if self.live:
-            lines.append('  lost: not counted (live playback)')
+        if self.live:  # per edge: player -> node (DDS), node sync queue, node -> recorder
+            from mvg_ros.ros.flow import format_losses
+
+            lines.append(f'  lost: {format_losses(self.lost)}')
         else:
             lines.append(f'  lost: {lost}' + ''.join(f'  {t}={n}' for t, n in sorted(self.lost.items())))
         lines.append(
@@ -828,6 +830,7 @@ def play_live(
     linger_s: float = 1.0,
     exclude: Sequence[str] = (),
     compress: bool = False,
+    reliable: bool = False,
 ) -> RunSummary:
     """Publish ``bag`` over DDS at ``rate`` x real time with ``/clock`` (no lockstep), and record.
 
@@ -838,10 +841,19 @@ def play_live(
     before the first message (with ``record``: at most that long, playback starts once the
     recorded topics have publishers and every discovered endpoint is matched; BagError if a
     recorded topic has no publisher by then); ``linger_s``: recording time after the last one;
-    ``exclude``: topics never recorded.
+    ``exclude``: topics never recorded. During the linger the sim clock keeps advancing (at
+    ``rate``), so the nodes' timers fire and their last ``/diagnostics`` cover the whole bag.
+
+    Losses are counted (:mod:`mvg_ros.ros.flow`): what the player sent per topic, what each node
+    received, dropped and published (its diagnostics; in-process nodes are read directly) and what
+    the recorder wrote give ``summary.lost`` per edge; the player publishes them on ``/diagnostics``
+    (status ``/mvg_ros_bag_player``, also written into ``out_bag``). ``reliable``: reliable
+    keep-all QoS end to end (the player's publishers and, as parameters, the in-process nodes'
+    inputs and outputs; give nodes in other processes the same, e.g. ``mvg-ros up --reliable``).
     Output log times are the sim time at reception. Not deterministic (real DDS timing).
     """
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
@@ -849,8 +861,9 @@ def play_live(
 
     from mvg_ros.errors import ParameterError
     from mvg_ros.ros.dds import default_to_loopback
+    from mvg_ros.ros.flow import PLAYER_STATUS, StatusListener, losses
     from mvg_ros.ros.node_main import spin_until
-    from mvg_ros.ros.up import create_nodes, parse_node_list
+    from mvg_ros.ros.up import RELIABLE_PARAMETERS, create_nodes, parse_node_list
 
     if not rate > 0:
         raise ParameterError(f'--rate {rate}: must be > 0')
@@ -874,6 +887,9 @@ def play_live(
     spinners: list[threading.Thread] = []
     stop_spinning = threading.Event()
     bar = None
+    report = None
+    report_ns = 0
+    recorder_subs: dict[str, Any] = {}
     start = time.monotonic()
     try:
         with (
@@ -882,12 +898,15 @@ def play_live(
         ):
             try:
                 try:
+                    qos_parameters = RELIABLE_PARAMETERS if reliable else {}
                     graph_nodes = create_nodes(
-                        names, context, namespace, params_file, remaps, extra_parameters, True
+                        names, context, namespace, params_file, remaps,
+                        {**qos_parameters, **(extra_parameters or {})}, True,
                     )
                 except BaseException:
                     writer.abort()  # no node started (bad --params, node, remap): leave no empty bag
                     raise
+                in_process = list(graph_nodes)
                 from mvg_ros.ros.graph_check import graph_warnings
 
                 summary.warnings = graph_warnings(graph_nodes, params_file, remaps) if names else []
@@ -904,10 +923,16 @@ def play_live(
                 if not names and not wanted:
                     recorder_node.create_timer(0.2, recorder.discover)
                 qos = QoSProfile(
-                    history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE
+                    history=HistoryPolicy.KEEP_ALL if reliable else HistoryPolicy.KEEP_LAST,
+                    depth=10,
+                    reliability=ReliabilityPolicy.RELIABLE,
                 )
                 pubs = {t: feeder.create_publisher(cls, t, qos) for t, cls in classes.items()}
                 clock_pub = feeder.create_publisher(Clock, CLOCK_TOPIC, qos)
+                own = {PLAYER_STATUS, *(n.get_fully_qualified_name() for n in in_process)}
+                statuses = StatusListener(recorder_node, skip=own)
+                status_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+                status_pub = feeder.create_publisher(DiagnosticArray, '/diagnostics', status_qos)
                 # The nodes on a MultiThreadedExecutor (as in `mvg-ros up`); player and recorder
                 # on their own single-threaded one, so they never compete with the nodes.
                 executors = [MultiThreadedExecutor(context=context), SingleThreadedExecutor(context=context)]
@@ -938,6 +963,8 @@ def play_live(
                     total=total, unit='msg', desc='live', file=sys.stderr, disable=not progress, leave=False
                 )
                 wall0 = None
+                failed: dict[str, int] = {}
+                last_ns = 0
                 for msg in read_messages(bag, topics=sorted(classes)):
                     if wall0 is None:
                         wall0, bag0 = time.monotonic(), msg.stamp_ns
@@ -947,10 +974,35 @@ def play_live(
                     _check_cdr(msg.topic, msg.data, classes[msg.topic], msg.stamp_ns)
                     recorder.set_time(msg.stamp_ns)
                     clock_pub.publish(Clock(clock=ns_to_stamp(msg.stamp_ns)))
-                    pubs[msg.topic].publish(msg.data)
-                    summary.messages_in[msg.topic] = summary.messages_in.get(msg.topic, 0) + 1
+                    try:
+                        pubs[msg.topic].publish(msg.data)
+                    except _rclpy_error() as exc:  # e.g. a keep-all queue still full after its blocking time
+                        failed[msg.topic] = failed.get(msg.topic, 0) + 1
+                        tqdm.write(f'mvg-ros run --live: {msg.topic}: publish failed: {exc}', file=sys.stderr)
+                    else:
+                        summary.messages_in[msg.topic] = summary.messages_in.get(msg.topic, 0) + 1
+                    last_ns = msg.stamp_ns
                     bar.update()
-                time.sleep(linger_s)
+                # linger: the sim clock goes on (timers fire; the nodes' diagnostics cover the bag);
+                # then, if a node's counts do not balance yet, up to 2 s more for its next status
+                end = time.monotonic() + linger_s
+                settle = end + max(2.0, linger_s)
+                while time.monotonic() < end or (
+                    time.monotonic() < settle and not _balanced(summary.messages_in, statuses, in_process)
+                ):
+                    time.sleep(0.1)
+                    last_ns += round(0.1 * rate * 1e9)
+                    recorder.set_time(last_ns)
+                    clock_pub.publish(Clock(clock=ns_to_stamp(last_ns)))
+                flows = [_node_flow(node) for node in in_process] + statuses.flows()
+                summary.lost = losses(
+                    summary.messages_in, [f for f in flows if f is not None], writer.counts, recorder.subs
+                )
+                summary.lost.update({f'{t} player publish failed': n for t, n in failed.items()})
+                report = _player_status(summary.messages_in, writer.counts, summary.lost, last_ns)
+                report_ns, recorder_subs = last_ns, recorder.subs
+                status_pub.publish(report)
+                time.sleep(0.2)  # to the recorder (if it records /diagnostics) and other listeners
             except KeyboardInterrupt:
                 summary.interrupted = True
                 raise
@@ -963,6 +1015,8 @@ def play_live(
                 for ex in executors:
                     ex.shutdown(timeout_sec=1.0)
                 summary.messages_out = dict(writer.counts)
+                if report is not None and '/diagnostics' not in recorder_subs:
+                    writer.write('/diagnostics', report, report_ns)  # the loss report stays with the bag
     finally:
         for node in graph_nodes:
             node.destroy_node()
@@ -971,6 +1025,51 @@ def play_live(
         if summary.interrupted:  # with or without --no-progress: what was done so far
             print(summary.format(), file=sys.stderr)
     return summary
+
+
+def _node_flow(node: Any) -> Any:
+    """The NodeFlow of an in-process node (read now, exact), or None if it keeps no counts."""
+    from mvg_ros.ros.flow import flow_of
+
+    status = getattr(node, 'flow_status', None)
+    return flow_of(status()) if callable(status) else None
+
+
+def _balanced(sent: Mapping[str, int], statuses: Any, in_process: Sequence[Any]) -> bool:
+    """True when every node that counts has received everything the player sent it."""
+    flows = [f for f in [_node_flow(n) for n in in_process] if f is not None] + statuses.flows()
+    return all(n >= sent[t] for f in flows for t, n in f.received.items() if t in sent)
+
+
+def _player_status(
+    sent: Mapping[str, int], recorded: Mapping[str, int], lost: Mapping[str, int], stamp_ns: int
+) -> Any:
+    """The player's DiagnosticArray: sent / recorded per topic, lost per edge; WARN if anything was lost."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    from mvg_ros.ros.diagnostics import OK, WARN
+    from mvg_ros.ros.flow import PLAYER_STATUS, format_losses
+
+    total = sum(lost.values())
+    values = [KeyValue(key=f'sent {t}', value=str(n)) for t, n in sorted(sent.items())]
+    values += [KeyValue(key=f'recorded {t}', value=str(n)) for t, n in sorted(recorded.items())]
+    values += [KeyValue(key=f'lost {edge}', value=str(n)) for edge, n in lost.items()]
+    values.append(KeyValue(key='lost', value=str(total)))
+    status = DiagnosticStatus(
+        level=(WARN if total else OK).to_bytes(1, 'little'),
+        name=PLAYER_STATUS,
+        message=f'lost {format_losses(lost)}' if total else f'nothing lost ({len(lost)} edges checked)',
+        values=values,
+    )
+    msg = DiagnosticArray(status=[status])
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    return msg
+
+
+def _rclpy_error() -> type[BaseException]:
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+    return _rclpy.RCLError  # type: ignore[no-any-return]
 
 
 def _all_matched(feeder: Any, pubs: Mapping[str, Any], recorder: LiveRecorder) -> bool:

@@ -62,6 +62,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help='--live: also record this topic (default without --nodes: every topic not in the bag)',
     )
     live.add_argument(
+        '--reliable',
+        action='store_true',
+        help='--live: reliable keep-all QoS end to end (player, in-process nodes); for nodes in other '
+        'processes start them with the same (mvg-ros up --reliable)',
+    )
+    live.add_argument(
         '--wait',
         type=float,
         default=1.0,
@@ -97,11 +103,12 @@ def run(args: argparse.Namespace) -> int:
             record=args.record,
             wait_s=args.wait,
             linger_s=args.linger,
+            reliable=args.reliable,
             **common,
         )
     else:
-        if args.record or args.rate != 1.0:
-            print('mvg-ros run: --rate/--record only apply with --live; ignored', file=sys.stderr)
+        if args.record or args.rate != 1.0 or args.reliable:
+            print('mvg-ros run: --rate/--record/--reliable only apply with --live; ignored', file=sys.stderr)
         summary = run_bag(
             args.bag,
             args.out,

@@ -40,7 +40,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_
 from mvg_ros.core.camera import StereoCameraModel
 from mvg_ros.core.params import spec
 from mvg_ros.errors import CalibrationError, ConversionError, MvgError, ParameterError
-from mvg_ros.ros import convert
+from mvg_ros.ros import convert, flow
 from mvg_ros.ros.diagnostics import ERROR, OK, WARN, NodeDiagnostics
 from mvg_ros.ros.params import declare_params, params_yaml
 from mvg_ros.ros.sync import SyncedSubscriber
@@ -178,6 +178,7 @@ class StereoNodeBase(Node):
         self._inputs: list[tuple[str, type]] = []
         self._outputs: list[Publisher] = []
         self._topic_names: dict[str, str] = {}
+        self._published: dict[str, int] = {}  # resolved output topic -> messages published
         self._synced: SyncedSubscriber | None = None
         self._calib_key: tuple[Any, ...] | None = None
         self._calib: _Calibration | None = None
@@ -201,9 +202,18 @@ class StereoNodeBase(Node):
 
     # ---------------------------------------------------------------- outputs and subscriptions
     def create_output(self, msg_type: type, topic: str) -> Publisher:
-        """A publisher with the output QoS; counted for lazy subscription."""
+        """A publisher with the output QoS; counted for lazy subscription and in ``published <topic>``."""
         pub = self.create_publisher(msg_type, topic, self.output_qos)
         self._outputs.append(pub)
+        name = pub.topic_name
+        self._published[name] = 0
+        publish = pub.publish
+
+        def counted(msg: Any) -> None:
+            publish(msg)
+            self._published[name] += 1
+
+        pub.publish = counted  # type: ignore[method-assign]
         return pub
 
     @staticmethod
@@ -384,7 +394,27 @@ class StereoNodeBase(Node):
             self.diag.set_value('messages_dropped', self._synced.sync.dropped)
             self.diag.set_value('messages_unmatched', self._synced.sync.unmatched)
 
+    def _flow_values(self) -> None:
+        """``received|dropped|unmatched <input>`` and ``published <output>`` (mvg_ros.ros.flow)."""
+        for name, n in self._published.items():
+            self.diag.set_value(f'{flow.PUBLISHED}{name}', n)
+        if self._synced is None:
+            return
+        sync = self._synced.sync
+        for i, (topic, _) in enumerate(self._inputs):
+            name = self.topic_name(topic)
+            self.diag.set_value(f'{flow.RECEIVED}{name}', sync.received[i])
+            self.diag.set_value(f'{flow.DROPPED}{name}', sync.dropped_per_input[i])
+            self.diag.set_value(f'{flow.UNMATCHED}{name}', sync.unmatched_per_input[i])
+
+    def flow_status(self) -> Any:
+        """The node's DiagnosticStatus now, its flow counts up to date (what a recorder reads at the end)."""
+        self._flow_values()
+        self._sync_values()
+        return self.diag.status()
+
     def _refresh_diagnostics(self) -> None:
+        self._flow_values()
         now = self._now_ns()
         if now == 0:  # sim time without /clock yet: nothing can be timed
             return

@@ -146,6 +146,38 @@ def create_nodes(
     return nodes
 
 
+#: node parameters of ``--reliable`` (as ``mvg-ros run --live --reliable`` gives its in-process nodes)
+RELIABLE_PARAMETERS = {
+    'input_qos_reliability': 'reliable',
+    'input_qos_history': 'keep_all',
+    'output_qos_history': 'keep_all',
+}
+
+
+def flow_report(nodes: Sequence[Any], statuses: Any) -> list[str]:
+    """Lines for the stop summary: per node what it received, dropped and published, and the losses.
+
+    Inputs are compared with what a live player sent (its ``/mvg_ros_bag_player`` status on
+    ``/diagnostics``, :mod:`mvg_ros.ros.flow`), when one was seen.
+    """
+    from mvg_ros.ros.flow import PLAYER_STATUS, flow_of, format_losses, losses, sent_of
+
+    flows = [flow_of(node.flow_status()) for node in nodes if callable(getattr(node, 'flow_status', None))]
+    player = statuses.latest.get(PLAYER_STATUS)
+    sent = sent_of(player) if player is not None else {}
+    lines = []
+    for f in flows:
+        received = ', '.join(
+            f'{t}={n}' + (f' (sent {sent[t]})' if t in sent else '') for t, n in sorted(f.received.items())
+        )
+        published = ', '.join(f'{t}={n}' for t, n in sorted(f.published.items()))
+        lines.append(f'{f.name}: received {received or "nothing"}; published {published or "nothing"}')
+    lost = losses(sent, flows, {}, ())
+    source = 'against the live player\'s sent counts' if player is not None else 'no live player seen'
+    lines.append(f'lost {format_losses(lost)} ({source}; per topic and edge also in /diagnostics)')
+    return lines
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `mvg-ros up`."""
     parser.add_argument('--nodes', default=DEFAULT_NODES, help=f'comma-separated (default {DEFAULT_NODES})')
@@ -154,6 +186,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--remap', action='append', default=[], metavar='FROM:=TO', help='topic remapping')
     parser.add_argument('--use-sim-time', action='store_true', help='nodes follow /clock')
     parser.add_argument('--threads', type=int, default=None, help='executor threads (default: CPU count)')
+    parser.add_argument(
+        '--reliable',
+        action='store_true',
+        help='reliable keep-all QoS on the nodes\' inputs and outputs (with mvg-ros run --live --reliable: '
+        'nothing is dropped in DDS)',
+    )
     parser.add_argument(
         '--foxglove',
         metavar='[HOST:]PORT',
@@ -190,12 +228,18 @@ def run(args: argparse.Namespace) -> int:
         executor = None
         server = bridge = None
         try:
+            from mvg_ros.ros.flow import StatusListener
+
+            qos_parameters = RELIABLE_PARAMETERS if getattr(args, 'reliable', False) else None
             nodes = create_nodes(
-                names, context, args.namespace, args.params, args.remap, use_sim_time=args.use_sim_time
+                names, context, args.namespace, args.params, args.remap, qos_parameters, args.use_sim_time
             )
+            monitor = rclpy.create_node('mvg_ros_up_monitor', context=context)
+            nodes.append(monitor)
+            statuses = StatusListener(monitor)
             from mvg_ros.ros.graph_check import graph_warnings
 
-            for text in graph_warnings(nodes, args.params, args.remap):  # entries no node uses
+            for text in graph_warnings(nodes[:-1], args.params, args.remap):  # entries no node uses
                 print(f'mvg-ros up: warning: {text}', file=sys.stderr, flush=True)
             executor = MultiThreadedExecutor(num_threads=args.threads, context=context)
             for node in nodes:
@@ -205,12 +249,14 @@ def run(args: argparse.Namespace) -> int:
                 from mvg_ros.viz.foxglove import FoxgloveServer
 
                 server = FoxgloveServer(*foxglove, name='mvg-ros up', time=args.use_sim_time)
-                bridge = FoxgloveBridge(context, server, nodes, use_sim_time=args.use_sim_time)
+                bridge = FoxgloveBridge(context, server, nodes[:-1], use_sim_time=args.use_sim_time)
                 executor.add_node(bridge.node)
                 print(f'mvg-ros up: Foxglove WebSocket on {server.url}', file=sys.stderr, flush=True)
-            listing = ', '.join(node.get_fully_qualified_name() for node in nodes)
+            listing = ', '.join(node.get_fully_qualified_name() for node in nodes[:-1])
             print(f'mvg-ros up: running {listing} (Ctrl-C to stop)', file=sys.stderr, flush=True)
             spin_until(executor, stop)
+            for line in flow_report(nodes[:-1], statuses):
+                print(f'mvg-ros up: {line}', file=sys.stderr, flush=True)
         finally:
             if executor is not None:
                 executor.shutdown(timeout_sec=2.0)
