@@ -94,10 +94,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--warmup', type=int, default=200, help='frames before rss_after_warmup_mb')
     parser.add_argument('--report-every', type=int, default=1000, help='frames between memory lines')
     parser.add_argument('--out', metavar='BAG', help='also write odom, odom_optimized and /diagnostics here')
+    parser.add_argument(
+        '--param',
+        action='append',
+        default=[],
+        metavar='NAME=VALUE',
+        help='a node parameter for both nodes (YAML value), e.g. path_max_poses=100',
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Build the graph, feed the loop, print memory lines and the closing counts; 0 if nothing was lost."""
+    import yaml
+
     from mvg_ros.bag.io import BagWriter, bag_topics, deserialize, read_messages
     from mvg_ros.bag.runner import LOCKSTEP_PARAMETERS, GraphRunner
     from mvg_ros.bag.synth_bag import write_bag
@@ -132,14 +141,21 @@ def run(args: argparse.Namespace) -> int:
             f'soak: {config.scene} loop, {args.loop_frames} frames per lap ({args.width}x{args.height}, '
             f'{lap_ns / 1e9:g} s, {seq.trajectory.speed_mps / config.rate_hz:.3f} m per frame), '
             f'rendered in {time.monotonic() - t0:.1f} s; graph stereo,odometry '
-            f'(backend gtsam, inline), {args.frames} frames',
+            f'(backend gtsam, inline), {args.frames} frames'
+            + ''.join(f', {p}' for p in args.param),
             flush=True,
         )
         if args.out:
             out_writer = BagWriter(args.out, keep_partial=True).__enter__()
         writer = CountingWriter(out_writer, _WRITTEN)
         nodes = ['stereo', 'odometry']
-        runner = GraphRunner(writer, nodes, types, extra_parameters=dict(LOCKSTEP_PARAMETERS))
+        params = dict(LOCKSTEP_PARAMETERS)
+        for item in args.param:
+            name, sep, value = item.partition('=')
+            if not sep or not name:
+                raise ParameterError(f'--param {item!r}: expected NAME=VALUE')
+            params[name] = yaml.safe_load(value)
+        runner = GraphRunner(writer, nodes, types, extra_parameters=params)
         rss_start = rss_mb()
         print(f'soak: frames=0 rss_mb={rss_start:.1f} (graph built)', flush=True)
         rss_warm = rss_start
