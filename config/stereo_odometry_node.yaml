@@ -97,6 +97,10 @@
     disparity_offset_frame_sigma_px: 0.1
     # the fused offset never becomes more certain than this (px), so it can follow a slow change; range [0.0001, 100.0]
     disparity_offset_min_sigma_px: 0.02
+    # the offset estimate corrects the depths only while it is larger than this (px): smaller values are within the estimator's own scene-dependent bias (up to 0.11 px measured on synthetic corridors whose rig is exact); range [0.0, 100.0]
+    disparity_offset_dead_zone_px: 0.15
+    # the offset is estimated only from motions at least this much along the optical axis (share of the translation): sideways past a wall the offset and the scale are confounded (measured: a synthetic camera sliding along a corridor wall drifted the estimate to -0.3 px); range [0.0, 1.0]
+    disparity_offset_min_forward: 0.7
     # largest disparity offset the estimate may reach (px); range [0.0, 100.0]
     disparity_offset_limit_px: 3.0
     # motion inliers needed for the OK state (fewer: FEW_FEATURES); range [3, 10000] step 1
@@ -117,6 +121,10 @@
     keyframe_max_interval_s: 1.0
     # smallest pixel noise assumed for the motion covariance (px); range [0.01, 10.0]
     pixel_sigma_px: 0.5
+    # a metric motion whose translation standard deviation exceeds this plus max_motion_sigma_ratio times the predicted step is degenerate (features on edges only): the motion model is used (m); range [0.0, 100.0]
+    max_motion_sigma_m: 0.005
+    # see max_motion_sigma_m (share of the predicted step since the keyframe); range [0.0, 10.0]
+    max_motion_sigma_ratio: 0.02
     # standard deviation of a motion taken from the constant-velocity model (LOST or rejected frames), per frame (m); range [0.0, 1000.0]
     motion_model_sigma_m: 0.5
     # the same for rotation, per frame (rad); range [0.0, 10.0]

@@ -141,12 +141,6 @@ def test_noise_and_outliers():
 # ------------------------------------------------------------------------------------------ covariance
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason='refine_stereo covariance is ~2x too small: mean NEES 10.7 over these 100 seeds, 12.5 over 300 '
-    '(the two-way residuals count each feature twice; the same covariance x2 gives 5.4 / 6.3)',
-)
 def test_covariance_is_consistent():
     values = []
     for seed in range(100):
@@ -217,17 +211,11 @@ def test_offset_without_translation_stays_at_the_prior():
         m = refine_stereo(
             np.eye(4), obs_ref, obs_cur, CAM, estimate_offset=True, offset_prior_information=4.0
         )
-        assert abs(m.offset_px) < 0.05  # measured max 0.022 px
+        # the frame adds no information (test below); its own MAP value stays well inside the prior
+        assert abs(m.offset_px) < 0.15  # measured max 0.084 px (prior sigma 0.5 px)
         assert pose_error(m.T_ref_cur, np.eye(4))[1] < 0.005  # measured 1.9 mm
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason='refine_stereo adds offset_prior_information to a normal matrix scaled for 1 px residuals and '
-    'reports 1/var - prior with the estimated residual variance: a still pair reports '
-    'prior * (1/sigma^2 - 1) = 17.9 /px^2 of information it does not have (prior 4, rms 0.43 px)',
-)
 def test_offset_information_without_translation_is_zero():
     true_cam = dataclasses.replace(CAM, delta_cx=OFFSET_PX)
     obs_ref, obs_cur, _ = correspondences(0, noise_px=0.3, T=np.eye(4), true_cam=true_cam)

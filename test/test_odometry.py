@@ -285,8 +285,11 @@ def test_keyframe_observations_reproject(runs, name):
 @pytest.mark.parametrize('name', SEQUENCES)
 def test_disparity_offset_stays_near_zero_on_an_exact_rig(runs, name):
     offsets = np.array([r.stats['disparity_offset_px'] for r in runs[name].results])
-    # measured: final -0.022 (straight), -0.037 (turn), -0.064 px (handheld); sigma at its 0.02 floor
-    assert np.abs(offsets).max() <= 0.1
+    applied = np.array([r.stats['disparity_offset_applied_px'] for r in runs[name].results])
+    # measured: the estimate within -0.056 (straight), -0.099 (turn), -0.113 px (handheld), all inside
+    # the 0.15 px dead zone, so nothing is applied; sigma at its 0.02 floor
+    assert np.abs(offsets).max() <= 0.14
+    assert not applied.any()
     assert runs[name].results[-1].stats['disparity_offset_sigma_px'] == pytest.approx(0.02)
 
 
@@ -473,11 +476,11 @@ def test_calibration_change_mid_stream(fault_seq):
     est = cam_poses(odo, res)
     gt = np.stack([f.T_world_cam for f in frames])
     # re-initialised at the current pose: that frame's own motion (0.1 m) is not counted
-    assert steps_m(est)[14] < 0.005
+    assert abs(steps_m(est)[14] - steps_m(gt)[14]) < 0.005  # the motion model carries the change frame
     assert steps_m(est)[15:].max() < 0.12
     t_err, r_err = pose_error(inv_pose(est[15]) @ est[-1], inv_pose(gt[15]) @ gt[-1])
     assert t_err < 0.007 and r_err < 0.18  # measured 3.6 mm, 0.09 deg
-    assert pose_error(relative(est)[-1], relative(gt)[-1])[0] < 0.12  # measured 0.100 m (the lost step)
+    assert pose_error(relative(est)[-1], relative(gt)[-1])[0] < 0.03  # the whole run
 
 
 def test_parameter_validation():

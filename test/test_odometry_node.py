@@ -449,7 +449,9 @@ NON_DEFAULT = {
         refine_iterations=8, essential_method='ransac', essential_threshold_px=0.75,
         essential_min_parallax_px=2.0, max_essential_pnp_deg=2.0, estimate_disparity_offset=False,
         disparity_offset_prior_px=0.3, disparity_offset_frame_sigma_px=0.2,
-        disparity_offset_min_sigma_px=0.05, disparity_offset_limit_px=2.0, min_inliers_ok=50,
+        disparity_offset_min_sigma_px=0.05, disparity_offset_limit_px=2.0,
+        disparity_offset_dead_zone_px=0.2, disparity_offset_min_forward=0.5, max_motion_sigma_m=0.01,
+        max_motion_sigma_ratio=0.05, min_inliers_ok=50,
         min_inliers_lost=15, recover_frames=3, keyframe_min_tracked_ratio=0.5, keyframe_parallax_px=40.0,
         keyframe_max_distance_m=2.0, keyframe_max_rotation_deg=10.0, keyframe_max_interval_s=2.0,
         pixel_sigma_px=0.7, motion_model_sigma_m=0.3, motion_model_sigma_rad=0.03,
@@ -788,8 +790,8 @@ def test_missing_right_images_drop_those_pairs_only(base_frames, tmp_path):
 
 def test_camera_info_change_reinitialises_and_continues(base_frames, tmp_path, capfd):
     # from frame 25 on the camera sends 256x192 images (fx 179.2) of the same trajectory with
-    # their camera_info: re-initialised at the current pose (logged; the pose holds for that one
-    # frame, a step of 0 m where the truth moves 0.1 m), RECOVERING for recover_frames, then OK;
+    # their camera_info: re-initialised where the motion model puts that frame (logged),
+    # RECOVERING for recover_frames, then OK;
     # the motion after the change matches the truth (error from frame 25 on, bound 3 cm, measured
     # in the print), features/image follows the new size
     small = render(dataclasses.replace(FAULT, width=256, height=192), range(25, FAULT.frames))
@@ -802,7 +804,8 @@ def test_camera_info_change_reinitialises_and_continues(base_frames, tmp_path, c
     assert run.last['losses'] == '0' and run.last['resets'] == '0' and run.last['calibration'] == 'OK'
     sizes = [(m.width, m.height) for _, m in run.out['/stereo/features/image']]
     assert sizes == [(320, 240)] * 25 + [(256, 192)] * 25
-    assert steps_m(run.T)[24] <= 1e-9  # held at the change (documented: re-initialised at the current pose)
+    # the change frame is carried by the motion model (documented), within 1 cm of the true 0.1 m step
+    assert abs(steps_m(run.T)[24] - steps_m(gt_of(run, gt))[24]) <= 0.01
     assert_no_jump(run, gt)
     tail = errors_from_start(run.T[25:], gt_of(run, gt)[25:])
     print(

@@ -147,8 +147,9 @@ def detect(gray: npt.NDArray[np.uint8], existing_uv: F32, params: FeatureParams)
     """
     h, w = gray.shape[:2]
     n_cells = params.grid_cols * params.grid_rows
-    share = -(-params.max_features // n_cells)  # ceil
+    share, extra = divmod(params.max_features, n_cells)
     need = np.full(n_cells, share, np.intp)
+    need[:extra] += 1  # the shares add up to max_features exactly
     if len(existing_uv):
         need -= np.bincount(_cells(existing_uv, w, h, params), minlength=n_cells)
     if need.max() <= 0:

@@ -145,6 +145,22 @@ class OdometryParams:
         low=0.0001,
         high=100.0,
     )
+    disparity_offset_dead_zone_px: float = spec(
+        0.15,
+        'the offset estimate corrects the depths only while it is larger than this (px): smaller values '
+        "are within the estimator's own scene-dependent bias (up to 0.11 px measured on synthetic "
+        'corridors whose rig is exact)',
+        low=0.0,
+        high=100.0,
+    )
+    disparity_offset_min_forward: float = spec(
+        0.7,
+        'the offset is estimated only from motions at least this much along the optical axis (share of '
+        'the translation): sideways past a wall the offset and the scale are confounded (measured: a '
+        'synthetic camera sliding along a corridor wall drifted the estimate to -0.3 px)',
+        low=0.0,
+        high=1.0,
+    )
     disparity_offset_limit_px: float = spec(
         3.0, 'largest disparity offset the estimate may reach (px)', low=0.0, high=100.0
     )
@@ -176,6 +192,16 @@ class OdometryParams:
     keyframe_max_interval_s: float = spec(1.0, 'new keyframe at least this often (s)', low=0.0, high=1e6)
     pixel_sigma_px: float = spec(
         0.5, 'smallest pixel noise assumed for the motion covariance (px)', low=0.01, high=10.0
+    )
+    max_motion_sigma_m: float = spec(
+        0.005,
+        'a metric motion whose translation standard deviation exceeds this plus max_motion_sigma_ratio '
+        'times the predicted step is degenerate (features on edges only): the motion model is used (m)',
+        low=0.0,
+        high=100.0,
+    )
+    max_motion_sigma_ratio: float = spec(
+        0.02, 'see max_motion_sigma_m (share of the predicted step since the keyframe)', low=0.0, high=10.0
     )
     motion_model_sigma_m: float = spec(
         0.5,
@@ -335,6 +361,9 @@ class StereoOdometry:
         self.losses = 0
         self.frames_rejected = 0  # PnP motion rejected: the essential matrix disagreed and had more support
         self.essential_rejected = 0  # essential pose dropped: it disagreed with a better supported PnP motion
+        self.frames_degenerate = (
+            0  # motion estimated but its translation too uncertain: the motion model used
+        )
         self._prev_stamp: int | None = None
         self._velocity: F64 | None = None  # camera twist: rotation vector rad/s, translation m/s (prev frame)
         self._T_odom_cam = self.T_base_cam.copy()
@@ -371,13 +400,14 @@ class StereoOdometry:
             p.disparity_offset_min_sigma_px,
             p.disparity_offset_limit_px,
             1.0 / p.disparity_offset_frame_sigma_px**2,
+            p.disparity_offset_dead_zone_px,
         )
 
     def _apply_offset(self) -> None:
-        """The calibration used from here on: ``delta_cx`` corrected by the estimated disparity offset."""
+        """The calibration used from here on: ``delta_cx`` corrected by the applied disparity offset."""
         assert self.calibration is not None
         self.cam = dataclasses.replace(
-            self.calibration, delta_cx=self.calibration.delta_cx + self.offset.value_px
+            self.calibration, delta_cx=self.calibration.delta_cx + self.offset.applied_px
         )
 
     def rig(self) -> StereoRig:
@@ -411,7 +441,12 @@ class StereoOdometry:
             self.reset()
             self._start_over(reset=True)
         elif self.calibration is not None and cam != self.calibration:
-            event = 'calibration changed: tracks dropped, re-initialised at the current pose'
+            event = (
+                'calibration changed: tracks dropped, re-initialised where the motion model puts this frame'
+            )
+            dt_s = (stamp_ns - self._prev_stamp) * 1e-9 if self._prev_stamp is not None else 0.0
+            self._T_odom_cam = self._T_odom_cam @ self._predict(dt_s)
+            self._cov = self._cov + self._motion_model_cov()
             self._start_over(reset=True)
             self.offset = self._new_offset()
         self.calibration = cam
@@ -456,6 +491,14 @@ class StereoOdometry:
         times['essential_ms'] = (time.perf_counter() - t0) * 1e3
         # tracking state and the motion since the keyframe (camera frame)
         lost = not first and n_inl < p.min_inliers_lost
+        degenerate = False  # a motion whose translation the features do not pin down (edges only)
+        if motion is not None and not lost and not rejected:
+            sigma_t = float(np.sqrt(np.linalg.eigvalsh(motion[1][3:, 3:]).max()))
+            stats['motion_sigma_m'] = sigma_t
+            step_m = float(np.linalg.norm((self._T_kf_prev @ T_prev_cur_pred)[:3, 3]))
+            if sigma_t > p.max_motion_sigma_m + p.max_motion_sigma_ratio * step_m:
+                degenerate = True
+                self.frames_degenerate += 1
         if first:
             state = TrackingState.RECOVERING if self._recovering else TrackingState.OK
             T_kf_cur, cov_kf_cur = np.eye(4), np.zeros((6, 6))
@@ -464,12 +507,12 @@ class StereoOdometry:
             state = TrackingState.FEW_FEATURES
             T_kf_cur = self._T_kf_prev @ essential
             cov_kf_cur = (self._cov_kf_prev + ess_cov) * p.degraded_covariance_factor
-        elif lost or motion is None:
+        elif lost or motion is None or degenerate:
             state = TrackingState.LOST if lost else TrackingState.FEW_FEATURES
+            if degenerate and self._recovering:
+                state = TrackingState.RECOVERING
             T_kf_cur = self._T_kf_prev @ T_prev_cur_pred
-            cov_kf_cur = self._cov_kf_prev + np.diag(
-                [p.motion_model_sigma_rad**2] * 3 + [p.motion_model_sigma_m**2] * 3
-            )
+            cov_kf_cur = self._cov_kf_prev + self._motion_model_cov()
             if lost:
                 self.losses += 1
                 event = event or (
@@ -493,7 +536,7 @@ class StereoOdometry:
         self._T_odom_cam = self._kf_T_odom_cam @ T_kf_cur
         A = adjoint(inv_pose(T_kf_cur))
         self._cov = A @ self._kf_cov @ A.T + cov_kf_cur
-        if dt_s > 0 and not (lost or rejected or motion is None):
+        if dt_s > 0 and not (lost or rejected or degenerate or motion is None):
             self._velocity = np.concatenate([log_so3(T_prev_cur[:3, :3]), T_prev_cur[:3, 3]]) / dt_s
         inlier_ids = tr.ids[tr.in_keyframe & np.isfinite(tr.uv_prev).all(axis=1)] if not first else tr.ids[:0]
         # keyframe
@@ -514,6 +557,7 @@ class StereoOdometry:
         stats['features'] = len(tr)
         stats['keyframes'] = self._next_keyframe
         stats['disparity_offset_px'] = self.offset.value_px
+        stats['disparity_offset_applied_px'] = self.offset.applied_px
         stats['disparity_offset_sigma_px'] = self.offset.sigma_px
         times['total_ms'] = (time.perf_counter() - t_start) * 1e3
         T_odom_base = self.T_odom_base
@@ -537,6 +581,11 @@ class StereoOdometry:
         )
 
     # ------------------------------------------------------------------ stages
+    def _motion_model_cov(self) -> F64:
+        """Covariance (GTSAM order) one frame of the constant-velocity model adds."""
+        p = self.params
+        return np.diag([p.motion_model_sigma_rad**2] * 3 + [p.motion_model_sigma_m**2] * 3)
+
     def _predict(self, dt_s: float) -> F64:
         """``T_prev_cur`` of the camera predicted by the constant-velocity model over dt_s."""
         if self._velocity is None or dt_s <= 0 or dt_s > self.params.max_prediction_gap_s:
@@ -575,7 +624,11 @@ class StereoOdometry:
         tr.keep(ok)
 
     def _stereo(
-        self, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8], uv: F32, guess: F32 | None,
+        self,
+        left: npt.NDArray[np.uint8],
+        right: npt.NDArray[np.uint8],
+        uv: F32,
+        guess: F32 | None,
         check_rig: bool = False,
     ) -> tuple[F64, F64, epipolar.RigCheck | None]:
         """Obs (N, 3) and X (N, 3) of features uv (NaN without a valid match), and the rig check."""
@@ -606,12 +659,14 @@ class StereoOdometry:
         if found is None:
             return None
 
-        def refine(T: F64, rows: npt.NDArray[np.intp], iterations: int, offset: bool = False) -> StereoMotion:
+        def refine(
+            T: F64, rows: npt.NDArray[np.intp], iterations: int, with_cam: Pinhole = cam, offset: bool = False
+        ) -> StereoMotion:
             return refine_stereo(
                 T,
                 tr.kf_obs[rows],
                 tr.obs[rows],
-                cam,
+                with_cam,
                 huber_px=p.refine_huber_px,
                 inlier_px=p.refine_inlier_px,
                 iterations=iterations,
@@ -624,9 +679,17 @@ class StereoOdometry:
         rows = idx[refine(first.T_ref_cur, idx, 0).inliers]
         if len(rows) < 6:
             return None
-        final = refine(first.T_ref_cur, rows, p.refine_iterations, offset=p.estimate_disparity_offset)
-        if p.estimate_disparity_offset:
-            self.offset.update(final.offset_px, final.offset_information)
+        final = refine(first.T_ref_cur, rows, p.refine_iterations)
+        t = final.T_ref_cur[:3, 3]
+        along_axis = abs(float(t[2])) / max(float(np.linalg.norm(t)), 1e-12)
+        if p.estimate_disparity_offset and along_axis >= p.disparity_offset_min_forward:
+            # the estimate is updated around its own value (which may still be inside the dead zone)
+            assert self.calibration is not None
+            estimating = dataclasses.replace(
+                self.calibration, delta_cx=self.calibration.delta_cx + self.offset.value_px
+            )
+            est = refine(final.T_ref_cur, rows[final.inliers], 3, estimating, offset=True)
+            self.offset.update(est.offset_px, est.offset_information)
             self._apply_offset()
         inl = np.zeros(len(tr), bool)
         inl[rows[final.inliers]] = True
