@@ -113,8 +113,9 @@ class OdometryNodeParams:
         0.0, 'the same, yaw about z (deg; positive looks left)', low=-180.0, high=180.0, read_only=True
     )
     path_max_poses: int = spec(
-        10000,
-        'poses kept in path, keyframes and path_optimized (oldest dropped)',
+        1000,
+        'poses kept in path, keyframes and path_optimized (oldest dropped); each frame republishes the '
+        'whole path: serialising it cost 3.6 ms at 1000 poses and 36-60 ms at 10000 (bench odometry)',
         low=1,
         high=1_000_000,
         step=1,
