@@ -40,6 +40,7 @@ from rosbags.rosbag2 import ReaderError as Reader2Error
 from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, TypesysError, get_types_from_msg, get_typestore
 
+from mvg_ros.bag.fastwrite import PieceWriter, canonical_pieces
 from mvg_ros.errors import BagError
 
 __all__ = [
@@ -205,7 +206,9 @@ class BagWriter:
                 target = self._tmpdir / self.path.name
         except OSError as exc:  # a read-only or full file system, a parent that is a file, ...
             raise BagError(f'{self.path}: cannot create bag: {exc.strerror or exc}') from exc
-        self._writer = Writer(target, version=Writer.VERSION_LATEST, storage_plugin=_STORAGES[self.storage])
+        self._writer = PieceWriter(
+            target, version=Writer.VERSION_LATEST, storage_plugin=_STORAGES[self.storage]
+        )
         if self.compress:
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         existed = target.exists()
@@ -241,14 +244,15 @@ class BagWriter:
 
         The bytes are stored in canonical form: rclpy's serializer leaves CDR alignment padding
         uninitialised (it differs from run to run), so every message is re-serialised with
-        rosbags, which writes padding as zeros. Equal messages thus give equal bags.
+        rosbags, which writes padding as zeros. Equal messages thus give equal bags. Big arrays
+        are not copied for that (:func:`mvg_ros.bag.fastwrite.canonical_pieces`: the same bytes).
         """
         with self._lock:  # subscription callbacks of a multi-threaded executor may record at once
             if self._writer is None:
                 raise BagError(f'{self.path}: bag is not open for writing (topic {topic})')
             conn = self._connection(topic, msgtype)
             try:
-                canonical = TYPESTORE.serialize_cdr(TYPESTORE.deserialize_cdr(bytes(data), msgtype), msgtype)
+                canonical = canonical_pieces(TYPESTORE, data, msgtype)
             except (SerdeError, ValueError, IndexError, struct.error) as exc:
                 raise BagError(f'{self.path}: topic {topic}: bytes are not a valid {msgtype}: {exc}') from exc
             try:
