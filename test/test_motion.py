@@ -226,8 +226,9 @@ def test_offset_information_without_translation_is_zero():
 @pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
-    reason='the offset prior acts as prior / sigma_residual^2: with a prior equal to the frame information '
-    '(2778 /px^2, free estimate 0.238 px) the result is 0.066 px instead of 0.119 px',
+    reason='the offset prior is scaled by the residual variance of each Gauss-Newton iteration, which the '
+    'prior itself raises: with a prior equal to the frame information (1354 /px^2, free estimate 0.238 px) '
+    'the result is 0.085 px instead of 0.119 px (it was 0.066 before the prior was put in those units)',
 )
 def test_offset_prior_combines_by_information():
     true_cam = dataclasses.replace(CAM, delta_cx=OFFSET_PX)
