@@ -30,8 +30,9 @@ from __future__ import annotations
 
 import dataclasses
 import struct
-from collections import defaultdict
-from collections.abc import Sequence
+import threading
+from collections import defaultdict, deque
+from collections.abc import Callable, Sequence
 from io import BytesIO
 from typing import Any
 
@@ -40,7 +41,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk, write_string, write_uint32, write_uint64
 from rosbags.serde import SerdeError
 
-__all__ = ['BIG_BYTES', 'Pieces', 'canonical_pieces', 'join', 'PieceMcapWriter', 'PieceWriter']
+__all__ = ['BIG_BYTES', 'Pieces', 'canonical_pieces', 'join', 'PieceMcapWriter', 'PieceWriter', 'WriteBehind']
 
 #: arrays of at least this many bytes are spliced from the input instead of re-serialised
 BIG_BYTES = 1 << 16
@@ -259,3 +260,79 @@ class PieceWriter(Writer):
             data = b''.join(data)
         super().write(connection, timestamp, data)
 
+
+
+class WriteBehind:
+    """One thread that runs queued writes in order while the caller goes on (at most ``limit`` bytes queued).
+
+    Used by :class:`mvg_ros.bag.io.BagWriter` for MCAP recordings: the file write (a kernel copy into
+    the page cache, ~1-3 ms per MB on this kind of machine) overlaps the graph's work. The order of
+    the writes, hence the file, is that of :meth:`put`. The first write that raises stops the thread;
+    :attr:`error` holds it (with :attr:`failed_label`) and everything still queued is dropped.
+    """
+
+    def __init__(self, limit_bytes: int = 256 << 20) -> None:
+        self.limit_bytes = limit_bytes
+        self.error: BaseException | None = None
+        self.failed_label = ''
+        self.done = 0  # writes completed
+        self._cond = threading.Condition()
+        self._queue: deque[tuple[Callable[[], None], int, str]] = deque()
+        self._bytes = 0
+        self._busy = False
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name='mvg_ros bag writer', daemon=True)
+        self._thread.start()
+
+    def put(self, write: Callable[[], None], nbytes: int, label: str = '') -> bool:
+        """Queue one write (waits while more than ``limit_bytes`` are queued); False if a write failed."""
+        with self._cond:
+            while self._bytes > self.limit_bytes and self.error is None:
+                self._cond.wait()
+            if self.error is not None:
+                return False
+            self._queue.append((write, nbytes, label))
+            self._bytes += nbytes
+            self._cond.notify_all()
+            return True
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._queue and not self._stopping:
+                    self._cond.wait()
+                if not self._queue:
+                    return
+                write, nbytes, label = self._queue.popleft()
+                self._busy = True
+            try:
+                write()
+            except BaseException as exc:  # reported to the caller by BagWriter (OSError: a full disk, ...)
+                with self._cond:
+                    self.error, self.failed_label = exc, label
+                    self._queue.clear()
+                    self._bytes = 0
+                    self._busy = False
+                    self._cond.notify_all()
+                return
+            with self._cond:
+                self.done += 1
+                self._bytes -= nbytes
+                self._busy = False
+                self._cond.notify_all()
+
+    def flush(self) -> None:
+        """Wait until every queued write has run (or one failed)."""
+        with self._cond:
+            while (self._queue or self._busy) and self.error is None:
+                self._cond.wait()
+
+    def stop(self, drop: bool = False) -> None:
+        """Finish the queued writes (``drop``: only the one running) and end the thread."""
+        with self._cond:
+            if drop:
+                self._queue.clear()
+                self._bytes = 0
+            self._stopping = True
+            self._cond.notify_all()
+        self._thread.join()

@@ -40,7 +40,7 @@ from rosbags.rosbag2 import ReaderError as Reader2Error
 from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, TypesysError, get_types_from_msg, get_typestore
 
-from mvg_ros.bag.fastwrite import PieceWriter, canonical_pieces
+from mvg_ros.bag.fastwrite import PieceWriter, WriteBehind, canonical_pieces
 from mvg_ros.errors import BagError
 
 __all__ = [
@@ -150,6 +150,9 @@ class BagWriter:
     ``overwrite=True`` replaces an existing rosbag2 directory at ``path`` (one holding
     ``metadata.yaml``); otherwise an existing path is an error. ``compress=True`` turns on zstd
     chunk compression (MCAP storage; rosbag2's storage-level compression, deterministic).
+    ``background=True`` (MCAP): the file writes run on a writer thread, in order, while the caller
+    goes on (:class:`mvg_ros.bag.fastwrite.WriteBehind`, at most 256 MB queued); a failed write
+    (full disk) is raised by the next :meth:`write_raw` or by :meth:`close`. The file is the same.
     """
 
     def __init__(
@@ -159,6 +162,7 @@ class BagWriter:
         keep_partial: bool = True,
         overwrite: bool = False,
         compress: bool = False,
+        background: bool = True,
     ) -> None:
         if storage not in _STORAGES:
             raise BagError(f'{path}: storage {storage!r} not supported; accepted: {", ".join(_STORAGES)}')
@@ -167,6 +171,8 @@ class BagWriter:
         self.keep_partial = keep_partial
         self.overwrite = overwrite
         self.compress = compress
+        self.background = background and storage == 'mcap'  # sqlite3 connections stay in their thread
+        self._behind: WriteBehind | None = None
         self.counts: dict[str, int] = {}
         self._writer: Writer | None = None
         self._tmpdir: Path | None = None
@@ -220,6 +226,8 @@ class BagWriter:
                 shutil.rmtree(target, ignore_errors=True)
             self._remove_tmp()
             raise BagError(f'{self.path}: cannot create bag: {exc}') from exc
+        if self.background:
+            self._behind = WriteBehind()
 
     def _connection(self, topic: str, msgtype: str) -> Connection:
         conn = self._connections.get(topic)
@@ -230,6 +238,9 @@ class BagWriter:
         assert self._writer is not None
         if msgtype not in TYPESTORE.fielddefs:
             raise BagError(f'{self.path}: unknown message type {msgtype!r} for topic {topic}')
+        if self._behind is not None:  # its schema and channel records follow the messages queued so far
+            self._behind.flush()
+            self._check_behind()
         conn = self._writer.add_connection(topic, msgtype, typestore=TYPESTORE)
         self._connections[topic] = conn
         self.counts[topic] = 0
@@ -248,6 +259,7 @@ class BagWriter:
         are not copied for that (:func:`mvg_ros.bag.fastwrite.canonical_pieces`: the same bytes).
         """
         with self._lock:  # subscription callbacks of a multi-threaded executor may record at once
+            self._check_behind()
             if self._writer is None:
                 raise BagError(f'{self.path}: bag is not open for writing (topic {topic})')
             conn = self._connection(topic, msgtype)
@@ -255,29 +267,65 @@ class BagWriter:
                 canonical = canonical_pieces(TYPESTORE, data, msgtype)
             except (SerdeError, ValueError, IndexError, struct.error) as exc:
                 raise BagError(f'{self.path}: topic {topic}: bytes are not a valid {msgtype}: {exc}') from exc
-            try:
-                self._writer.write(conn, int(stamp_ns), canonical)
-            except OSError as exc:  # e.g. ENOSPC: keep what is on disk, refuse further writes
-                self._failed = exc
-                self._writer_failed = self._writer
-                self._writer = None
-                written = sum(self.counts.values())
-                raise BagWriteError(
-                    f'{self.path}: cannot write (topic {topic}, after {written} messages): '
-                    f'{exc.strerror or exc}; the messages written before stay on disk: recover them with '
-                    f'`mvg-ros repair {self.path} REPAIRED_BAG`'
-                ) from exc
+            writer, stamp = self._writer, int(stamp_ns)
+            if self._behind is not None:
+                if not self._behind.put(lambda: writer.write(conn, stamp, canonical), len(data), topic):
+                    self._check_behind()
+            else:
+                try:
+                    writer.write(conn, stamp, canonical)
+                except OSError as exc:  # e.g. ENOSPC: keep what is on disk, refuse further writes
+                    raise self._write_failed(exc, topic, sum(self.counts.values())) from exc
             self.counts[topic] += 1
 
+    def _write_failed(self, exc: OSError, topic: str, written: int) -> BagWriteError:
+        """Stop writing after a failed write; the error to raise (names the topic and how far it got)."""
+        self._failed = exc
+        self._writer_failed = self._writer
+        self._writer = None
+        return BagWriteError(
+            f'{self.path}: cannot write (topic {topic}, after {written} messages): '
+            f'{exc.strerror or exc}; the messages written before stay on disk: recover them with '
+            f'`mvg-ros repair {self.path} REPAIRED_BAG`'
+        )
+
+    def _check_behind(self) -> None:
+        """Raise the writer thread's failure (once): BagWriteError for an OSError, else the exception."""
+        behind = self._behind
+        if behind is None or behind.error is None:
+            return
+        self._behind = None
+        behind.stop()
+        exc = behind.error
+        if isinstance(exc, OSError):
+            raise self._write_failed(exc, behind.failed_label, behind.done) from exc
+        self._writer_failed, self._writer = self._writer, None
+        raise exc
+
     def close(self) -> None:
-        """Finish the bag (metadata + index) and move it into place if it was staged."""
+        """Finish the bag (metadata + index) and move it into place if it was staged.
+
+        Raises BagWriteError if a queued write failed and no write_raw has reported it yet.
+        """
+        pending: BaseException | None = None  # the writer thread's failure, not reported yet
         with self._lock:
+            if self._behind is not None:
+                self._behind.flush()
+                try:
+                    self._check_behind()
+                except BaseException as exc:  # raised below, after closing the file
+                    pending = exc
+                else:
+                    self._behind.stop()
+                    self._behind = None
             writer, self._writer = self._writer, None
         if writer is None:
             failed, self._writer_failed = self._writer_failed, None
             if failed is not None:  # a write failed: close the file, keep what is on disk
                 with contextlib.suppress(WriterError, OSError):
                     failed.close()
+            if pending is not None:
+                raise pending
             return
         try:
             writer.close()
@@ -298,6 +346,9 @@ class BagWriter:
     def abort(self) -> None:
         """Drop the output; nothing is kept (``__exit__`` calls it on error if keep_partial=False)."""
         with self._lock:
+            behind, self._behind = self._behind, None
+            if behind is not None:
+                behind.stop(drop=True)
             writer, self._writer = self._writer, None
         if writer is None:
             writer, self._writer_failed = self._writer_failed, None
