@@ -988,7 +988,8 @@ def play_live(
                 end = time.monotonic() + linger_s
                 settle = end + max(2.0, linger_s)
                 while time.monotonic() < end or (
-                    time.monotonic() < settle and not _balanced(summary.messages_in, statuses, in_process)
+                    time.monotonic() < settle
+                    and not _balanced(summary.messages_in, statuses, in_process, writer.counts, recorder.subs)
                 ):
                     time.sleep(0.1)
                     last_ns += round(0.1 * rate * 1e9)
@@ -1035,10 +1036,23 @@ def _node_flow(node: Any) -> Any:
     return flow_of(status()) if callable(status) else None
 
 
-def _balanced(sent: Mapping[str, int], statuses: Any, in_process: Sequence[Any]) -> bool:
-    """True when every node that counts has received everything the player sent it."""
+def _balanced(
+    sent: Mapping[str, int],
+    statuses: Any,
+    in_process: Sequence[Any],
+    recorded: Mapping[str, int],
+    recording: Iterable[str],
+) -> bool:
+    """True when nothing counted is still in flight.
+
+    Every node that counts has received all the player sent it, and the recorder all they
+    published on the topics it records.
+    """
     flows = [f for f in [_node_flow(n) for n in in_process] if f is not None] + statuses.flows()
-    return all(n >= sent[t] for f in flows for t, n in f.received.items() if t in sent)
+    recording = set(recording)
+    inputs = all(n >= sent[t] for f in flows for t, n in f.received.items() if t in sent)
+    outputs = all(recorded.get(t, 0) >= n for f in flows for t, n in f.published.items() if t in recording)
+    return inputs and outputs
 
 
 def _player_status(
