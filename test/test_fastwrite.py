@@ -15,7 +15,7 @@ from rosbags.typesys import get_types_from_msg, get_typestore
 from sensor_msgs.msg import Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
-from mvg_ros.bag.fastwrite import BIG_BYTES, PieceWriter, canonical_pieces, join
+from mvg_ros.bag.fastwrite import BIG_BYTES, DirectFile, PieceWriter, canonical_pieces, join
 from mvg_ros.bag.io import TYPESTORE, BagWriter, read_messages
 from mvg_ros.ros import convert
 
@@ -153,3 +153,44 @@ def test_bag_writer_records_what_it_was_given(tmp_path):
     assert got[0].data == plain(data, 'sensor_msgs/msg/PointCloud2')
     assert got[1].data == plain(image, 'sensor_msgs/msg/Image')
     assert isinstance(Image(), Image)
+
+
+def test_direct_file_writes_exactly_the_bytes_given(tmp_path):
+    path = tmp_path / 'f.bin'
+    path.write_bytes(b'HEAD')
+    direct = DirectFile.open(path, b'HEAD')
+    if direct is None:
+        pytest.skip(f'{tmp_path}: no O_DIRECT on this file system')
+    rng = np.random.default_rng(3)
+    want = bytearray(b'HEAD')
+    for size in (1, 4095, 4096, 7, 20 << 20, 3, 1 << 20, 12345):  # across blocks and the staging buffer
+        piece = rng.integers(0, 256, size, dtype=np.uint8).tobytes()
+        direct.write(memoryview(piece))
+        want += piece
+        assert direct.tell() == len(want)
+        if size == 7:  # a flush mid-file: the tail block is padded on disk, then rewritten
+            direct.flush()
+            on_disk = path.read_bytes()
+            assert on_disk[: len(want)] == want and set(on_disk[len(want):]) <= {0}
+            assert len(on_disk) % DirectFile.BLOCK == 0
+    direct.close()
+    assert path.read_bytes() == want
+
+
+def test_write_behind_failure_is_raised_by_close(tmp_path, monkeypatch):
+    """A queued write that fails (full disk) and no later write_raw: close raises BagWriteError."""
+    from mvg_ros.bag.io import BagWriteError
+
+    writer = BagWriter(tmp_path / 'b')
+    writer.open()
+    data = serialize_message(convert.array_to_image(np.ones((5, 7), np.uint8), 'mono8', 3, 'c'))
+    writer.write_raw('/image', 'sensor_msgs/msg/Image', data, 1)
+    writer._behind.flush()  # the first message is on disk
+
+    def full(*args):
+        raise OSError(28, 'No space left on device')
+
+    monkeypatch.setattr(PieceWriter, 'write', full)
+    writer.write_raw('/image', 'sensor_msgs/msg/Image', data, 2)
+    with pytest.raises(BagWriteError, match=r'topic /image, after 1 messages\): No space left on device'):
+        writer.close()

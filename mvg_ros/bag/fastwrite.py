@@ -29,11 +29,14 @@ nodes publish, and the recordings of the runner keep their sha1.
 from __future__ import annotations
 
 import dataclasses
+import mmap
+import os
 import struct
 import threading
 from collections import defaultdict, deque
 from collections.abc import Callable, Sequence
 from io import BytesIO
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -41,12 +44,24 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk, write_string, write_uint32, write_uint64
 from rosbags.serde import SerdeError
 
-__all__ = ['BIG_BYTES', 'Pieces', 'canonical_pieces', 'join', 'PieceMcapWriter', 'PieceWriter', 'WriteBehind']
+__all__ = [
+    'BIG_BYTES',
+    'DIRECT_IO',
+    'DirectFile',
+    'PieceMcapWriter',
+    'PieceWriter',
+    'Pieces',
+    'WriteBehind',
+    'canonical_pieces',
+    'join',
+]
 
 #: arrays of at least this many bytes are spliced from the input instead of re-serialised
 BIG_BYTES = 1 << 16
 _CHUNK_BYTES = 2**20  # rosbags closes a chunk once it holds more than this (kept: same bytes)
 _MESSAGE_OP = b'\x05'
+#: write recordings with O_DIRECT where possible (MVG_ROS_DIRECT_IO=0: buffered, as rosbags does)
+DIRECT_IO = os.environ.get('MVG_ROS_DIRECT_IO', '1') != '0'
 
 Pieces = tuple[Any, ...]  # bytes-like pieces whose concatenation is one CDR message
 
@@ -177,12 +192,114 @@ class _ChunkBuffer:
         return self.pieces
 
 
+class DirectFile:
+    """A write-only file with O_DIRECT (no page cache), through a page-aligned staging buffer.
+
+    On this kind of virtual machine a buffered write of a big recording costs 1-3 s of kernel CPU
+    per GB (page-cache pages allocated and filled); O_DIRECT writes the same bytes for ~0.1 s of
+    CPU (plus the copy into the staging buffer) at the disk's speed. Only whole 4 KiB blocks can be
+    written: :meth:`flush` writes the tail block padded with zeros and keeps it to rewrite it with
+    what follows, :meth:`close` cuts the file to its real size. So after a crash the file may end
+    in up to 4 KiB of zeros after its last flushed record (``mvg-ros repair`` drops them).
+    """
+
+    BLOCK = 4096
+
+    def __init__(self, fd: int, head: bytes, staging_bytes: int = 16 << 20) -> None:
+        self._fd = fd
+        self._buf = mmap.mmap(-1, staging_bytes)
+        self._view = memoryview(self._buf)
+        self._fill = 0  # bytes in the staging buffer
+        self._file_pos = 0  # file offset of the staging buffer's first byte (block aligned)
+        self._size = 0  # logical size
+        self.write(head)
+
+    @classmethod
+    def open(cls, path: Path, head: bytes) -> DirectFile | None:
+        """``path`` (already holding ``head``) reopened with O_DIRECT; None where that is not possible."""
+        flag = getattr(os, 'O_DIRECT', 0)
+        if not flag:
+            return None
+        try:
+            fd = os.open(path, os.O_WRONLY | flag)
+        except OSError:  # e.g. tmpfs: no O_DIRECT
+            return None
+        try:
+            return cls(fd, head)
+        except BaseException:
+            os.close(fd)
+            raise
+
+    def write(self, data: Any) -> int:
+        """Append ``data`` (any bytes-like); whole staging buffers go to the file as they fill."""
+        src = memoryview(data).cast('B')
+        n, off = len(src), 0
+        while off < n:
+            k = min(n - off, len(self._view) - self._fill)
+            self._view[self._fill:self._fill + k] = src[off:off + k]
+            self._fill += k
+            off += k
+            if self._fill == len(self._view):
+                self._write_out(self._fill)
+                self._file_pos += self._fill
+                self._fill = 0
+        self._size += n
+        return n
+
+    def _write_out(self, nbytes: int) -> None:
+        done = 0
+        while done < nbytes:
+            done += os.pwrite(self._fd, self._view[done:nbytes], self._file_pos + done)
+
+    def flush(self) -> None:
+        """Put everything written so far on disk (the last block padded with zeros, kept to be rewritten)."""
+        if not self._fill:
+            return
+        whole = self._fill // self.BLOCK * self.BLOCK
+        padded = -(-self._fill // self.BLOCK) * self.BLOCK
+        tail = self._fill - whole
+        self._view[self._fill:padded] = bytes(padded - self._fill)
+        self._write_out(padded)
+        if whole:  # keep only the partial block, at the start of the buffer
+            self._view[:tail] = self._view[whole:self._fill]
+            self._file_pos += whole
+            self._fill = tail
+
+    def tell(self) -> int:
+        """Bytes written (the file's size once closed)."""
+        return self._size
+
+    def close(self) -> None:
+        """Flush, cut the padding, close."""
+        if self._fd < 0:
+            return
+        try:
+            self.flush()
+            os.ftruncate(self._fd, self._size)
+        finally:
+            os.close(self._fd)
+            self._fd = -1
+            self._view.release()
+            self._buf.close()
+
+
 class PieceMcapWriter(McapWriter):
-    """rosbags' MCAP storage writer (same bytes) that writes messages given as pieces without copying."""
+    """rosbags' MCAP storage writer (same bytes) that writes messages given as pieces without copying.
+
+    The file is written with O_DIRECT where the file system allows it (:class:`DirectFile`), and
+    flushed after every chunk (its records and message indexes), so a crash loses at most the
+    chunk being gathered, as with rosbags' writer.
+    """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.chunk = PendingChunk(2**63 - 1, 0, _ChunkBuffer(), defaultdict(list))  # type: ignore[arg-type]
+        if DIRECT_IO:
+            self.bio.flush()
+            direct = DirectFile.open(self.path, self.path.read_bytes())
+            if direct is not None:
+                self.bio.close()
+                self.bio = direct  # type: ignore[assignment]
 
     def write(self, connection: Any, timestamp: int, data: Any) -> None:
         """Write one message (bytes, memoryview or :data:`Pieces`), as McapWriter.write does."""
@@ -246,6 +363,7 @@ class PieceMcapWriter(McapWriter):
         write_uint64(rec_io, size)
         self.chunks.append(rec_io)
         self.chunk = PendingChunk(2**63 - 1, 0, _ChunkBuffer(), defaultdict(list))  # type: ignore[arg-type]
+        self.bio.flush()
 
 
 
