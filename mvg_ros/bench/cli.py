@@ -15,6 +15,8 @@ BENCHES = {
     'stereo': 'disparity node (real messages and sync) against raw OpenCV on the same frames',
     'batch': 'the same small corpus through mvg-ros batch on 1 and on 2 Dask workers (speed-up)',
     'backend': 'smart-stereo fixed-lag backend update per keyframe against plain LM on the same window',
+    'graph': 'KITTI-size frames through stereo_node (with clouds), odometry and backend: per-stage cost, '
+    'transport floors, realtime_factor',
     'view': 'Foxglove WebSocket forwarding (MB/s) to a real client against a plain bytes copy',
     'odometry': 'VO frontend per stage on KITTI-size and 640x480 frames, the odometry node against it, '
     'and (--graph) the whole replay graph against real time',
