@@ -1,5 +1,5 @@
 # Parameters of disparity_node with their defaults (description; range; read-only = start-up only).
-# Regenerate: python -c "import mvg_ros.ros.stereo_common as s; s.write_configs('config')"
+# Regenerate: python -m mvg_ros.ros.configs
 /**/disparity_node:
   ros__parameters:
     # --- StereoIOParams

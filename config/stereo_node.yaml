@@ -1,5 +1,5 @@
 # Parameters of stereo_node with their defaults (description; range; read-only = start-up only).
-# Regenerate: python -c "import mvg_ros.ros.stereo_common as s; s.write_configs('config')"
+# Regenerate: python -m mvg_ros.ros.configs
 /**/stereo_node:
   ros__parameters:
     # --- StereoIOParams

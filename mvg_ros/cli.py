@@ -28,7 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'eval': ('mvg_ros.bag.eval_cli', 'trajectory and disparity metrics of a result bag against ground truth'),
     'export': ('mvg_ros.bag.export_cli', 'export a trajectory from a bag as TUM or KITTI text'),
     'inspect': ('mvg_ros.report.inspect', 'headless HTML report (PNGs, PLY, optional Rerun) of a bag'),
-    'eval-stereo': ('mvg_ros.core.stereo_eval_cli', 'disparity accuracy on Middlebury pairs for a preset'),
+    'eval-stereo': ('mvg_ros.stereo_eval_cli', 'disparity accuracy on Middlebury pairs for a preset'),
     'view': ('mvg_ros.viz.view', 'replay bags by log time to Foxglove over a WebSocket (raw CDR)'),
     'batch': ('mvg_ros.bag.batch_cli', 'run + eval many bags x parameter sets on Dask, regression gate'),
     'bench': ('mvg_ros.bench.cli', 'benchmarks: convert | synth | stereo (print ratios)'),

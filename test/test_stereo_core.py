@@ -1,4 +1,4 @@
-"""mvg_ros.core.stereo / disparity_metrics / middlebury / stereo_eval_cli against exact expectations.
+"""mvg_ros.core.stereo / disparity_metrics / middlebury / mvg_ros.stereo_eval_cli against exact expectations.
 
 Synthetic pairs are built from random texture with known per-pixel disparity; the Middlebury
 test runs on ../shared/data/middlebury_v2 (skipped if absent) and checks the issue's goals.
@@ -28,7 +28,7 @@ from mvg_ros.core.stereo import (
     fill_holes,
     valid_window,
 )
-from mvg_ros.core.stereo_eval_cli import evaluate
+from mvg_ros.stereo_eval_cli import evaluate
 from mvg_ros.errors import ConversionError, DatasetError, ParameterError
 
 MIDDLEBURY = Path(__file__).resolve().parents[2] / 'shared' / 'data' / 'middlebury_v2'

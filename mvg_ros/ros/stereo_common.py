@@ -42,10 +42,10 @@ from mvg_ros.core.params import spec
 from mvg_ros.errors import CalibrationError, ConversionError, MvgError, ParameterError
 from mvg_ros.ros import convert, flow
 from mvg_ros.ros.diagnostics import ERROR, OK, WARN, NodeDiagnostics
-from mvg_ros.ros.params import declare_params, params_yaml
+from mvg_ros.ros.params import declare_params
 from mvg_ros.ros.sync import SyncedSubscriber
 
-__all__ = ['StereoIOParams', 'StereoNodeBase', 'StereoFrame', 'qos_profile', 'config_text', 'write_configs']
+__all__ = ['StereoIOParams', 'StereoNodeBase', 'StereoFrame', 'qos_profile']
 
 _RELIABILITY = {'best_effort': ReliabilityPolicy.BEST_EFFORT, 'reliable': ReliabilityPolicy.RELIABLE}
 _HISTORY = {'keep_last': HistoryPolicy.KEEP_LAST, 'keep_all': HistoryPolicy.KEEP_ALL}
@@ -441,28 +441,3 @@ class StereoNodeBase(Node):
                 f'queue_size={self.io.queue_size})',
             )
 
-
-def config_text(node_name: str, classes: Sequence[type], prefixes: Sequence[str] = ()) -> str:
-    """The commented params file of a node: every parameter with its default (``/**/<node>``).
-
-    ``prefixes[i]`` nests the parameters of ``classes[i]`` (``gtsam.window_keyframes``).
-    """
-    header = (
-        f'# Parameters of {node_name} with their defaults (description; range; read-only = start-up only).\n'
-        '# Regenerate: python -c "import mvg_ros.ros.stereo_common as s; s.write_configs(\'config\')"\n'
-    )
-    return header + params_yaml(f'/**/{node_name}', *(cls() for cls in classes), prefixes=tuple(prefixes))
-
-
-def write_configs(directory: str) -> list[str]:
-    """Write config/<node>.yaml for every node; return the paths."""
-    from mvg_ros.ros import disparity_node, odometry_node, point_cloud_node, stereo_node  # they import this
-
-    paths = []
-    for module in (disparity_node, point_cloud_node, stereo_node, odometry_node):
-        path = f'{directory}/{module.NODE_NAME}.yaml'
-        with open(path, 'w', encoding='utf-8') as f:
-            prefixes = getattr(module, 'PARAM_PREFIXES', ())
-            f.write(config_text(module.NODE_NAME, module.PARAM_CLASSES, prefixes))
-        paths.append(path)
-    return paths
