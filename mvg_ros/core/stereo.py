@@ -40,6 +40,7 @@ __all__ = [
     'fixed_to_px',
     'disparity_to_depth',
     'disparity_to_points',
+    'disparity_to_xyz',
     'colorize_disparity',
     'fill_holes',
     'edge_aware_filter',
@@ -449,7 +450,7 @@ def disparity_to_depth(disparity_px: Float32, fx: float, baseline_m: float, delt
     return depth
 
 
-def disparity_to_points(
+def disparity_to_xyz(
     disparity_px: Float32,
     model: _PinholeStereo | None = None,
     *,
@@ -459,11 +460,10 @@ def disparity_to_points(
     cy: float | None = None,
     baseline_m: float | None = None,
     delta_cx: float = 0.0,
-) -> Float32:
-    """Points xyz float32 (H,W,3) in metres in the left optical frame; NaN where the disparity gives no depth.
+) -> tuple[Float32, Float32, Float32]:
+    """The planes x, y, z (float32 (H,W) each, metres, left optical frame) of :func:`disparity_to_points`.
 
-    Give a StereoCameraModel (mvg_ros.core.camera) or fx, fy, cx, cy, baseline_m (and delta_cx).
-    x = (u - cx) z / fx, y = (v - cy) z / fy, z = depth (image_geometry's reprojection).
+    What a point cloud is filled from without an interleaved (H,W,3) copy; same arguments.
     """
     if model is not None:
         fx, fy, cx, cy = model.fx, model.fy, model.cx, model.cy
@@ -482,9 +482,30 @@ def disparity_to_points(
                  np.ascontiguousarray(np.broadcast_to(yn, (h, w))))
         _GRID_CACHE[key] = grids
     z = disparity_to_depth(disparity_px, fx, baseline_m, delta_cx)
-    xyz = np.empty((h, w, 3), dtype=np.float32)
-    np.multiply(grids[0], z, out=xyz[..., 0])
-    np.multiply(grids[1], z, out=xyz[..., 1])
+    return np.multiply(grids[0], z), np.multiply(grids[1], z), z
+
+
+def disparity_to_points(
+    disparity_px: Float32,
+    model: _PinholeStereo | None = None,
+    *,
+    fx: float | None = None,
+    fy: float | None = None,
+    cx: float | None = None,
+    cy: float | None = None,
+    baseline_m: float | None = None,
+    delta_cx: float = 0.0,
+) -> Float32:
+    """Points xyz float32 (H,W,3) in metres in the left optical frame; NaN where the disparity gives no depth.
+
+    Give a StereoCameraModel (mvg_ros.core.camera) or fx, fy, cx, cy, baseline_m (and delta_cx).
+    x = (u - cx) z / fx, y = (v - cy) z / fy, z = depth (image_geometry's reprojection).
+    """
+    x, y, z = disparity_to_xyz(disparity_px, model, fx=fx, fy=fy, cx=cx, cy=cy, baseline_m=baseline_m,
+                               delta_cx=delta_cx)  # fmt: skip
+    xyz = np.empty((*z.shape, 3), dtype=np.float32)
+    xyz[..., 0] = x
+    xyz[..., 1] = y
     xyz[..., 2] = z
     return xyz
 
@@ -494,8 +515,12 @@ def colorize_disparity(disparity_px: Float32, min_disparity: float, max_disparit
     if not max_disparity > min_disparity:
         raise ParameterError(f'colorize_disparity: max {max_disparity} must exceed min {min_disparity}')
     scale = np.float32(255.0 / (max_disparity - min_disparity))
-    d = np.nan_to_num(disparity_px, nan=min_disparity)
-    grey = np.clip((d - np.float32(min_disparity)) * scale, 0, 255).astype(np.uint8)
-    bgr = cv2.applyColorMap(grey, cv2.COLORMAP_TURBO)
-    bgr[~np.isfinite(disparity_px)] = 0
-    return bgr
+    finite = np.isfinite(disparity_px)
+    # grey = clip((d - min) * scale, 0, 255) truncated, in float32; non-finite pixels end black anyway
+    grey = np.subtract(disparity_px, np.float32(min_disparity), dtype=np.float32)
+    np.multiply(grey, scale, out=grey)
+    np.clip(grey, 0, 255, out=grey)
+    np.copyto(grey, np.float32(0), where=~finite)
+    bgr = cv2.applyColorMap(grey.astype(np.uint8), cv2.COLORMAP_TURBO)
+    black: Bgr8 = cv2.bitwise_and(bgr, bgr, mask=finite.view(np.uint8))  # type: ignore[assignment]
+    return black

@@ -307,63 +307,108 @@ def cloud_fields(rgb: bool, pad: bool) -> tuple[list[PointField], int]:
 
 
 def points_to_cloud(
-    xyz: npt.ArrayLike,
+    xyz: npt.ArrayLike | tuple[np.ndarray, np.ndarray, np.ndarray],
     stamp_ns: int,
     frame_id: str,
     rgb: npt.ArrayLike | None = None,
     pad: bool = True,
+    out: PointCloud2 | None = None,
 ) -> PointCloud2:
     """Points -> sensor_msgs/PointCloud2 (host byte order, written in place into msg.data).
 
     `xyz` float32 metres, (H,W,3) gives an organized HxW cloud, (N,3) an unorganized 1xN one; NaN
-    marks invalid points. `rgb` uint8 with the same leading shape and 3 channels (R,G,B) is packed
-    into a float32 ``rgb`` field as PCL / RViz read it (0x00RRGGBB). `pad` selects the layout of
-    :func:`cloud_fields` (stereo_image_proc: pad = not avoid_point_cloud_padding). Padding bytes are 0.
+    marks invalid points. It may also be a tuple of three (H,W) or (N,) planes x, y, z (what
+    :func:`mvg_ros.core.stereo.disparity_to_xyz` returns: no interleaved copy is made). `rgb` uint8
+    with the same leading shape and 3 channels (R,G,B) is packed into a float32 ``rgb`` field as
+    PCL / RViz read it (0x00RRGGBB). `pad` selects the layout of :func:`cloud_fields`
+    (stereo_image_proc: pad = not avoid_point_cloud_padding). Padding bytes are 0.
+
+    `out`: a cloud made by this function before; when its size and layout match, it is refilled
+    in place (header, is_dense and the points; its padding bytes are still 0) and returned, so a
+    node that publishes a cloud per frame allocates and zero-fills its buffer once.
     """
-    pts = np.asarray(xyz)
-    if pts.ndim not in (2, 3) or pts.shape[-1] != 3:
-        raise ConversionError(f'points_to_cloud: xyz shape {pts.shape} must be (H,W,3) or (N,3)')
-    height, width = (pts.shape[0], pts.shape[1]) if pts.ndim == 3 else (1, pts.shape[0])
+    planes: tuple[np.ndarray, ...] | None = None
+    if isinstance(xyz, tuple):
+        planes = tuple(np.ascontiguousarray(p, dtype=np.float32) for p in xyz)
+        lead = planes[0].shape if planes else ()
+        if len(planes) != 3 or len(lead) not in (1, 2) or any(p.shape != lead for p in planes):
+            shapes = [np.shape(p) for p in planes]
+            raise ConversionError(f'points_to_cloud: xyz planes {shapes} must be three equal (H,W) or (N,)')
+        height, width = (lead[0], lead[1]) if len(lead) == 2 else (1, lead[0])
+        pts_shape = (*lead, 3)
+    else:
+        pts = np.asarray(xyz)
+        if pts.ndim not in (2, 3) or pts.shape[-1] != 3:
+            raise ConversionError(f'points_to_cloud: xyz shape {pts.shape} must be (H,W,3) or (N,3)')
+        height, width = (pts.shape[0], pts.shape[1]) if pts.ndim == 3 else (1, pts.shape[0])
+        pts_shape = pts.shape
     n = height * width
     colours = None
     if rgb is not None:
         colours = np.asarray(rgb)
-        if colours.shape != pts.shape or colours.dtype != np.uint8:
+        if colours.shape != pts_shape or colours.dtype != np.uint8:
             raise ConversionError(
                 f'points_to_cloud: rgb {colours.dtype} {colours.shape} must be uint8 of the xyz shape '
-                f'{pts.shape}'
+                f'{pts_shape}'
             )
-    img = np.ascontiguousarray(pts, dtype=np.float32).reshape(height, width, 3)
+    if planes is not None:
+        sources = [p.reshape(height, width) for p in planes]
+        pairs = [0, 0, 1, 1, 2, 2]
+        is_dense = all(bool(np.isfinite(p).all()) for p in sources)
+    else:
+        img = np.ascontiguousarray(pts, dtype=np.float32).reshape(height, width, 3)
+        sources, pairs = [img], [0, 0, 1, 1, 2, 2]
+        is_dense = bool(np.isfinite(img).all())
     fields, point_step = cloud_fields(colours is not None, pad)
-    msg = PointCloud2(
-        header=make_header(stamp_ns, frame_id),
-        height=height,
-        width=width,
-        fields=fields,
-        is_bigendian=_HOST_BIG,
-        point_step=point_step,
-        row_step=point_step * width,
-        is_dense=bool(np.isfinite(img).all()),
+    header = make_header(stamp_ns, frame_id)
+    reuse = (
+        out is not None
+        and n > 0
+        and (out.height, out.width, out.point_step) == (height, width, point_step)
+        and out.is_bigendian == _HOST_BIG
+        and len(out.data) == n * point_step
+        and [(f.name, f.offset, f.datatype, f.count) for f in out.fields]
+        == [(f.name, f.offset, f.datatype, f.count) for f in fields]
     )
+    if reuse:
+        assert out is not None
+        msg = out
+        msg.header = header
+        msg.is_dense = is_dense
+    else:
+        msg = PointCloud2(
+            header=header,
+            height=height,
+            width=width,
+            fields=fields,
+            is_bigendian=_HOST_BIG,
+            point_step=point_step,
+            row_step=point_step * width,
+            is_dense=is_dense,
+        )
     data = msg.data
     if n == 0:
         return msg  # an empty unorganized cloud
-    if colours is None and not pad:
-        data.frombytes(img.data.cast('B'))  # x, y, z packed: exactly the array's bytes
+    if colours is None and not pad and planes is None:
+        if reuse:
+            np.frombuffer(data, np.float32)[:] = img.reshape(-1)
+        else:
+            data.frombytes(img.data.cast('B'))  # x, y, z packed: exactly the array's bytes
         return msg
-    data.append(0)
-    data *= n * point_step  # zero-filled in place (padding stays 0), no setter copy
-    out = np.frombuffer(data, np.float32).reshape(height, width, point_step // 4)
-    sources, pairs = [img], [0, 0, 1, 1, 2, 2]
+    if not reuse:
+        data.append(0)
+        data *= n * point_step  # zero-filled in place (padding stays 0), no setter copy
+    floats = np.frombuffer(data, np.float32).reshape(height, width, point_step // 4)
+    cv2.mixChannels(sources, [floats], pairs)  # x, y, z into msg.data in place
     if colours is not None:
-        # r, g, b -> the bytes of a host-order uint32 0x00RRGGBB (little-endian: b, g, r, 0)
-        packed = np.zeros((height, width, 4), np.uint8)
-        order = [0, 1, 1, 2, 2, 3] if _HOST_BIG else [0, 2, 1, 1, 2, 0]
-        cv2.mixChannels([np.ascontiguousarray(colours).reshape(height, width, 3)], [packed], order)
-        sources.append(packed.view(np.float32))
-        pairs += [3, fields[3].offset // 4]
-    cv2.mixChannels(sources, [out], pairs)  # writes into msg.data in place
-    del out  # release the buffer export so the message's array stays resizable
+        # r, g, b -> the bytes of a host-order uint32 0x00RRGGBB (little-endian: b, g, r, 0 at the
+        # field's offset), written straight into the message's bytes
+        octets = np.frombuffer(data, np.uint8).reshape(height, width, point_step)
+        at = fields[3].offset
+        order = [0, at + 1, 1, at + 2, 2, at + 3] if _HOST_BIG else [0, at + 2, 1, at + 1, 2, at]
+        cv2.mixChannels([np.ascontiguousarray(colours).reshape(height, width, 3)], [octets], order)
+        del octets
+    del floats  # release the buffer exports so the message's array stays resizable
     return msg
 
 

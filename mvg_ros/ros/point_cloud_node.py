@@ -19,7 +19,7 @@ from stereo_msgs.msg import DisparityImage
 
 from mvg_ros.core.camera import StereoCameraModel
 from mvg_ros.core.params import spec
-from mvg_ros.core.stereo import disparity_to_points
+from mvg_ros.core.stereo import disparity_to_xyz
 from mvg_ros.errors import ConversionError
 from mvg_ros.ros import convert
 from mvg_ros.ros.node_main import spin_node
@@ -50,17 +50,19 @@ def make_cloud(
     stamp_ns: int,
     frame_id: str,
     params: CloudParams,
+    out: PointCloud2 | None = None,
 ) -> PointCloud2:
     """The organized cloud (HxW, left optical frame, metres, NaN invalid) of one disparity image.
 
     ``rgb``: uint8 (H,W,3) R,G,B (:func:`mvg_ros.ros.convert.to_rgb8`) or None. The layout is
     stereo_image_proc's (:func:`mvg_ros.ros.convert.cloud_fields`): the rgb field only with
-    ``use_color``, 16-byte points with ``avoid_point_cloud_padding``.
+    ``use_color``, 16-byte points with ``avoid_point_cloud_padding``. ``out``: the cloud of the
+    previous frame, refilled in place when size and layout match (rclpy's publish copies it).
     """
-    xyz = disparity_to_points(disparity_px, model)
+    xyz = disparity_to_xyz(disparity_px, model)  # planes: no interleaved copy
     colour = rgb if params.use_color else None
     return convert.points_to_cloud(
-        xyz, stamp_ns, frame_id, rgb=colour, pad=not params.avoid_point_cloud_padding
+        xyz, stamp_ns, frame_id, rgb=colour, pad=not params.avoid_point_cloud_padding, out=out
     )
 
 
@@ -78,6 +80,7 @@ class PointCloudNode(StereoNodeBase):
         self.cloud_params: CloudParams = declare_params(self, CloudParams)
         on_params_change(self, CloudParams, lambda: self.cloud_params, self._apply_params)
         self.pub_points = self.create_output(PointCloud2, 'points2')
+        self._cloud_msg: PointCloud2 | None = None  # refilled per frame (publish copies it)
         self.start(inputs)
 
     def _apply_params(self, params: CloudParams) -> None:
@@ -99,9 +102,10 @@ class PointCloudNode(StereoNodeBase):
         rgb = convert.to_rgb8(image, image_msg.encoding) if self.cloud_params.use_color else None
         header = disparity_msg.header  # as stereo_image_proc: the cloud carries the disparity's header
         stamp_ns = convert.stamp_to_ns(header.stamp)
-        self.pub_points.publish(
-            make_cloud(model, disparity_px, rgb, stamp_ns, header.frame_id, self.cloud_params)
+        self._cloud_msg = make_cloud(
+            model, disparity_px, rgb, stamp_ns, header.frame_id, self.cloud_params, out=self._cloud_msg
         )
+        self.pub_points.publish(self._cloud_msg)
         return True
 
 

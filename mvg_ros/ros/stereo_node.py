@@ -52,6 +52,7 @@ class StereoNode(DisparityNode):
         self.cloud_params: CloudParams = declare_params(self, CloudParams)
         on_params_change(self, CloudParams, lambda: self.cloud_params, self._apply_cloud_params)
         self.pub_points = self.create_output(PointCloud2, 'points2')
+        self._cloud_msg: PointCloud2 | None = None  # refilled per frame (publish copies it)
         colour = [('left/image_rect_color', Image)] if self.node_params.color_input else []
         self.start([*STEREO_INPUTS, *colour])
 
@@ -75,9 +76,11 @@ class StereoNode(DisparityNode):
                 rgb = convert.to_rgb8(image, colour_msg.encoding)
             else:
                 rgb = convert.to_rgb8(frame.left_image, frame.left_encoding)
-        self.pub_points.publish(
-            make_cloud(frame.model, disparity_px, rgb, frame.stamp_ns, frame.frame_id, self.cloud_params)
-        )
+        self._cloud_msg = make_cloud(
+            frame.model, disparity_px, rgb, frame.stamp_ns, frame.frame_id, self.cloud_params,
+            out=self._cloud_msg,
+        )  # fmt: skip
+        self.pub_points.publish(self._cloud_msg)
         return True
 
 
