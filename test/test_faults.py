@@ -24,6 +24,11 @@ synthetic corridor (320x240, 0.1 m per frame). Faults of the odometry node that 
 already cover (blank and textureless frames, dropped and repeated frames, a 90-degree view
 change, stamps going backwards, missing right images, a camera_info change) are in
 ``test_odometry_node.py`` and not repeated here; the core's in ``test_odometry.py``.
+
+The last tests play faults over real DDS (``mvg-ros run --live``), where queues overflow for real:
+every loss is counted per edge and the counts balance to the message; with reliable QoS end to end
+(two processes in a private network namespace) nothing is lost. The README's reliability section
+has the table of every case, its outcome and its test.
 """
 
 from __future__ import annotations
@@ -332,15 +337,10 @@ def at(topic_of: Callable[[str], str] | str, change: Callable[[Any], Any]) -> Ca
     return make
 
 
-def sized(w: int, h: int, d: int = D) -> Callable[[Frame, str], Frame]:
-    """The fault frame at another image size (with a matching camera_info)."""
-
-    def make(frame: Frame, node: str) -> Frame:
-        left, right = dots(99, w, h, min(d, max(w - 1, 0))) if w > 1 else (np.zeros((h, w), np.uint8),) * 2
-        f = pair_frame(stamp(FAULT_AT), left, right)
-        return f
-
-    return make
+def one_pixel(frame: Frame, node: str) -> Frame:
+    """The fault frame as a 1x1 pair with its 1x1 camera_info."""
+    zero = np.zeros((1, 1), np.uint8)
+    return pair_frame(stamp(FAULT_AT), zero, zero.copy())
 
 
 def blank(level: int) -> Callable[[Frame, str], Frame]:
@@ -499,7 +499,7 @@ CASES: dict[str, Case] = {
         replace_fault(at(LEFT_IMAGE_RECT, empty)), 'input', 'empty image: height = 0, width = 0'
     ),
     'one_pixel_images_and_camera_info': Case(
-        replace_fault(sized(1, 1)),
+        replace_fault(one_pixel),
         'input',
         'OpenCV rejected the matcher parameters for a 1x1 pair',
         nodes=('disparity', 'stereo'),

@@ -43,8 +43,20 @@ _WRITTEN = ('/stereo/odom', '/stereo/odom_optimized', '/diagnostics')
 _STAMP = struct.Struct('<iI')  # std_msgs/Header stamp (sec, nanosec) right after the 4-byte CDR header
 
 
-def rss_mb() -> float:
-    """Resident set size of this process in MB (VmRSS from /proc; peak RSS where /proc is absent)."""
+def rss_mb(trim: bool = False) -> float:
+    """Resident set size of this process in MB (VmRSS from /proc; peak RSS where /proc is absent).
+
+    ``trim``: first return the C heap's free memory to the system (glibc ``malloc_trim``), so the
+    figure is the memory in use rather than what the allocator keeps for reuse.
+    """
+    if trim:
+        import ctypes
+        import ctypes.util
+
+        try:
+            ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6').malloc_trim(0)
+        except (OSError, AttributeError):
+            pass
     try:
         with open('/proc/self/status', encoding='ascii') as f:
             for line in f:
@@ -94,6 +106,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--warmup', type=int, default=200, help='frames before rss_after_warmup_mb')
     parser.add_argument('--report-every', type=int, default=1000, help='frames between memory lines')
     parser.add_argument('--out', metavar='BAG', help='also write odom, odom_optimized and /diagnostics here')
+    parser.add_argument(
+        '--trim',
+        action='store_true',
+        help='malloc_trim before each memory reading: memory in use, not what the C allocator keeps',
+    )
     parser.add_argument(
         '--param',
         action='append',
@@ -156,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
                 raise ParameterError(f'--param {item!r}: expected NAME=VALUE')
             params[name] = yaml.safe_load(value)
         runner = GraphRunner(writer, nodes, types, extra_parameters=params)
-        rss_start = rss_mb()
+        rss_start = rss_mb(args.trim)
         print(f'soak: frames=0 rss_mb={rss_start:.1f} (graph built)', flush=True)
         rss_warm = rss_start
         fed = 0
@@ -172,18 +189,18 @@ def run(args: argparse.Namespace) -> int:
             if topic == completes:
                 fed += 1
                 if fed == args.warmup:
-                    rss_warm = rss_mb()
+                    rss_warm = rss_mb(args.trim)
                 if fed % args.report_every == 0 or fed == args.warmup:
                     wall = time.monotonic() - start
                     print(
-                        f'soak: frames={fed} rss_mb={rss_mb():.1f} wall_s={wall:.1f} '
+                        f'soak: frames={fed} rss_mb={rss_mb(args.trim):.1f} wall_s={wall:.1f} '
                         f'fps={fed / wall:.2f} odom={writer.counts["/stereo/odom"]}',
                         flush=True,
                     )
         for step in range(1, 11):  # 1 s of sim time: the last diagnostics and backend results
             runner.advance_clock(last_ns + step * 100_000_000)
         wall = time.monotonic() - start
-        rss_end = rss_mb()
+        rss_end = rss_mb(args.trim)
         lost = sum(runner.graph.lost.values()) if runner.graph is not None else 0
         counts = {topic: writer.counts[topic] for topic in PER_FRAME_TOPICS}
         frames_out = min(counts.values())
