@@ -109,3 +109,15 @@ def test_cloud_planes_unorganized_and_errors():
     assert canon(a) == canon(b) and (a.height, a.width) == (1, 5)
     with pytest.raises(convert.ConversionError, match='planes'):
         convert.points_to_cloud((x, y), 1, 'f')
+
+
+def test_keep_big_buffers_once_and_never_against_the_users_settings(monkeypatch):
+    from mvg_ros.ros import memory
+
+    monkeypatch.setattr(memory, '_done', [])
+    monkeypatch.setenv('MALLOC_TRIM_THRESHOLD_', '1000000')
+    assert memory.keep_big_buffers() is False
+    assert memory.keep_big_buffers() is False  # decided once per process
+    monkeypatch.setattr(memory, '_done', [])
+    monkeypatch.delenv('MALLOC_TRIM_THRESHOLD_')
+    assert memory.keep_big_buffers() is (memory.sys.platform == 'linux')

@@ -49,6 +49,7 @@ from mvg_ros.bag.io import (
 )
 from mvg_ros.errors import BagError
 from mvg_ros.ros.convert import ns_to_stamp
+from mvg_ros.ros.memory import keep_big_buffers
 from mvg_ros.topics import NAMESPACE
 
 __all__ = [
@@ -674,6 +675,7 @@ def run_bag(
 
     names = parse_node_list(nodes)
     check_output_outside(out_bag, bag, what='--out')
+    keep_big_buffers()  # clouds of 10-20 MB per frame: reuse freed buffers (mvg_ros/ros/memory.py)
     types_counts = bag_topics(bag)
     summary = RunSummary(str(bag), str(out_bag), names)
     start = time.monotonic()
@@ -869,6 +871,7 @@ def play_live(
         raise ParameterError(f'--rate {rate}: must be > 0')
     names = parse_node_list(nodes) if nodes else []
     check_output_outside(out_bag, bag, what='--out')
+    keep_big_buffers()
     types_counts = bag_topics(bag)
     classes: dict[str, Any] = {}
     for topic, (msgtype, _) in sorted(types_counts.items()):

@@ -25,6 +25,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from mvg_ros.errors import MvgError
 from mvg_ros.ros.dds import default_to_loopback
+from mvg_ros.ros.memory import keep_big_buffers
 
 __all__ = ['spin_node', 'spin_until', 'stop_on_signals', 'node_help']
 
@@ -93,6 +94,7 @@ def spin_node(node_cls: Any, args: list[str] | None = None, **node_kwargs: Any) 
         print(node_help(node_cls, Path(argv[0]).name if argv else node_cls.__name__))
         return 0
     default_to_loopback()
+    keep_big_buffers()
     name = getattr(node_cls, '__name__', str(node_cls))
     with stop_on_signals() as stop:
         try:

@@ -206,6 +206,7 @@ def run(args: argparse.Namespace) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     from mvg_ros.ros.dds import default_to_loopback
+    from mvg_ros.ros.memory import keep_big_buffers
     from mvg_ros.ros.registry import load_node_class
 
     names = parse_node_list(args.nodes)
@@ -221,6 +222,7 @@ def run(args: argparse.Namespace) -> int:
 
         foxglove = parse_address(args.foxglove)
     default_to_loopback()
+    keep_big_buffers()  # mvg_ros/ros/memory.py
     with stop_on_signals() as stop:
         context = rclpy.Context()
         rclpy.init(args=[], context=context, signal_handler_options=SignalHandlerOptions.NO)
