@@ -998,7 +998,7 @@ def play_live(
                     last_ns += round(0.1 * rate * 1e9)
                     recorder.set_time(last_ns)
                     clock_pub.publish(Clock(clock=ns_to_stamp(last_ns)))
-                flows = [_node_flow(node) for node in in_process] + statuses.flows()
+                flows = [_node_flow(node, publish=True) for node in in_process] + statuses.flows()
                 summary.lost = losses(
                     summary.messages_in, [f for f in flows if f is not None], writer.counts, recorder.subs
                 )
@@ -1031,12 +1031,21 @@ def play_live(
     return summary
 
 
-def _node_flow(node: Any) -> Any:
-    """The NodeFlow of an in-process node (read now, exact), or None if it keeps no counts."""
+def _node_flow(node: Any, publish: bool = False) -> Any:
+    """The NodeFlow of an in-process node (read now, exact), or None if it keeps no counts.
+
+    ``publish``: the node also publishes this status on ``/diagnostics`` now, so the last status
+    recorded is the one the loss report was made from.
+    """
     from mvg_ros.ros.flow import flow_of
 
     status = getattr(node, 'flow_status', None)
-    return flow_of(status()) if callable(status) else None
+    if not callable(status):
+        return None
+    flow = flow_of(status())
+    if publish:
+        node.diag.publish()
+    return flow
 
 
 def _balanced(
