@@ -121,3 +121,88 @@ def test_keep_big_buffers_once_and_never_against_the_users_settings(monkeypatch)
     monkeypatch.setattr(memory, '_done', [])
     monkeypatch.delenv('MALLOC_TRIM_THRESHOLD_')
     assert memory.keep_big_buffers() is (memory.sys.platform == 'linux')
+
+
+def reference_fill_holes(disparity_px):
+    """fill_holes before issue 13 (per-pixel nearest valid neighbours through cumulative indices)."""
+    h, w = disparity_px.shape
+    valid = np.isfinite(disparity_px)
+    out = np.array(disparity_px, dtype=np.float32, copy=True)
+    ys, xs = np.nonzero(~valid)
+    if len(ys) == 0:
+        return out
+    cols = np.arange(w, dtype=np.int32)[None, :]
+    left_idx = np.maximum.accumulate(np.where(valid, cols, np.int32(-1)), axis=1)
+    right_idx = np.minimum.accumulate(np.where(valid, cols, np.int32(w))[:, ::-1], axis=1)[:, ::-1]
+    padded = np.full((h, w + 2), np.nan, np.float32)
+    padded[:, 1:w + 1] = disparity_px
+    flat = padded.ravel()
+    base = ys * (w + 2) + 1
+    out[ys, xs] = np.fmin(flat[base + left_idx[ys, xs]], flat[base + right_idx[ys, xs]])
+    return out
+
+
+def test_fill_holes_equals_reference():
+    from mvg_ros.core.stereo import fill_holes
+
+    d = _disparity(41, 67, seed=4)
+    d[3] = np.nan  # a row without any estimate
+    d[:, :2] = np.nan  # runs at both ends of the rows
+    d[:, -3:] = np.nan
+    d[10, 5:60] = np.nan  # a long run
+    assert np.array_equal(fill_holes(d), reference_fill_holes(d), equal_nan=True)
+    full = np.ones((4, 5), np.float32)
+    assert np.array_equal(fill_holes(full), full)
+
+
+def reference_edge_filter(disparity_px, guide, radius, sigma_color):
+    """edge_aware_filter by its definition, pixel by pixel: weighted median of 2r+1 taps, 3-bit weights."""
+    from mvg_ros.core.stereo import _WEIGHT_BITS, edge_band
+
+    out = np.array(disparity_px, dtype=np.float32, copy=True)
+    finite = np.isfinite(out)
+    band = edge_band(out, radius)
+    h, w = out.shape
+    offset = np.float32(out[finite].min())
+    gauss = np.exp(-np.arange(256.0) ** 2 / (2 * sigma_color**2))
+    lut = np.rint(gauss * ((1 << _WEIGHT_BITS) - 1)).astype(int)
+    code = np.where(finite, np.rint((np.where(finite, out, offset) - offset) * 16 + 1), 0).astype(np.int64)
+    g = guide.astype(int)
+    for axis in (1, 0):
+        new = code.copy()
+        for y, x in zip(*np.nonzero(band), strict=True):
+            votes = []
+            for o in range(-radius, radius + 1):
+                yy, xx = (y, x + o) if axis == 1 else (y + o, x)
+                if 0 <= yy < h and 0 <= xx < w and code[yy, xx] > 0:
+                    votes.append((code[yy, xx], lut[abs(g[yy, xx] - g[y, x])]))
+            total = sum(wt for _, wt in votes)
+            if total == 0:
+                continue
+            running = 0
+            for c, wt in sorted(votes):
+                running += wt
+                if 2 * running >= total:
+                    new[y, x] = c
+                    break
+        code = new
+    out[band] = np.where(code[band] > 0, (code[band] - 1).astype(np.float32) / 16 + offset, np.nan)
+    return out
+
+
+@pytest.mark.parametrize(('radius', 'scale'), [(5, 1.0), (2, 1.0), (3, 300.0)])  # scale 300: 32-bit keys
+def test_edge_aware_filter_equals_its_definition(radius, scale):
+    from mvg_ros.core.stereo import edge_aware_filter
+
+    rng = np.random.default_rng(radius)
+    d = np.full((30, 70), 5.0, np.float32)
+    d[:, 35:] = 20.0  # a step the filter must move to the image edge
+    d += rng.integers(0, 16, d.shape).astype(np.float32) / 16
+    d *= np.float32(scale)
+    d[rng.random(d.shape) < 0.05] = np.nan
+    guide = np.where(np.arange(70) < 38, 40, 200).astype(np.uint8)[None, :].repeat(30, 0)
+    guide = (guide + rng.integers(0, 12, guide.shape)).astype(np.uint8)
+    got = edge_aware_filter(d, guide, radius, 10.0)
+    assert np.array_equal(got, reference_edge_filter(d, guide, radius, 10.0), equal_nan=True)
+    if radius == 5:  # most of the fattened columns 35-37 (dark in the guide) move to the background
+        assert np.mean(got[:, 35:38] < 10) > np.mean(d[:, 35:38] < 10) + 0.3

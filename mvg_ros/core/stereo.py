@@ -23,6 +23,7 @@ keeps; an extra local parabola refinement was measured to make bad-1.0 worse and
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Protocol
 
 import cv2
@@ -320,21 +321,24 @@ def fill_holes(disparity_px: Float32) -> Float32:
 
     Occlusions belong to the farther surface, hence the smaller disparity; a row with no valid
     pixel stays NaN, and pixels before the first / after the last valid one take the one neighbour.
+    Works per run of holes (its two neighbours give its value), not per pixel.
     """
     h, w = disparity_px.shape
     valid = np.isfinite(disparity_px)
     out = np.array(disparity_px, dtype=np.float32, copy=True)
-    ys, xs = np.nonzero(~valid)
-    if len(ys) == 0:
+    if valid.all():
         return out
-    cols = np.arange(w, dtype=np.int32)[None, :]
-    left_idx = np.maximum.accumulate(np.where(valid, cols, np.int32(-1)), axis=1)
-    right_idx = np.minimum.accumulate(np.where(valid, cols, np.int32(w))[:, ::-1], axis=1)[:, ::-1]
+    framed = np.ones((h, w + 2), np.int8)  # a valid column either side: runs never cross rows
+    framed[:, 1:w + 1] = valid
+    step = np.diff(framed, axis=1)  # (h, w + 1): -1 where a run of holes starts, +1 after it ends
+    starts, ends = np.flatnonzero(step == -1), np.flatnonzero(step == 1)  # paired, in row-major order
+    rows = starts // (w + 1)
+    first, after = starts % (w + 1), ends % (w + 1)  # first hole column, first valid column after
     padded = np.full((h, w + 2), np.nan, np.float32)  # columns -1 and w are NaN
     padded[:, 1:w + 1] = disparity_px
-    flat = padded.ravel()
-    base = ys * (w + 2) + 1
-    out[ys, xs] = np.fmin(flat[base + left_idx[ys, xs]], flat[base + right_idx[ys, xs]])
+    left = padded[rows, first]  # padded column c is image column c - 1
+    right = padded[rows, after + 1]
+    out[~valid] = np.repeat(np.fmin(left, right), after - first)
     return out
 
 
@@ -349,74 +353,149 @@ def edge_band(disparity_px: Float32, radius: int, jump_px: float = 1.0) -> npt.N
     return band | ~np.isfinite(disparity_px)
 
 
-_WEIGHT_BITS = 14  # weights quantised to 0..2^14-1, packed under a 17-bit disparity code in int32
+_WEIGHT_BITS = 3  # tap weights quantised to 0..7 (exp(-dI^2 / 2 sigma^2) * 7, rounded)
 
 
-def _weighted_median_pass(
-    code: npt.NDArray[np.int32], guide: npt.NDArray[np.int32], centre: npt.NDArray[np.intp],
-    stride: int, radius: int, weight_lut: npt.NDArray[np.int32],
+def _sorting_network(n: int) -> list[tuple[int, int]]:
+    """Compare-exchange pairs that sort ``n`` values (Batcher's odd-even merge sort, pruned to n)."""
+    size = 1
+    while size < n:
+        size *= 2
+    pairs = []
+    p = 1
+    while p < size:
+        k = p
+        while k >= 1:
+            for j in range(k % p, size - k, 2 * k):
+                for i in range(min(k, size - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p) and i + j + k < n:
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    return pairs
+
+
+def _weighted_median_rows(
+    shifted: npt.NDArray[Any], guide: Gray8, valid: Gray8, out: npt.NDArray[Any], rows: tuple[int, int],
+    *, radius: int, axis: int, weight_lut: Gray8, band: npt.NDArray[np.bool_],
 ) -> None:
-    """One 1-D pass in place on flat padded arrays: code[centre] = weighted median of 2r+1 taps.
+    """One 1-D weighted-median pass over interior rows ``rows`` of the padded maps, into ``out``.
 
-    code = 0 means no estimate (weight 0); otherwise (disparity - offset) * 16 + 1. Keys pack
-    code << 14 | weight so one integer sort orders codes and carries their weights.
+    ``shifted``: padded disparity codes << _WEIGHT_BITS (0 = no estimate, ``valid`` 0 there); each
+    of the 2r+1 taps along ``axis`` (1: row, 0: column) votes with weight_lut[|I_tap - I_centre|]
+    (0 for taps without an estimate). Keys pack code << _WEIGHT_BITS | weight, a sorting network
+    orders them per pixel (vector operations on shifted views, no gathers), and the median is the
+    first key whose running weight reaches half the total. Band pixels with some weight get it;
+    every other pixel keeps its code.
     """
-    # arrays are (taps, pixels) so numpy's inner loops run over the pixels, not over 2r+1 taps
-    idx = (np.arange(-radius, radius + 1) * stride)[:, None] + centre[None, :]
-    keys = code[idx]
-    diff = guide[idx]
-    diff -= guide[centre]
-    np.abs(diff, out=diff)
-    weights = weight_lut[diff]
-    weights[keys == 0] = 0
-    keys <<= _WEIGHT_BITS
-    keys |= weights
-    sorted_t = np.ascontiguousarray(keys.T)  # (pixels, taps): one contiguous sort per pixel
-    sorted_t.sort(axis=1)
-    keys = np.ascontiguousarray(sorted_t.T)
-    weights = keys & ((1 << _WEIGHT_BITS) - 1)
-    total = weights.sum(axis=0, dtype=np.int32)
-    running = np.zeros(len(centre), np.int32)
-    k = np.zeros(len(centre), np.intp)  # taps whose cumulative weight is below half the total
-    for row in weights:
-        running += row
-        k += 2 * running < total
-    median = keys[k, np.arange(len(centre))] >> _WEIGHT_BITS
-    code[centre] = np.where(total > 0, median, code[centre])
+    r = radius
+    taps = 2 * r + 1
+    y0, y1 = rows
+    h, w = y1 - y0, shifted.shape[1] - 2 * r
+    dtype = shifted.dtype
+
+    def tap(a: npt.NDArray[Any], t: int) -> npt.NDArray[Any]:
+        return a[r + y0:r + y1, t:t + w] if axis == 1 else a[y0 + t:y1 + t, r:r + w]
+
+    # |I(p + o) - I(p)| for o = 1..r, one row (column) longer than the block, so that o = -1..-r
+    # are the same differences seen from the other pixel: half the absdiff and LUT work
+    long = guide[r + y0:r + y1, :] if axis == 1 else guide[y0:y1 + 2 * r, r:r + w]
+    plus = []  # plus[o - 1][c] = weight of |I(c + o) - I(c)| along the pass, c in long's coordinates
+    for o in range(1, r + 1):
+        ahead, behind = (long[:, o:], long[:, :-o]) if axis == 1 else (long[o:], long[:-o])
+        plus.append(cv2.LUT(cv2.absdiff(ahead, behind), weight_lut))
+    total = np.zeros((h, w), dtype)
+    weight = np.empty((h, w), np.uint8)
+    keys = []
+    for t in range(taps):
+        o = t - r
+        if o == 0:
+            centre = np.full((h, w), weight_lut[0], np.uint8)
+            cv2.bitwise_and(centre, tap(valid, t), dst=weight)
+        elif axis == 1:  # plus[|o| - 1] column c compares long columns c + |o| and c
+            both = plus[o - 1][:, r:r + w] if o > 0 else plus[-o - 1][:, r + o:r + o + w]
+            cv2.bitwise_and(both, tap(valid, t), dst=weight)
+        else:
+            both = plus[o - 1][r:r + h] if o > 0 else plus[-o - 1][r + o:r + o + h]
+            cv2.bitwise_and(both, tap(valid, t), dst=weight)
+        wide = weight.astype(dtype)
+        np.add(total, wide, out=total)
+        keys.append(np.bitwise_or(tap(shifted, t), wide, out=wide))
+    spare = np.empty((h, w), dtype)
+    for a, b in _sorting_network(taps):
+        np.minimum(keys[a], keys[b], out=spare)
+        np.maximum(keys[a], keys[b], out=keys[b])
+        keys[a], spare = spare, keys[a]
+    # median = keys[k] for the first k whose running weight (keys 0..k) reaches half the total; the
+    # keys ascend, so while the running weight stays below half the next key replaces the median
+    # (per-plane operations: faster here than the same on a stacked (taps, h, w) array)
+    mask = dtype.type((1 << _WEIGHT_BITS) - 1)
+    half = (total + dtype.type(1)) >> dtype.type(1)  # 2 * running < total  <=>  running < half
+    running = np.zeros((h, w), dtype)
+    part = np.empty((h, w), dtype)
+    below = np.empty((h, w), np.bool_)
+    median = keys[0]
+    for k in range(taps - 1):
+        np.bitwise_and(keys[k], mask, out=part)
+        running += part
+        np.less(running, half, out=below)
+        np.maximum(median, np.multiply(keys[k + 1], below, out=part), out=median)  # (where= is slow)
+    median >>= dtype.type(_WEIGHT_BITS)
+    result = out[r + y0:r + y1, r:r + w]
+    np.copyto(result, median, where=band[y0:y1] & (total > 0))
+
+
+_BLOCK_ROWS = 48  # rows per block: a block's 2r+1 key arrays stay in the L2 cache (2x faster here)
+def _in_row_blocks(job: Any, height: int) -> None:
+    """Run ``job((y0, y1))`` over the rows in blocks of _BLOCK_ROWS.
+
+    (Two threads, half the blocks each, were slower here: the operations on a block are short, so
+    the threads wait for the GIL more than they run.)
+    """
+    for y0 in range(0, height, _BLOCK_ROWS):
+        job((y0, min(height, y0 + _BLOCK_ROWS)))
 
 
 def edge_aware_filter(disparity_px: Float32, guide_gray8: Gray8, radius: int, sigma_color: float) -> Float32:
     """Joint weighted median guided by the left image, on pixels near disparity edges (and holes).
 
     Each tap q votes for its disparity with weight exp(-(I_p - I_q)^2 / (2 sigma_color^2)) of the
-    guide's grey levels, so a disparity boundary snaps to the image edge (undoing the foreground
-    fattening of window matching). Separable: a row pass then a column pass of 2*radius+1 taps,
-    only on :func:`edge_band` pixels (elsewhere the map is smooth and the median keeps it).
-    Disparities are handled in OpenCV's 1/16 px steps. NaN taps do not vote.
+    guide's grey levels (quantised to 0..7), so a disparity boundary snaps to the image edge
+    (undoing the foreground fattening of window matching). Separable: a row pass then a column pass
+    of 2*radius+1 taps, applied on :func:`edge_band` pixels (elsewhere the map is smooth and the
+    median keeps it). Disparities are handled in OpenCV's 1/16 px steps. NaN taps do not vote.
+    Vector operations on 16-bit keys (32-bit beyond a 1023 px disparity span) over blocks of rows:
+    ~25 ms at 1226x370 where the former per-pixel sort took ~140 ms.
     """
     out = np.array(disparity_px, dtype=np.float32, copy=True)
     finite = np.isfinite(out)
     band = edge_band(out, radius)
-    ys, xs = np.nonzero(band)
-    if len(ys) == 0 or not finite.any():
+    if not band.any() or not finite.any():
         return out
     h, w = out.shape
     r = radius
     lut = np.exp(-np.arange(256, dtype=np.float64) ** 2 / (2.0 * sigma_color ** 2))
-    weight_lut = np.rint(lut * ((1 << _WEIGHT_BITS) - 1)).astype(np.int32)
+    weight_lut = np.rint(lut * ((1 << _WEIGHT_BITS) - 1)).astype(np.uint8)
     offset = np.float32(out[finite].min())
-    if (float(out[finite].max()) - offset) * 16 + 1 >= 1 << (31 - _WEIGHT_BITS):
-        raise ParameterError('edge_aware_filter: disparity span exceeds 8191 px')
-    code = np.zeros((h + 2 * r, w + 2 * r), np.int32)  # padding = no estimate
+    top = (float(out[finite].max()) - offset) * 16 + 1
+    if top >= 1 << (31 - _WEIGHT_BITS):
+        raise ParameterError('edge_aware_filter: disparity span exceeds 16 million px')
+    dtype = np.uint16 if top < 1 << (16 - _WEIGHT_BITS) else np.uint32
+    code = np.zeros((h + 2 * r, w + 2 * r), dtype)  # padding = no estimate
     code[r:r + h, r:r + w] = np.rint((np.where(finite, out, offset) - offset) * 16 + 1) * finite
-    guide = np.zeros((h + 2 * r, w + 2 * r), np.int32)
+    guide = np.zeros((h + 2 * r, w + 2 * r), np.uint8)
     guide[r:r + h, r:r + w] = guide_gray8
-    code_flat, guide_flat = code.ravel(), guide.ravel()
-    centre = ((ys + r) * (w + 2 * r) + (xs + r)).astype(np.intp)
-    _weighted_median_pass(code_flat, guide_flat, centre, 1, r, weight_lut)
-    _weighted_median_pass(code_flat, guide_flat, centre, w + 2 * r, r, weight_lut)
-    c = code_flat[centre]
-    out[ys, xs] = np.where(c > 0, (c - 1).astype(np.float32) / 16 + offset, np.nan)
+    for axis in (1, 0):  # row pass, then the column pass on its result
+        valid = np.where(code > 0, np.uint8(255), np.uint8(0))
+        shifted = code << dtype(_WEIGHT_BITS)
+        result = code.copy()
+
+        _in_row_blocks(
+            functools.partial(_weighted_median_rows, shifted, guide, valid, result, radius=r, axis=axis,
+                              weight_lut=weight_lut, band=band), h)  # fmt: skip
+        code = result
+    c = code[r:r + h, r:r + w][band]
+    out[band] = np.where(c > 0, (c.astype(np.float32) - 1) / 16 + offset, np.nan)
     return out
 
 
