@@ -66,6 +66,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action='store_false',
         help='skip the transport-floor lines (a passthrough node: the best ratio any node reaches here)',
     )
+    parser.add_argument(
+        '--no-post',
+        dest='post',
+        action='store_false',
+        help="skip the accuracy preset's post-processing lines (KITTI size, against its SGBM call)",
+    )
     parser.add_argument('--timeout', type=float, default=10.0, help='seconds to wait for one node output')
     parser.add_argument(
         '--executor',
@@ -287,6 +293,54 @@ def _cloud_ms(repeats: int = 30) -> tuple[float, float]:
     return float(np.median(full)) * 1e3, float(np.median(xyz_only)) * 1e3
 
 
+POST_GOAL = 0.5  # accuracy preset: post-processing / its SGBM call (issue 13)
+
+
+def _accuracy_post_ms(disparities: int, repeats: int) -> tuple[str, float, float, float]:
+    """(frames, SGBM call ms, post-processing ms, fixed->px ms) of the accuracy preset, medians.
+
+    KITTI excerpt_a at its size (1226x370) when ../shared/data has it, else synthetic 1241x376
+    street frames. Per frame, interleaved: the SGBM call (:meth:`StereoMatcher.compute_raw`, full
+    width padding included), the conversion to pixels, then the post-processing steps the preset
+    switches on (left-right check if on, hole filling, edge-aware filter) as compute() runs them.
+    """
+    from mvg_ros.bench.odometry import _find_kitti, kitti_frames
+    from mvg_ros.core.stereo import _lr_check, edge_aware_filter, fill_holes, fixed_to_px
+
+    kitti = _find_kitti(None)
+    if kitti is not None:
+        fs = kitti_frames(kitti, 10, None)
+        what, pairs = f'KITTI {kitti.name} {fs.size}', fs.frames
+    else:
+        _, pairs = _frames(1241, 376, 10)
+        what = 'synthetic 1241x376'
+    p = StereoParams.for_preset('accuracy', disparity_range=disparities)
+    matcher = StereoMatcher(p)
+    sgbm, post, convert_ms = [], [], []
+    for i in range(WARMUP + repeats):
+        left, right = pairs[i % len(pairs)]
+        t0 = time.perf_counter()
+        raw = matcher.compute_raw(left, right)
+        t1 = time.perf_counter()
+        d = fixed_to_px(raw, p.min_disparity)
+        t2 = time.perf_counter()
+        if p.lr_check:
+            raw_r = matcher._match(matcher._right, np.ascontiguousarray(right[:, ::-1]),  # type: ignore[arg-type]
+                                   np.ascontiguousarray(left[:, ::-1]))[:, ::-1]  # fmt: skip
+            _lr_check(d, fixed_to_px(raw_r, p.min_disparity), p.lr_max_diff_px)
+        if p.fill_holes:
+            d = fill_holes(d)
+        if p.edge_filter:
+            edge_aware_filter(d, left, p.edge_filter_radius, p.edge_filter_sigma_color)
+        t3 = time.perf_counter()
+        if i >= WARMUP:
+            sgbm.append(t1 - t0)
+            convert_ms.append(t2 - t1)
+            post.append(t3 - t2)
+    ms = [float(np.median(v)) * 1e3 for v in (sgbm, post, convert_ms)]
+    return what, ms[0], ms[1], ms[2]
+
+
 def run(args: argparse.Namespace) -> int:
     """Run every case; print one line per case and the point-cloud line."""
     from tqdm import tqdm
@@ -300,6 +354,15 @@ def run(args: argparse.Namespace) -> int:
         if name not in PRESET_NAMES:
             raise ParameterError(f'--presets: unknown preset {name!r}; accepted: {", ".join(PRESET_NAMES)}')
     cloud_ms, xyz_ms = _cloud_ms()  # first, before any DDS participant of this run exists
+    if args.post:
+        for disparities in (64, 128):
+            what, sgbm_ms, post_ms, px_ms = _accuracy_post_ms(disparities, args.pairs)
+            print(
+                f'accuracy post-processing {what}/{disparities}: SGBM call {sgbm_ms:.1f} ms, '
+                f'hole filling + edge filter {post_ms:.1f} ms (+ {px_ms:.1f} ms int16 -> px), median of '
+                f'{args.pairs}  disparities={disparities} sgbm_ms={sgbm_ms:.3f} post_ms={post_ms:.3f} '
+                f'px_ms={px_ms:.3f} goal_ratio={POST_GOAL} ratio={post_ms / sgbm_ms:.3f}'
+            )
     ratios = []
     bar = tqdm(
         total=len(CASES) * len(presets), desc='bench stereo', unit='case', file=sys.stderr, leave=False
