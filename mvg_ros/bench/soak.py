@@ -1,6 +1,7 @@
 """`mvg-ros bench soak --frames N`: the full graph over a synthetic bag in a loop; memory and frame counts.
 
-The graph is the one ``mvg-ros run BAG --nodes stereo,odometry`` builds (:class:`GraphRunner`:
+The graph is the one ``mvg-ros run BAG --nodes stereo,odometry`` builds (its allocator settings too,
+:func:`mvg_ros.ros.memory.keep_big_buffers`; :class:`GraphRunner`:
 ``stereo_node`` and ``stereo_odometry_node`` with the GTSAM backend inline, lockstep, sim time),
 started once and fed ``--frames`` frames. The input is a synthetic bag (``mvg-ros synth``, scene
 ``--scene``, trajectory ``loop``: one closed lap in ``--loop-frames`` frames) written into a
@@ -130,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
     from mvg_ros.core.synth import SynthConfig
     from mvg_ros.errors import ParameterError
     from mvg_ros.ros.convert import stamp_to_ns
+    from mvg_ros.ros.memory import keep_big_buffers
     from mvg_ros.topics import LEFT_CAMERA_INFO, LEFT_IMAGE_RECT, RIGHT_CAMERA_INFO, RIGHT_IMAGE_RECT
 
     if args.frames < 1 or args.loop_frames < 10 or args.report_every < 1 or args.warmup < 0:
@@ -165,6 +167,7 @@ def run(args: argparse.Namespace) -> int:
         if args.out:
             out_writer = BagWriter(args.out, keep_partial=True).__enter__()
         writer = CountingWriter(out_writer, _WRITTEN)
+        keep_big_buffers()  # the allocator settings of `mvg-ros run` (mvg_ros/ros/memory.py)
         nodes = ['stereo', 'odometry']
         params = dict(LOCKSTEP_PARAMETERS)
         for item in args.param:
