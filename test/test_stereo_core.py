@@ -28,8 +28,8 @@ from mvg_ros.core.stereo import (
     fill_holes,
     valid_window,
 )
-from mvg_ros.stereo_eval_cli import evaluate
 from mvg_ros.errors import ConversionError, DatasetError, ParameterError
+from mvg_ros.stereo_eval_cli import evaluate
 
 MIDDLEBURY = Path(__file__).resolve().parents[2] / 'shared' / 'data' / 'middlebury_v2'
 ANCHOR_BAD1 = {'tsukuba': 21.6, 'venus': 15.8, 'teddy': 21.8, 'cones': 16.7}  # issue 4, SGBM defaults
