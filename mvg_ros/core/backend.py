@@ -491,6 +491,8 @@ class SmartStereoBackend:
                 old_track.measurements = [old_track.measurements[j] for j in keep]
                 old_track.factor_index = old_track.factor = None
                 dirty.discard(lid)
+                if not old_track.indices:  # not seen again: nothing left to keep
+                    del self._tracks[lid]
             else:
                 dirty.add(lid)
         remove: list[int] = []
