@@ -14,6 +14,10 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(1, 101)))
 os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
 
+from mvg_ros.ros.dds import default_fastdds_profile  # noqa: E402  (no rclpy: only sets the variable)
+
+default_fastdds_profile()  # every participant of the suite with the profile the tools use
+
 
 @pytest.fixture
 def context():

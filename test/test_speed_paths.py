@@ -206,3 +206,35 @@ def test_edge_aware_filter_equals_its_definition(radius, scale):
     assert np.array_equal(got, reference_edge_filter(d, guide, radius, 10.0), equal_nan=True)
     if radius == 5:  # most of the fattened columns 35-37 (dark in the guide) move to the background
         assert np.mean(got[:, 35:38] < 10) > np.mean(d[:, 35:38] < 10) + 0.3
+
+
+def test_fastdds_profile_only_where_nothing_else_was_chosen(monkeypatch):
+    import xml.etree.ElementTree as ET
+
+    from mvg_ros.ros import dds
+
+    for var in ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE', 'MVG_ROS_FASTDDS_PROFILE',
+                'RMW_IMPLEMENTATION'):  # fmt: skip
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    assert dds.default_to_loopback() == 'LOCALHOST'
+    assert dds.os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] == str(dds.FASTDDS_PROFILE)
+    for setting in ({'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET'}, {'RMW_IMPLEMENTATION': 'rmw_cyclonedds_cpp'},
+                    {'MVG_ROS_FASTDDS_PROFILE': '0'}):  # fmt: skip
+        monkeypatch.delenv('FASTRTPS_DEFAULT_PROFILES_FILE')
+        with monkeypatch.context() as m:
+            for k, v in setting.items():
+                m.setenv(k, v)
+            assert dds.default_fastdds_profile() is None
+            assert 'FASTRTPS_DEFAULT_PROFILES_FILE' not in dds.os.environ
+        monkeypatch.setenv('FASTRTPS_DEFAULT_PROFILES_FILE', 'x')
+    monkeypatch.setenv('FASTDDS_DEFAULT_PROFILES_FILE', '/mine.xml')
+    monkeypatch.setenv('FASTRTPS_DEFAULT_PROFILES_FILE', '')
+    assert dds.default_fastdds_profile() == '/mine.xml'  # the user's choice wins
+    ns = {'d': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
+    root = ET.parse(dds.FASTDDS_PROFILE).getroot()
+    shm = root.find('.//d:transport_descriptor[d:type="SHM"]', ns)
+    assert shm is not None and int(shm.find('d:segment_size', ns).text) >= 4 * 14_510_080
+    udp = root.find('.//d:transport_descriptor[d:type="UDPv4"]', ns)
+    assert [a.text for a in udp.findall('.//d:address', ns)] == ['127.0.0.1']  # loopback only
+    assert root.find('.//d:participant/d:rtps/d:useBuiltinTransports', ns).text == 'false'
