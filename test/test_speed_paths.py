@@ -190,9 +190,13 @@ def reference_edge_filter(disparity_px, guide, radius, sigma_color):
     return out
 
 
+@pytest.mark.parametrize('path', ['blocks', 'sparse'])
 @pytest.mark.parametrize(('radius', 'scale'), [(5, 1.0), (2, 1.0), (3, 300.0)])  # scale 300: 32-bit keys
-def test_edge_aware_filter_equals_its_definition(radius, scale):
+def test_edge_aware_filter_equals_its_definition(radius, scale, path, monkeypatch):
+    from mvg_ros.core import stereo
     from mvg_ros.core.stereo import edge_aware_filter
+
+    monkeypatch.setattr(stereo, '_SPARSE_BAND', 0.0 if path == 'blocks' else 1.1)  # whole image / gathers
 
     rng = np.random.default_rng(radius)
     d = np.full((30, 70), 5.0, np.float32)

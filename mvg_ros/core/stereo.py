@@ -445,6 +445,37 @@ def _weighted_median_rows(
     np.copyto(result, median, where=band[y0:y1] & (total > 0))
 
 
+def _weighted_median_sparse(
+    code: npt.NDArray[Any], guide: npt.NDArray[np.int32], centre: npt.NDArray[np.intp], stride: int,
+    radius: int, weight_lut: Gray8,
+) -> None:
+    """The same pass as :func:`_weighted_median_rows` for the ``centre`` pixels only (flat padded maps).
+
+    Gathers the 2r+1 taps of each listed pixel into (taps, pixels) arrays and sorts each pixel's
+    keys: cheaper than the whole-image pass when few pixels are near an edge (smooth scenes).
+    """
+    idx = (np.arange(-radius, radius + 1) * stride)[:, None] + centre[None, :]
+    codes = code[idx]
+    diff = guide[idx]
+    diff -= guide[centre]
+    np.abs(diff, out=diff)
+    weights = weight_lut[diff].astype(code.dtype)
+    weights[codes == 0] = 0
+    keys = (codes << code.dtype.type(_WEIGHT_BITS)) | weights
+    ordered = np.sort(keys.T, axis=1).T  # per pixel, ascending
+    weights = ordered & code.dtype.type((1 << _WEIGHT_BITS) - 1)
+    total = weights.sum(axis=0, dtype=np.int64)
+    running = np.zeros(len(centre), np.int64)
+    first = np.zeros(len(centre), np.intp)  # taps whose running weight is below half the total
+    for row in weights[:-1]:
+        running += row
+        first += 2 * running < total
+    median = ordered[first, np.arange(len(centre))] >> code.dtype.type(_WEIGHT_BITS)
+    code[centre] = np.where(total > 0, median, code[centre])
+
+
+#: below this share of band pixels the sparse pass (gathers per pixel) is cheaper than the whole-image one
+_SPARSE_BAND = 0.12
 _BLOCK_ROWS = 48  # rows per block: a block's 2r+1 key arrays stay in the L2 cache (2x faster here)
 def _in_row_blocks(job: Any, height: int) -> None:
     """Run ``job((y0, y1))`` over the rows in blocks of _BLOCK_ROWS.
@@ -485,7 +516,13 @@ def edge_aware_filter(disparity_px: Float32, guide_gray8: Gray8, radius: int, si
     code[r:r + h, r:r + w] = np.rint((np.where(finite, out, offset) - offset) * 16 + 1) * finite
     guide = np.zeros((h + 2 * r, w + 2 * r), np.uint8)
     guide[r:r + h, r:r + w] = guide_gray8
-    for axis in (1, 0):  # row pass, then the column pass on its result
+    if band.mean() < _SPARSE_BAND:
+        ys, xs = np.nonzero(band)
+        centre = ((ys + r) * (w + 2 * r) + (xs + r)).astype(np.intp)
+        flat, guide_flat = code.ravel(), guide.astype(np.int32).ravel()
+        _weighted_median_sparse(flat, guide_flat, centre, 1, r, weight_lut)  # rows
+        _weighted_median_sparse(flat, guide_flat, centre, w + 2 * r, r, weight_lut)  # columns
+    for axis in (1, 0) if band.mean() >= _SPARSE_BAND else ():  # row pass, then the column pass
         valid = np.where(code > 0, np.uint8(255), np.uint8(0))
         shifted = code << dtype(_WEIGHT_BITS)
         result = code.copy()
