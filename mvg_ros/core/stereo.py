@@ -495,8 +495,9 @@ def edge_aware_filter(disparity_px: Float32, guide_gray8: Gray8, radius: int, si
     (undoing the foreground fattening of window matching). Separable: a row pass then a column pass
     of 2*radius+1 taps, applied on :func:`edge_band` pixels (elsewhere the map is smooth and the
     median keeps it). Disparities are handled in OpenCV's 1/16 px steps. NaN taps do not vote.
-    Vector operations on 16-bit keys (32-bit beyond a 1023 px disparity span) over blocks of rows:
-    ~25 ms at 1226x370 where the former per-pixel sort took ~140 ms.
+    Vector operations on 16-bit keys (32-bit beyond a 511 px disparity span) over blocks of rows,
+    or gathers per pixel when few pixels are near an edge: ~23 ms at 1226x370 (KITTI) where the
+    former per-pixel sort with 14-bit weights took ~140 ms.
     """
     out = np.array(disparity_px, dtype=np.float32, copy=True)
     finite = np.isfinite(out)
@@ -516,13 +517,14 @@ def edge_aware_filter(disparity_px: Float32, guide_gray8: Gray8, radius: int, si
     code[r:r + h, r:r + w] = np.rint((np.where(finite, out, offset) - offset) * 16 + 1) * finite
     guide = np.zeros((h + 2 * r, w + 2 * r), np.uint8)
     guide[r:r + h, r:r + w] = guide_gray8
-    if band.mean() < _SPARSE_BAND:
+    sparse = band.mean() < _SPARSE_BAND
+    if sparse:
         ys, xs = np.nonzero(band)
         centre = ((ys + r) * (w + 2 * r) + (xs + r)).astype(np.intp)
         flat, guide_flat = code.ravel(), guide.astype(np.int32).ravel()
         _weighted_median_sparse(flat, guide_flat, centre, 1, r, weight_lut)  # rows
         _weighted_median_sparse(flat, guide_flat, centre, w + 2 * r, r, weight_lut)  # columns
-    for axis in (1, 0) if band.mean() >= _SPARSE_BAND else ():  # row pass, then the column pass
+    for axis in () if sparse else (1, 0):  # row pass, then the column pass on its result
         valid = np.where(code > 0, np.uint8(255), np.uint8(0))
         shifted = code << dtype(_WEIGHT_BITS)
         result = code.copy()
