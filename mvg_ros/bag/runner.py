@@ -71,6 +71,7 @@ _DISCOVERY_VAR = 'ROS_AUTOMATIC_DISCOVERY_RANGE'
 #: given to every node of a lockstep run: background work (the odometry backend) runs inline
 LOCKSTEP_PARAMETERS = {'backend_async': False}
 _TAIL_STEP_NS = 100_000_000  # sim clock step after the last bag message (run_bag tail_s)
+_SETTLE_S = 1.0  # run --live with --record: the graph must stay matched this long before playing
 
 
 @dataclass
@@ -956,8 +957,18 @@ def play_live(
                     time.sleep(0.05)
                 if wanted:
                     raise BagError(f'--record {", ".join(wanted)}: no publisher seen within {wait_s} s')
-                if record:  # everything discovered so far must be matched before playing
-                    while not _all_matched(feeder, pubs, recorder) and time.monotonic() < deadline:
+                if record:  # everything discovered so far must be matched before playing, and stay so
+                    # for _SETTLE_S with no new subscriber discovered meanwhile; some played topic must
+                    # have one: a remote node's subscriptions can be discovered seconds after its publishers
+                    settled_since, seen = None, None
+                    while time.monotonic() < deadline:
+                        counts = tuple(feeder.count_subscribers(t) for t in sorted(pubs))
+                        if not (any(counts) and counts == seen and _all_matched(feeder, pubs, recorder)):
+                            settled_since, seen = None, counts
+                        elif settled_since is None:
+                            settled_since = time.monotonic()
+                        elif time.monotonic() - settled_since >= _SETTLE_S:
+                            break
                         time.sleep(0.05)
                 else:  # nobody to wait for in particular: give discovery the full time
                     time.sleep(max(0.0, deadline - time.monotonic()))
