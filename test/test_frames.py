@@ -8,7 +8,7 @@ from sensor_msgs.msg import CameraInfo, Image
 
 from mvg_ros.bag.frames import R_BASE_OPTICAL, TF_STATIC_TOPIC, TF_TOPIC, TF_TYPE, FrameDeriver
 from mvg_ros.bag.io import TYPESTORE, BagWriter, read_messages
-from mvg_ros.bag.runner import run_bag
+from mvg_ros.bag.runner import play_live, run_bag
 from mvg_ros.core.metrics import T_from_quat
 from mvg_ros.ros.convert import pose_to_odometry
 
@@ -130,4 +130,23 @@ def test_run_records_derived_tf_and_compresses(tmp_path, compress):
     assert (b'zstd' in mcap) is compress
     # default (tf=None): no odometry node, nothing derived
     run_bag(bag, tmp_path / 'plain', ['relay_nodes:InvertNode'], progress=False)
+    assert not {m.topic for m in read_messages(tmp_path / 'plain')} & {TF_TOPIC, TF_STATIC_TOPIC}
+
+
+def test_live_run_records_the_same_derived_tf(tmp_path):
+    """The live player shares the lockstep recorder: the same /tf_static, and /tf per ground-truth pose."""
+    bag = _make_bag(tmp_path / 'in')
+    play_live(
+        bag, tmp_path / 'out', ['relay_nodes:InvertNode'], rate=4.0, progress=False, tf=True, linger_s=0.3
+    )
+    msgs = list(read_messages(tmp_path / 'out'))
+    static = [m for m in msgs if m.topic == TF_STATIC_TOPIC]
+    dynamic = [m for m in msgs if m.topic == TF_TOPIC]
+    assert static and set(_transforms(static[-1].data)) == {
+        ('base_link', 'cam_l'),
+        ('cam_l', 'cam_r'),
+        ('odom', 'odom_gt'),
+    }
+    assert [m.stamp_ns for m in dynamic] == [T0 + i * 100_000_000 for i in range(4)]
+    play_live(bag, tmp_path / 'plain', ['relay_nodes:InvertNode'], rate=4.0, progress=False, linger_s=0.3)
     assert not {m.topic for m in read_messages(tmp_path / 'plain')} & {TF_TOPIC, TF_STATIC_TOPIC}

@@ -57,7 +57,7 @@ __all__ = [
     'LockstepGraph',
     'GraphRunner',
     'run_bag',
-    'LiveRecorder',
+    'Recorder',
     'play_live',
     'recorded_topics',
     'sigterm_as_interrupt',
@@ -452,7 +452,6 @@ class GraphRunner:
         from mvg_ros.ros.dds import default_to_loopback
 
         self.writer = writer
-        self.now_ns = 0
         self.node_names = list(nodes)
         self.fed: dict[str, Any] = {}  # bag topic -> feeder publisher
         self.unfed: list[str] = []  # bag topics without an rclpy message class
@@ -460,7 +459,6 @@ class GraphRunner:
         self.graph: LockstepGraph | None = None
         self.warnings: list[str] = []  # params-file entries and remaps no node uses
         self._tf_option = tf
-        self.frames: Any = None  # mvg_ros.bag.frames.FrameDeriver when TF is derived
         default_to_loopback()
         self.context = rclpy.Context()
         with _discovery_range('OFF'):  # nothing outside this process can reach the run
@@ -496,8 +494,8 @@ class GraphRunner:
         self.warnings = graph_warnings(graph_nodes, params_file, remaps)
         feeder = rclpy.create_node('mvg_ros_bag_feeder', context=self.context)
         self._nodes.append(feeder)
-        recorder = rclpy.create_node('mvg_ros_bag_recorder', context=self.context)
-        self._nodes.append(recorder)
+        recorder_node = rclpy.create_node('mvg_ros_bag_recorder', context=self.context)
+        self._nodes.append(recorder_node)
 
         # Feed every bag topic (a lazily subscribing node may want it later); check the types
         # of the topics the nodes subscribe to now.
@@ -525,11 +523,11 @@ class GraphRunner:
         self._clock_pub = feeder.create_publisher(Clock, CLOCK_TOPIC, reliable)
         self._clock_cls = Clock
 
-        self._graph_nodes, self._recorder, self._exclude = graph_nodes, recorder, list(exclude)
-        self._recorded: set[str] = set()
+        self._graph_nodes, self._exclude = graph_nodes, list(exclude)
+        frames = _frame_deriver(graph_nodes, self._tf_option)
+        self.recorder = Recorder(recorder_node, self.writer, self._exclude, frames)
         self._publisher_count = -1
         self._update_recorder()
-        self.frames = _frame_deriver(graph_nodes, self._tf_option)
 
     def _update_recorder(self) -> None:
         """Record every topic the nodes publish, including publishers created after start."""
@@ -538,17 +536,7 @@ class GraphRunner:
             return
         self._publisher_count = count
         for topic, (cls, qos) in sorted(recorded_topics(self._graph_nodes, self._exclude).items()):
-            if topic not in self._recorded:
-                self._recorded.add(topic)
-                callback = self._recorder_callback(topic, msgtype_of(cls))
-                self._recorder.create_subscription(cls, topic, callback, qos, raw=True)
-
-    def _recorder_callback(self, topic: str, msgtype: str) -> Callable[[bytes], None]:
-        def record(data: bytes) -> None:
-            self.writer.write_raw(topic, msgtype, data, self.now_ns)
-            self._derive(topic, msgtype, data)
-
-        return record
+            self.recorder.add(topic, cls, qos)
 
     def feed(self, topic: str, data: bytes, stamp_ns: int) -> None:
         """Publish /clock = stamp_ns, then the raw message; run the graph until idle.
@@ -558,8 +546,8 @@ class GraphRunner:
         """
         _check_cdr(topic, data, self.fed[topic].msg_type, stamp_ns)
         self._update_recorder()
-        self.now_ns = stamp_ns
-        self._derive(topic, msgtype_of(self.fed[topic].msg_type), data)
+        self.recorder.set_time(stamp_ns)
+        self.recorder.observe_input(topic, msgtype_of(self.fed[topic].msg_type), data)
         self._clock_pub.publish(self._clock_cls(clock=ns_to_stamp(stamp_ns)))
         self.fed[topic].publish(data)
         assert self.graph is not None
@@ -568,21 +556,13 @@ class GraphRunner:
         except RuntimeError as exc:  # rclpy could not take (deserialise) the message
             raise BagError(f'{topic} at {stamp_ns} ns: message could not be delivered: {exc}') from exc
 
-    def _derive(self, topic: str, msgtype: str, data: bytes) -> None:
-        """Record the TF derived from this message (``/tf_static``, ``/tf``; see bag/frames.py)."""
-        if self.frames is not None:
-            from mvg_ros.bag.frames import TF_TYPE
-
-            for tf_topic, cdr in self.frames.observe(topic, msgtype, data, self.now_ns):
-                self.writer.write_raw(tf_topic, TF_TYPE, cdr, self.now_ns)
-
     def advance_clock(self, stamp_ns: int) -> None:
         """Publish /clock = stamp_ns with no message and run the graph until idle.
 
         Timers due by then fire (e.g. a node's 1 Hz /diagnostics), so periodic outputs that
         summarise the last messages are recorded too.
         """
-        self.now_ns = stamp_ns
+        self.recorder.set_time(stamp_ns)
         self._clock_pub.publish(self._clock_cls(clock=ns_to_stamp(stamp_ns)))
         assert self.graph is not None
         self.graph.drain()
@@ -754,12 +734,18 @@ def run_bag(
     return summary
 
 
-class LiveRecorder:
-    """Records, at the current sim time, node outputs and discovered topics (thread-safe)."""
+class Recorder:
+    """Writes raw messages at the current sim time, and the TF derived from them (thread-safe).
 
-    def __init__(self, node: Any, writer: BagWriter, ignore: Iterable[str]) -> None:
+    The one recorder of both runs: the lockstep runner adds the nodes' topics as they appear,
+    the live player adds them and discovers others. ``frames``: a :class:`mvg_ros.bag.frames.
+    FrameDeriver` (``/tf_static``, ``/tf``) fed every recorded message and every played input.
+    """
+
+    def __init__(self, node: Any, writer: BagWriter, ignore: Iterable[str] = (), frames: Any = None) -> None:
         self.node = node
         self.writer = writer
+        self.frames = frames
         self.now_ns = 0
         self.ignore = set(ignore) | EXCLUDED_TOPICS | {CLOCK_TOPIC}
         self._lock = threading.Lock()
@@ -774,8 +760,21 @@ class LiveRecorder:
         def record(data: bytes) -> None:
             with self._lock:
                 self.writer.write_raw(topic, msgtype, data, self.now_ns)
+                self._derive(topic, msgtype, data)
 
         self.subs[topic] = self.node.create_subscription(cls, topic, record, qos, raw=True)
+
+    def observe_input(self, topic: str, msgtype: str, data: bytes) -> None:
+        """A played (bag) message: not recorded, but its frames are (camera_info, ground truth)."""
+        with self._lock:
+            self._derive(topic, msgtype, data)
+
+    def _derive(self, topic: str, msgtype: str, data: bytes) -> None:
+        if self.frames is not None:
+            from mvg_ros.bag.frames import TF_TYPE
+
+            for tf_topic, cdr in self.frames.observe(topic, msgtype, data, self.now_ns):
+                self.writer.write_raw(tf_topic, TF_TYPE, cdr, self.now_ns)
 
     def discover(self, only: Iterable[str] | None = None) -> list[str]:
         """Subscribe to graph topics not yet recorded (``only``: just these, even if ignored).
@@ -834,6 +833,7 @@ def play_live(
     exclude: Sequence[str] = (),
     compress: bool = False,
     reliable: bool = False,
+    tf: bool | None = None,
 ) -> RunSummary:
     """Publish ``bag`` over DDS at ``rate`` x real time with ``/clock`` (no lockstep), and record.
 
@@ -853,6 +853,8 @@ def play_live(
     (status ``/mvg_ros_bag_player``, also written into ``out_bag``). ``reliable``: reliable
     keep-all QoS end to end (the player's publishers and, as parameters, the in-process nodes'
     inputs and outputs; give nodes in other processes the same, e.g. ``mvg-ros up --reliable``).
+    ``tf``: record the derived ``/tf_static`` and ``/tf`` as :func:`run_bag` does (None: when an
+    in-process node publishes ``odom``).
     Output log times are the sim time at reception. Not deterministic (real DDS timing).
     """
     import rclpy
@@ -920,7 +922,8 @@ def play_live(
                 graph_nodes.append(feeder)
                 recorder_node = rclpy.create_node('mvg_ros_bag_recorder', context=context)
                 graph_nodes.append(recorder_node)
-                recorder = LiveRecorder(recorder_node, writer, ignore=[*classes, *exclude])
+                frames = _frame_deriver(in_process, tf)
+                recorder = Recorder(recorder_node, writer, [*classes, *exclude], frames)
                 for topic, (cls, qos) in sorted(recorded_topics(graph_nodes[:-2], exclude).items()):
                     recorder.add(topic, cls, qos)
                 wanted = list(record or [])
@@ -987,6 +990,7 @@ def play_live(
                         time.sleep(delay)
                     _check_cdr(msg.topic, msg.data, classes[msg.topic], msg.stamp_ns)
                     recorder.set_time(msg.stamp_ns)
+                    recorder.observe_input(msg.topic, msgtype_of(classes[msg.topic]), msg.data)
                     clock_pub.publish(Clock(clock=ns_to_stamp(msg.stamp_ns)))
                     try:
                         pubs[msg.topic].publish(msg.data)
@@ -1109,7 +1113,7 @@ def _rclpy_error() -> type[BaseException]:
     return _rclpy.RCLError  # type: ignore[no-any-return]
 
 
-def _all_matched(feeder: Any, pubs: Mapping[str, Any], recorder: LiveRecorder) -> bool:
+def _all_matched(feeder: Any, pubs: Mapping[str, Any], recorder: Recorder) -> bool:
     """Every subscriber of a played topic and every publisher of a recorded one is matched."""
     if any(pub.get_subscription_count() < feeder.count_subscribers(topic) for topic, pub in pubs.items()):
         return False

@@ -41,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '--tf',
         action=argparse.BooleanOptionalAction,
         default=None,
-        help='record the derived /tf_static and /tf (default: when a node publishes odom; lockstep only)',
+        help='record the derived /tf_static and /tf (default: when a node publishes odom; live: in-process)',
     )
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument(
@@ -93,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         exclude=args.exclude,
         compress=args.compress,
+        tf=args.tf,
     )
     if args.live:
         summary = play_live(
@@ -114,7 +115,6 @@ def run(args: argparse.Namespace) -> int:
             args.out,
             DEFAULT_NODES if args.nodes is None else args.nodes,
             tail_s=args.linger,
-            tf=args.tf,
             **common,
         )
     print(summary.format())
