@@ -22,6 +22,7 @@ PERIOD = 50_000_000
 N = 4
 H, W = 6, 8
 DISPARITY, CLOUD, LEFT = '/stereo/disparity', '/stereo/points2', '/stereo/left/image_rect'
+INFO = '/stereo/left/camera_info'
 
 
 def _make_bags(tmp_path):
@@ -136,6 +137,11 @@ def test_view_serves_schemas_and_raw_cdr_equal_to_the_bags(tmp_path):
     assert idle.frames == []  # subscribed to nothing: no message data at all
     assert view.summary.forwarded == 2 * N and view.summary.skipped == 2 * N  # image + camera_info skipped
     assert view.summary.messages == 4 * N
+    played = view.summary.played  # the shared topic statistics: what was replayed, at the bag's rate
+    assert {t: st.count for t, st in played.items()} == dict.fromkeys([LEFT, DISPARITY, CLOUD, INFO], N)
+    assert played[DISPARITY].rate_hz == pytest.approx(1e9 / PERIOD)
+    assert played[DISPARITY].stamp_source == 'header' and played[INFO].stamp_source == 'log time'
+    assert f'{N} replayed at   20.000 Hz' in view.summary.format()
 
 
 def test_bad_clients_do_not_stop_the_server(tmp_path):

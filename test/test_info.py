@@ -36,11 +36,14 @@ def test_info_prints_topics_counts_rates_span(tmp_path, capsys):
     assert f'bag:        {tmp_path / "bag"} (rosbag2 directory, mcap)' in out
     assert 'messages:   16' in out
     assert 'time span:  2.500 s  (log time 100.000000000 .. 102.500000000 s)' in out
-    topic, msgtype, count, rate, span, avg_bytes = row(out, '/stereo/left/image_rect')
+    topic, msgtype, count, rate, span, gap_max, avg_bytes, stamps = row(out, '/stereo/left/image_rect')
     assert (msgtype, int(count), float(rate), float(span)) == ('sensor_msgs/msg/Image', 11, 10.0, 1.0)
+    assert (float(gap_max), stamps) == (100.0, 'log_time')  # header stamps all zero: log times
     assert 200 < int(avg_bytes) < 260  # 200 pixel bytes + header and size fields
-    topic, msgtype, count, rate, span, _ = row(out, '/ground_truth/odom')
-    assert (msgtype, int(count), float(rate), float(span)) == ('nav_msgs/msg/Odometry', 5, 2.0, 2.0)
+    topic, msgtype, count, rate, span, gap_max, _, _ = row(out, '/ground_truth/odom')
+    assert (msgtype, int(count), float(rate), float(span), float(gap_max)) == (
+        'nav_msgs/msg/Odometry', 5, 2.0, 2.0, 500.0
+    )
 
 
 def test_info_sqlite3_and_bare_mcap(tmp_path, capsys):

@@ -393,7 +393,7 @@ def test_failure_leaves_earlier_report(full_bag: tuple[Path, dict], tmp_path: Pa
 
 def test_live_nothing_received(tmp_path: Path) -> None:
     with pytest.raises(BagError, match=r'live: no message received in 0.5 s \(subscribed topics: none\)'):
-        record_live(tmp_path / 'live', 0.5, topics=['/nobody/publishes/this'], progress=False)
+        record_live(tmp_path / 'live', 0.5, ['/nobody/publishes/this'], progress=False, discovery_s=0.5)
 
 
 def test_live_records_and_reports(tmp_path: Path, capsys) -> None:

@@ -21,7 +21,7 @@ import time
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm import tqdm
@@ -30,8 +30,13 @@ from mvg_ros.errors import BagError, MvgError, ParameterError
 from mvg_ros.report import plots
 from mvg_ros.report.ply import write_ply
 
+if TYPE_CHECKING:
+    from mvg_ros.bag.topic_stats import StampOffsets, TopicStats
+
 __all__ = ['add_arguments', 'run', 'build_report', 'record_live', 'Report']
 
+#: --live --topics: longest wait for the named topics' publishers before the duration starts [s]
+LIVE_DISCOVERY_S = 5.0
 IMAGE = 'sensor_msgs/msg/Image'
 CAMERA_INFO = 'sensor_msgs/msg/CameraInfo'
 DISPARITY = 'stereo_msgs/msg/DisparityImage'
@@ -54,33 +59,6 @@ SECTIONS = (
 
 # ---------------------------------------------------------------------------------------------
 # Report content (what both the HTML and the Rerun recording show)
-
-
-@dataclass
-class TopicRow:
-    """One topic of the table; gaps and rate from header stamps when the type has a header."""
-
-    topic: str
-    msgtype: str
-    count: int
-    stamp_source: str
-    span_s: float
-    rate_hz: float
-    gap_median_ms: float
-    gap_max_ms: float
-    backwards: int
-
-
-@dataclass
-class OffsetRow:
-    """Stamp offsets between two inputs: for each message of a, the nearest stamp of b."""
-
-    a: str
-    b: str
-    pairs: int
-    exact: int
-    median_ms: float
-    max_ms: float
 
 
 @dataclass
@@ -120,8 +98,8 @@ class Report:
 
     bag: str
     t0_ns: int
-    topics: list[TopicRow] = field(default_factory=list)
-    offsets: list[OffsetRow] = field(default_factory=list)
+    topics: dict[str, TopicStats] = field(default_factory=dict)  # see mvg_ros.bag.topic_stats
+    offsets: list[StampOffsets] = field(default_factory=list)
     strip: list[plots.StripRow] = field(default_factory=list)
     strip_stamps_ns: list[int] = field(default_factory=list)
     strip_ref: str = ''
@@ -171,16 +149,17 @@ def _is_gt(topic: str) -> bool:
 
 @dataclass
 class _Scan:
-    types: dict[str, str] = field(default_factory=dict)
-    log_ns: dict[str, list[int]] = field(default_factory=dict)
-    stamps_ns: dict[str, list[int]] = field(default_factory=dict)
-    header: dict[str, bool] = field(default_factory=dict)
+    stats: dict[str, TopicStats] = field(default_factory=dict)
     first_msg: dict[str, Any] = field(default_factory=dict)
     poses: dict[str, tuple[list[int], list[np.ndarray]]] = field(default_factory=dict)
     pose_frames: dict[str, str] = field(default_factory=dict)  # trajectory topic -> header.frame_id
     pose_children: dict[str, str] = field(default_factory=dict)  # Odometry topic -> child_frame_id
     diagnostics: dict[str, DiagSeries] = field(default_factory=dict)
     states: dict[str, tuple[list[int], list[str]]] = field(default_factory=dict)
+
+    @property
+    def types(self) -> dict[str, str]:
+        return {t: s.msgtype for t, s in self.stats.items()}
 
 
 def _messages(sources: dict[str, Path], topics: Iterable[str] | None = None) -> Iterator[Any]:
@@ -195,22 +174,17 @@ def _messages(sources: dict[str, Path], topics: Iterable[str] | None = None) -> 
 
 
 def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
-    from mvg_ros.bag.io import deserialize, has_header, header_stamp_ns
-    from mvg_ros.ros.convert import odometry_to_pose, stamp_to_ns
-    from mvg_ros.ros.diagnostics import status_level
+    from mvg_ros.bag.io import deserialize
+    from mvg_ros.bag.topic_stats import collect
+    from mvg_ros.ros.convert import stamp_to_ns
+    from mvg_ros.ros.diagnostics import status_level, status_values
 
     scan = _Scan()
     last_path: dict[str, bytes] = {}  # a Path topic's trajectory is its last message
     with tqdm(total=total, desc='inspect: scan', unit='msg', disable=not progress, file=sys.stderr) as bar:
         for m in _messages(sources):
             bar.update(1)
-            if m.topic not in scan.types:
-                scan.types[m.topic] = m.msgtype
-                scan.header[m.topic] = has_header(m.msgtype)
-                scan.log_ns[m.topic], scan.stamps_ns[m.topic] = [], []
-            scan.log_ns[m.topic].append(m.stamp_ns)
-            if scan.header[m.topic]:
-                scan.stamps_ns[m.topic].append(header_stamp_ns(m.data, m.msgtype))
+            collect([m], scan.stats)
             first = m.topic not in scan.first_msg
             if m.msgtype == PATH:
                 last_path[m.topic] = m.data
@@ -219,112 +193,40 @@ def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
             msg = deserialize(m.data, m.msgtype)
             if first:
                 scan.first_msg[m.topic] = msg
-            if m.msgtype == ODOMETRY:
-                stamp_ns, T = odometry_to_pose(msg)
-                ts, xyz = scan.poses.setdefault(m.topic, ([], []))
-                ts.append(stamp_ns)
-                xyz.append(np.asarray(T, dtype=np.float64)[:3, 3])
-                scan.pose_frames[m.topic] = msg.header.frame_id
-                scan.pose_children[m.topic] = msg.child_frame_id
-            elif m.msgtype == POSE_STAMPED:
-                ts, xyz = scan.poses.setdefault(m.topic, ([], []))
-                ts.append(stamp_to_ns(msg.header.stamp))
-                p = msg.pose.position
-                xyz.append(np.array([p.x, p.y, p.z]))
-                scan.pose_frames[m.topic] = msg.header.frame_id
+            if m.msgtype in (ODOMETRY, POSE_STAMPED):
+                _add_poses(scan, m.topic, msg, m.msgtype)
             elif m.msgtype == DIAGNOSTICS:
                 stamp_ns = stamp_to_ns(msg.header.stamp) or m.stamp_ns
                 for status in msg.status:
                     series = scan.diagnostics.setdefault(status.name or '(unnamed)', DiagSeries())
                     series.levels[0].append(stamp_ns)
                     series.levels[1].append(status_level(status))
-                    for kv in status.values:
-                        try:
-                            value = float(kv.value)
-                        except ValueError:
-                            if kv.key == 'state' and kv.value in TRACKING_STATES:
-                                ts_s, names = scan.states.setdefault(status.name or '(unnamed)', ([], []))
-                                ts_s.append(stamp_ns)
-                                names.append(kv.value)
-                            continue  # other text values are not plotted
-                        ts_v, vs = series.values.setdefault(kv.key, ([], []))
+                    numeric, text = status_values(status)
+                    for key, value in numeric.items():
+                        ts_v, vs = series.values.setdefault(key, ([], []))
                         ts_v.append(stamp_ns)
                         vs.append(value)
+                    if text.get('state') in TRACKING_STATES:  # other text values are not plotted
+                        ts_s, names = scan.states.setdefault(status.name or '(unnamed)', ([], []))
+                        ts_s.append(stamp_ns)
+                        names.append(text['state'])
     for topic, data in last_path.items():
-        path_msg = deserialize(data, PATH)
-        poses = path_msg.poses
-        scan.pose_frames[topic] = path_msg.header.frame_id
-        if poses:
-            scan.poses[topic] = (
-                [stamp_to_ns(ps.header.stamp) for ps in poses],
-                [np.array([ps.pose.position.x, ps.pose.position.y, ps.pose.position.z]) for ps in poses],
-            )
+        _add_poses(scan, topic, deserialize(data, PATH), PATH)
     return scan
 
 
-def _topic_rows(scan: _Scan) -> list[TopicRow]:
-    rows = []
-    for topic in sorted(scan.types):
-        use_header = scan.header[topic] and any(scan.stamps_ns[topic])
-        stamps = np.asarray(scan.stamps_ns[topic] if use_header else scan.log_ns[topic], dtype=np.int64)
-        gaps = np.diff(stamps)
-        span_s = float(stamps.max() - stamps.min()) * 1e-9 if stamps.size else 0.0
-        rows.append(
-            TopicRow(
-                topic=topic,
-                msgtype=scan.types[topic],
-                count=int(stamps.size),
-                stamp_source='header' if use_header else 'log time',
-                span_s=span_s,
-                rate_hz=(stamps.size - 1) / span_s if span_s > 0 else float('nan'),
-                gap_median_ms=float(np.median(gaps)) * 1e-6 if gaps.size else float('nan'),
-                gap_max_ms=float(gaps.max()) * 1e-6 if gaps.size else float('nan'),
-                backwards=int((gaps < 0).sum()),
-            )
-        )
-    return rows
+def _add_poses(scan: _Scan, topic: str, msg: Any, msgtype: str) -> None:
+    """Append the positions of a pose message (Odometry, PoseStamped, a Path's last) to scan.poses."""
+    from mvg_ros.ros.convert import trajectory_poses
 
-
-def _nearest(sorted_ns: np.ndarray, query_ns: np.ndarray) -> np.ndarray:
-    """Index into sorted_ns of the nearest stamp to each query stamp."""
-    idx = np.clip(np.searchsorted(sorted_ns, query_ns), 1, max(len(sorted_ns) - 1, 1))
-    left = np.clip(idx - 1, 0, len(sorted_ns) - 1)
-    right = np.clip(idx, 0, len(sorted_ns) - 1)
-    return np.where(np.abs(query_ns - sorted_ns[left]) <= np.abs(sorted_ns[right] - query_ns), left, right)
-
-
-def _offset(scan: _Scan, a: str, b: str) -> OffsetRow:
-    sa = np.asarray(scan.stamps_ns[a], dtype=np.int64)
-    sb = np.sort(np.asarray(scan.stamps_ns[b], dtype=np.int64))
-    diff = np.abs(sb[_nearest(sb, sa)] - sa) if sa.size and sb.size else np.zeros(0, dtype=np.int64)
-    return OffsetRow(
-        a,
-        b,
-        int(diff.size),
-        int((diff == 0).sum()),
-        float(np.median(diff)) * 1e-6 if diff.size else float('nan'),
-        float(diff.max()) * 1e-6 if diff.size else float('nan'),
-    )
-
-
-def _offset_pairs(scan: _Scan) -> list[tuple[str, str]]:
-    """Stereo inputs to compare: left vs right, image vs its camera_info, disparity vs left image."""
-    stamped = {t for t in scan.types if scan.header[t] and scan.stamps_ns[t]}
-    pairs: list[tuple[str, str]] = []
-    for t in sorted(stamped):
-        if 'left' in t and (r := t.replace('left', 'right')) in stamped and scan.types[r] == scan.types[t]:
-            pairs.append((t, r))
-    for t in sorted(stamped):
-        ns = t.rsplit('/', 1)[0]
-        if scan.types[t] == IMAGE and (info := f'{ns}/camera_info') in stamped:
-            pairs.append((t, info))
-        if scan.types[t] == DISPARITY:
-            left = next(
-                (c for c in (f'{ns}/left/image_rect', f'{ns}/left/image_rect_color') if c in stamped), None
-            )
-            if left:
-                pairs.append((t, left))
-    return pairs
+    got = trajectory_poses(msg, msgtype, topic)
+    scan.pose_frames[topic] = msg.header.frame_id
+    if msgtype == ODOMETRY:
+        scan.pose_children[topic] = msg.child_frame_id
+    if got:
+        ts, xyz = scan.poses.setdefault(topic, ([], []))
+        ts += [stamp_ns for stamp_ns, _ in got]
+        xyz += [T[:3, 3] for _, T in got]
 
 
 def _choose_frames(n: int, frames: Sequence[int] | None, topic: str) -> list[int]:
@@ -394,7 +296,7 @@ def _feature_topics(scan: _Scan) -> dict[str, dict[int, int]]:
     out: dict[str, dict[int, int]] = {}
     for t, mt in sorted(scan.types.items()):
         if mt == IMAGE and t.endswith(FEATURES_SUFFIX):
-            n = len(scan.log_ns[t])
+            n = scan.stats[t].count
             picks = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(FEATURE_FRAMES, n))})
             out[t] = {i: i for i in picks}
     return out
@@ -408,6 +310,7 @@ def _read_frames(
     Fills report.strip_stamps_ns and report.features (the features/image frames, RGB).
     """
     from mvg_ros.bag.io import deserialize
+    from mvg_ros.bag.topic_stats import nearest_index
     from mvg_ros.ros.convert import image_to_array, stamp_to_ns, to_rgb8
 
     ftopics = _frame_topics(scan)
@@ -415,16 +318,16 @@ def _read_frames(
     features = set(wanted)
     if ftopics:
         ref = next(f for kind in ('disparity', 'depth', 'cloud', 'gray') for f in ftopics if f.kind == kind)
-        ref_stamps = np.asarray(scan.stamps_ns[ref.topic], dtype=np.int64)
+        ref_stamps = scan.stats[ref.topic].stamps
         cols = _choose_frames(len(ref_stamps), frames, ref.topic)
         report.strip_ref = ref.topic
         report.strip_stamps_ns = [int(ref_stamps[i]) for i in cols]
         gaps = np.diff(np.sort(ref_stamps))
         tol_ns = max(int(np.median(gaps)) // 2 if gaps.size else 0, 1_000_000)
         for ft in ftopics:
-            stamps = np.asarray(scan.stamps_ns[ft.topic], dtype=np.int64)
+            stamps = scan.stats[ft.topic].stamps
             order = np.argsort(stamps, kind='stable')
-            near = order[_nearest(stamps[order], np.asarray(report.strip_stamps_ns, dtype=np.int64))]
+            near = order[nearest_index(stamps[order], np.asarray(report.strip_stamps_ns, dtype=np.int64))]
             for col, (i, want) in enumerate(zip(near, report.strip_stamps_ns, strict=True)):
                 if abs(int(stamps[i]) - want) <= tol_ns:
                     ft.wanted[int(i)] = col
@@ -595,6 +498,7 @@ def build_report(
     if a bag is unreadable or nothing is inspectable.
     """
     from mvg_ros.bag.io import bag_topics
+    from mvg_ros.bag.topic_stats import stamp_offsets, stereo_pairs
 
     paths = [Path(bags)] if isinstance(bags, (str, Path)) else [Path(b) for b in bags]
     sources: dict[str, Path] = {}
@@ -614,17 +518,16 @@ def build_report(
             f'{names}: nothing to inspect: no messages of {", ".join(INSPECTABLE)}; bag has {found}'
         )
     scan = _scan(sources, sum(n for _, n in counts.values()), progress)
-    used = [scan.stamps_ns[t] if any(scan.stamps_ns[t]) else scan.log_ns[t] for t in scan.types]
-    firsts = [min(v) for v in used if v]
-    report = Report(bag=names, t0_ns=min(firsts) if firsts else 0, notes=duplicates)
-    report.topics = _topic_rows(scan)
-    report.offsets = [_offset(scan, a, b) for a, b in _offset_pairs(scan)]
+    used = [s.stamps for s in scan.stats.values() if s.count]
+    report = Report(bag=names, t0_ns=min((int(v.min()) for v in used), default=0), notes=duplicates)
+    report.topics = dict(sorted(scan.stats.items()))
+    report.offsets = [stamp_offsets(scan.stats, a, b) for a, b in stereo_pairs(scan.stats)]
     got, ftopics = _read_frames(sources, scan, report, frames, progress)
     _fill_frames(report, scan, got, ftopics)
     _fill_trajectories(report, scan, int(max_dt_ms * 1e6))
     report.diagnostics = scan.diagnostics
     report.states = scan.states
-    report.t_end_ns = max((max(v) for v in used if v), default=0)
+    report.t_end_ns = max((int(v.max()) for v in used), default=0)
     if not report.offsets:
         report.missing['offsets'] = (
             'no stereo pair (left/right topics, image + camera_info) with header stamps'
@@ -706,8 +609,8 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
         f'<h1>Bag report: {html.escape(report.bag)}</h1>',
     ]
     parts += [f'<p class="missing">{html.escape(note)}</p>' for note in report.notes]
-    msgs = sum(r.count for r in report.topics)
-    span = max((r.span_s for r in report.topics), default=0.0)
+    msgs = sum(r.count for r in report.topics.values())
+    span = max((r.span_s for r in report.topics.values()), default=0.0)
     toc = ' · '.join(
         f'<a href="#{sid}">{sid}</a>' if sid not in report.missing else f'<span class="missing">{sid}</span>'
         for sid in SECTIONS
@@ -729,7 +632,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
             ],
             [
                 [
-                    r.topic,
+                    topic,
                     r.msgtype,
                     str(r.count),
                     r.stamp_source,
@@ -739,7 +642,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
                     _fmt(r.gap_max_ms),
                     str(r.backwards),
                 ]
-                for r in report.topics
+                for topic, r in report.topics.items()
             ],
         )
     )
@@ -842,7 +745,7 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
 
     parts.append('<h2 id="features">Tracked features</h2>')
     if report.features:
-        counts = {r.topic: r.count for r in report.topics}
+        counts = {topic: r.count for topic, r in report.topics.items()}
         for k, topic in enumerate(dict.fromkeys(f.topic for f in report.features)):
             shown = [f for f in report.features if f.topic == topic]
             fname = 'features.png' if k == 0 else f'features_{k}.png'
@@ -956,11 +859,19 @@ def write_report(
 
 
 def record_live(
-    bag: str | Path, duration_s: float, topics: Sequence[str] | None = None, progress: bool = True
+    bag: str | Path,
+    duration_s: float,
+    topics: Sequence[str] | None = None,
+    progress: bool = True,
+    discovery_s: float = LIVE_DISCOVERY_S,
 ) -> dict[str, int]:
     """Record live topics (all discovered, or the named ones) for duration_s seconds into bag.
 
-    Uses the runner's LiveRecorder (raw subscriptions, best effort where a publisher is); log time
+    Named topics: the duration starts once all of them are subscribed, or after ``discovery_s``
+    (a new DDS participant can take seconds to discover a publisher; what arrives meanwhile is
+    recorded too).
+
+    Uses the runner's Recorder (raw subscriptions, best effort where a publisher is); log time
     is the receive time (system clock, ns, to within one 20 ms spin). Returns topic -> count.
     Runs its own rclpy context, on loopback unless ROS_AUTOMATIC_DISCOVERY_RANGE says otherwise.
     """
@@ -971,7 +882,7 @@ def record_live(
     from rclpy.executors import SingleThreadedExecutor
 
     from mvg_ros.bag.io import BagWriter
-    from mvg_ros.bag.runner import LiveRecorder
+    from mvg_ros.bag.runner import Recorder
 
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -980,7 +891,12 @@ def record_live(
     executor.add_node(node)
     try:
         with BagWriter(bag, keep_partial=True) as writer:
-            recorder = LiveRecorder(node, writer, ignore=())
+            recorder = Recorder(node, writer)
+            give_up = time.monotonic() + discovery_s
+            while topics and set(topics) - set(recorder.subs) and time.monotonic() < give_up:
+                recorder.discover(only=topics)
+                recorder.set_time(time.time_ns())
+                executor.spin_once(timeout_sec=0.05)
             start = time.monotonic()
             next_scan = start
             bar_format = '{l_bar}{bar}| {n:.1f}/{total:.1f} s'
@@ -1039,7 +955,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--live', action='store_true', help='record live topics instead of reading a bag')
     parser.add_argument('--duration', type=float, default=10.0, help='--live: seconds to record (default 10)')
     parser.add_argument(
-        '--topics', nargs='+', metavar='T', help='--live: topics to record (default: all seen)'
+        '--topics',
+        nargs='+',
+        metavar='T',
+        help=f'--live: topics to record (default: all seen); the duration starts once all are '
+        f'discovered (at most {LIVE_DISCOVERY_S:g} s)',
     )
     parser.add_argument(
         '--max-dt-ms',
@@ -1075,7 +995,7 @@ def run(args: argparse.Namespace) -> int:
         report = build_report(bags, frames=args.frames, max_dt_ms=args.max_dt_ms, progress=progress)
         files = write_report(report, args.out, rerun=args.rerun, ascii_ply=args.ascii_ply, progress=progress)
     shown = [s for s in SECTIONS if s not in report.missing]
-    msgs = sum(r.count for r in report.topics)
+    msgs = sum(r.count for r in report.topics.values())
     extra = f' + {args.rerun}' if args.rerun else ''
     print(
         f'inspect: {len(report.topics)} topics, {msgs} messages -> {Path(args.out) / "index.html"}{extra} '

@@ -63,14 +63,14 @@ def write_rrd(report: Report, path: str | Path) -> None:
         ['topic', 'type', 'count', 'rate [Hz]', 'median gap [ms]', 'max gap [ms]'],
         [
             [
-                r.topic,
+                topic,
                 r.msgtype,
                 str(r.count),
                 f'{r.rate_hz:.2f}',
                 f'{r.gap_median_ms:.2f}',
                 f'{r.gap_max_ms:.2f}',
             ]
-            for r in report.topics
+            for topic, r in report.topics.items()
         ],
     )
     offsets = _markdown_table(

@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mvg_ros.bag.frames import TF_STATIC_TOPIC, TF_TOPIC, TF_TYPE, FrameDeriver
+from mvg_ros.bag.io import BagMessage
+from mvg_ros.bag.topic_stats import TopicStats, collect
 from mvg_ros.errors import BagError, ParameterError
 from mvg_ros.viz.foxglove import DEFAULT_HOST, DEFAULT_PORT, FoxgloveServer, parse_address
 
@@ -53,11 +55,16 @@ class ViewSummary:
     skipped: int = 0
     mb_sent: float = 0.0
     wall_s: float = 0.0
-    per_topic: dict[str, int] = field(default_factory=dict)
+    per_topic: dict[str, int] = field(default_factory=dict)  # topic -> messages sent to clients
+    played: dict[str, TopicStats] = field(default_factory=dict)  # topic -> what the bags replayed (pass 1)
 
     def format(self) -> str:
-        """Per-topic counts, then one ``key=value`` line."""
-        lines = [f'  {topic:<40} {count:>7} sent' for topic, count in sorted(self.per_topic.items())]
+        """Per topic: sent to clients, replayed and its rate (bag.topic_stats); one ``key=value`` line."""
+        lines = []
+        for topic in sorted(set(self.per_topic) | set(self.played)):
+            st = self.played.get(topic)
+            played = f'{st.count:>7} replayed at {st.rate_hz:8.3f} Hz' if st else ''
+            lines.append(f'  {topic:<40} {self.per_topic.get(topic, 0):>7} sent  {played}'.rstrip())
         lines.append(
             f'passes={self.passes} messages={self.messages} forwarded={self.forwarded} '
             f'skipped_unsubscribed={self.skipped} mb_sent={self.mb_sent:.2f} wall_s={self.wall_s:.2f}'
@@ -164,6 +171,8 @@ def serve_bags(
                 for tf_topic, cdr in derived:
                     server.forward(tf_topic, cdr, stamp_ns)
                 summary.messages += 1
+                if summary.passes == 1:
+                    collect([BagMessage(topic, types[topic], stamp_ns, data)], summary.played)
             if not loop:
                 break
         if not stop.is_set() and linger_s > 0:
