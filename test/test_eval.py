@@ -243,7 +243,8 @@ def test_bad_inputs(tmp_path, capsys, traj):
         pose.pose.orientation.w = 0.0
         w.write('/vo/pose', pose, T0_NS)
     msg = bad(capsys, 'export', zero_q, '--format', 'tum', '--out', out)
-    assert f'{zero_q}: /vo/pose message logged at {T0_NS} ns: quaternion (x,y,z,w) = (' in msg
+    where = f'{zero_q}: /vo/pose message logged at {T0_NS} ns'
+    assert f'{where}: field pose.orientation = [0.0, 0.0, 0.0, 0.0] is no rotation' in msg
 
 
 def test_auto_detected_metric_without_ground_truth_is_skipped(tmp_path, capsys, traj):

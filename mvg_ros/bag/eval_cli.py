@@ -16,8 +16,8 @@ ground-truth motion between the matched sample and the one before it (the ground
 the left optical frame pose at every camera frame, as in mvg_ros bags).
 Auto-detected metrics without ground truth are skipped with a note; asked ones (--topic,
 --disparity-topic, --essential-topic) are an error. Timing: per topic of the result bag, count,
-rate and latency = log time - header stamp; numeric ``/diagnostics`` key/values (last, mean,
-max) per status name.
+rate (over header stamps) and latency = log time - header stamp, as :mod:`mvg_ros.bag.topic_stats`
+defines them; numeric ``/diagnostics`` key/values (last, mean, max) per status name.
 """
 
 from __future__ import annotations
@@ -33,13 +33,13 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from mvg_ros.bag.io import BagMessage, bag_topics, deserialize, has_header, header_stamp_ns, read_messages
+from mvg_ros.bag.io import BagMessage, bag_topics, deserialize, read_messages
 from mvg_ros.cli import json_text
 from mvg_ros.core import metrics as M
 from mvg_ros.core.camera import R_BODY_OPTICAL
 from mvg_ros.core.disparity_metrics import bad_pixel_pct, score_disparity
 from mvg_ros.errors import BagError, MvgError
-from mvg_ros.ros.convert import image_to_array, msg_to_disparity, odometry_to_pose, stamp_to_ns
+from mvg_ros.ros.convert import image_to_array, msg_to_disparity, stamp_to_ns, trajectory_poses
 from mvg_ros.topics import (
     DISPARITY,
     GT_DISPARITY,
@@ -128,12 +128,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # ------------------------------------------------------------------------------------------ reading
 
 
-def _pose_T(pose: Any) -> np.ndarray:
-    """4x4 T of a geometry_msgs/Pose (metres; quaternion normalised)."""
-    p, q = pose.position, pose.orientation
-    return M.T_from_quat((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
-
-
 def _estimate_topics(topics: dict[str, tuple[str, int]]) -> list[str]:
     """Trajectory topics (Odometry / Path / PoseStamped) outside /ground_truth/: estimate candidates."""
     return [
@@ -177,21 +171,15 @@ def read_trajectory_topic(
             raise BagError(f'{bag}: topic {topic} is {m.msgtype}, expected one of {", ".join(types)}')
         msg = deserialize(m.data, m.msgtype)
         try:
-            if m.msgtype == 'nav_msgs/msg/Odometry':
-                stamp_ns, T = odometry_to_pose(msg, topic)
-                stamps.append(stamp_ns)
-                poses.append(T)
-                frame, child = msg.header.frame_id, msg.child_frame_id
-            elif m.msgtype in ('geometry_msgs/msg/PoseStamped', RELATIVE_POSE_TYPE):
-                stamps.append(stamp_to_ns(msg.header.stamp))
-                poses.append(_pose_T(msg.pose.pose if m.msgtype == RELATIVE_POSE_TYPE else msg.pose))
-                frame = msg.header.frame_id
-            else:  # nav_msgs/Path: the poses of its last message
-                stamps = [stamp_to_ns(ps.header.stamp) for ps in msg.poses]
-                poses = [_pose_T(ps.pose) for ps in msg.poses]
-                frame = msg.header.frame_id
+            got = trajectory_poses(msg, m.msgtype)
         except MvgError as exc:  # NaN position, zero quaternion
             raise BagError(f'{bag}: {topic} message logged at {m.stamp_ns} ns: {exc}') from exc
+        if m.msgtype == 'nav_msgs/msg/Path':  # a Path's trajectory is its last message
+            stamps, poses = [], []
+        stamps += [stamp_ns for stamp_ns, _ in got]
+        poses += [T for _, T in got]
+        frame = msg.header.frame_id
+        child = getattr(msg, 'child_frame_id', child)
     if not poses:
         raise BagError(f'{bag}: topic {topic} has no poses')
     order = np.argsort(np.array(stamps, dtype=np.int64), kind='stable')
@@ -486,11 +474,11 @@ def evaluate_disparity(
 
 
 def evaluate_timing(result: Path, input_bag: Path | None, progress: bool = False) -> dict[str, Any]:
-    """Per-topic count / rate / latency (log time - header stamp) and /diagnostics numeric statistics."""
-    log_times: dict[str, list[int]] = defaultdict(list)
-    latency: dict[str, list[int]] = defaultdict(list)
+    """Per-topic count / rate / latency (see mvg_ros.bag.topic_stats) and /diagnostics numeric statistics."""
+    from mvg_ros.bag.topic_stats import collect
+    from mvg_ros.ros.diagnostics import status_values
+
     diag: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
-    header: dict[str, bool] = {}
     total = sum(count for _, count in bag_topics(result).values())
     msgs: Iterable[BagMessage] = tqdm(
         read_messages(result),
@@ -500,38 +488,17 @@ def evaluate_timing(result: Path, input_bag: Path | None, progress: bool = False
         file=sys.stderr,
         disable=not progress,
     )
+    stats: dict[str, Any] = {}
     for m in msgs:
-        log_times[m.topic].append(m.stamp_ns)
-        if m.msgtype not in header:
-            header[m.msgtype] = has_header(m.msgtype)
-        if header[m.msgtype]:
-            latency[m.topic].append(m.stamp_ns - header_stamp_ns(m.data, m.msgtype))
+        collect([m], stats)
         if m.msgtype == 'diagnostic_msgs/msg/DiagnosticArray':
             for status in deserialize(m.data, m.msgtype).status:
-                for kv in status.values:
-                    try:
-                        value = float(kv.value)
-                    except ValueError:
-                        continue  # non-numeric diagnostic values (text) are not summarised
-                    diag[status.name][kv.key].append(value)
-    topics: dict[str, Any] = {}
-    for t, times in sorted(log_times.items()):
-        arr = np.array(times, dtype=np.int64)
-        span_s = (arr.max() - arr.min()) / 1e9 if arr.size > 1 else 0.0
-        row: dict[str, Any] = {
-            'count': int(arr.size),
-            'rate_hz': (arr.size - 1) / span_s if span_s > 0 else None,
-        }
-        if latency.get(t):
-            lat = np.array(latency[t], dtype=np.float64) / 1e6
-            row.update(
-                {
-                    'latency_mean_ms': float(lat.mean()),
-                    'latency_p95_ms': float(np.percentile(lat, 95)),
-                    'latency_max_ms': float(lat.max()),
-                }
-            )
-        topics[t] = row
+                for key, value in status_values(status)[0].items():  # text values are not summarised
+                    diag[status.name][key].append(value)
+    wanted = ('count', 'rate_hz', 'latency_mean_ms', 'latency_p95_ms', 'latency_max_ms')
+    topics = {
+        t: {k: v for k, v in st.as_dict().items() if k in wanted} for t, st in sorted(stats.items())
+    }
     out: dict[str, Any] = {'topics': topics}
     if diag:
         out['diagnostics'] = {

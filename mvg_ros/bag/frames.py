@@ -66,15 +66,13 @@ def _quat_xyzw(R: np.ndarray) -> tuple[float, float, float, float]:  # noqa: N80
 
 def _pose_matrix(pose: Any) -> np.ndarray | None:
     """4x4 of a geometry_msgs/Pose; None if it is not finite or its quaternion has no direction."""
-    from mvg_ros.core.metrics import T_from_quat
     from mvg_ros.errors import MvgError
+    from mvg_ros.ros.convert import pose_to_matrix
 
-    q, p = pose.orientation, pose.position
     try:
-        T = T_from_quat([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
+        return pose_to_matrix(pose)
     except MvgError:
         return None
-    return T if np.all(np.isfinite(T)) else None
 
 
 def _transform(stamp_ns: int, parent: str, child: str, T: np.ndarray) -> Any:

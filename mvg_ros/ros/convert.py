@@ -51,6 +51,9 @@ __all__ = [
     'msg_to_disparity',
     'pose_to_odometry',
     'odometry_to_pose',
+    'pose_to_matrix',
+    'trajectory_poses',
+    'POSE_TYPES',
 ]
 
 #: encoding -> (numpy dtype of one channel, channels)
@@ -663,14 +666,54 @@ def pose_to_odometry(
     return msg
 
 
-def odometry_to_pose(msg: Odometry, topic: str = '') -> tuple[int, np.ndarray]:
-    """nav_msgs/Odometry -> (stamp_ns, 4x4 T_frame_child float64); the quaternion is normalised."""
-    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+def pose_to_matrix(pose: Any, topic: str = '', field: str = 'pose') -> np.ndarray:
+    """geometry_msgs/Pose -> 4x4 T float64, the quaternion normalised.
+
+    ConversionError naming ``topic`` and ``field`` for a non-finite position or a quaternion
+    with no direction. Works on rclpy and rosbags messages alike.
+    """
+    p, q = pose.position, pose.orientation
     quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
     norm = float(np.linalg.norm(quat))
     if not math.isfinite(norm) or norm < 1e-9:
-        raise ConversionError(f'{_where(topic)}field pose.pose.orientation = {quat.tolist()} is no rotation')
+        raise ConversionError(f'{_where(topic)}field {field}.orientation = {quat.tolist()} is no rotation')
     pos = np.array([p.x, p.y, p.z], dtype=np.float64)
     if not np.isfinite(pos).all():
-        raise ConversionError(f'{_where(topic)}field pose.pose.position = {pos.tolist()} is not finite')
-    return stamp_to_ns(msg.header.stamp), T_from_quat(pos, quat)
+        raise ConversionError(f'{_where(topic)}field {field}.position = {pos.tolist()} is not finite')
+    return T_from_quat(pos, quat)
+
+
+def odometry_to_pose(msg: Odometry, topic: str = '') -> tuple[int, np.ndarray]:
+    """nav_msgs/Odometry -> (stamp_ns, 4x4 T_frame_child float64); the quaternion is normalised."""
+    return stamp_to_ns(msg.header.stamp), pose_to_matrix(msg.pose.pose, topic, 'pose.pose')
+
+
+#: message types that carry poses (:func:`trajectory_poses`)
+POSE_TYPES = (
+    'nav_msgs/msg/Odometry',
+    'nav_msgs/msg/Path',
+    'geometry_msgs/msg/PoseStamped',
+    'geometry_msgs/msg/PoseWithCovarianceStamped',
+)
+
+
+def trajectory_poses(msg: Any, msgtype: str, topic: str = '') -> list[tuple[int, np.ndarray]]:
+    """(stamp_ns, 4x4 T_frame_child) pairs of a pose message of one of :data:`POSE_TYPES`.
+
+    One pair for an Odometry, PoseStamped or PoseWithCovarianceStamped; every pose of a Path,
+    each with its own stamp. The one reader of poses from bags (eval, inspect, TF).
+    ConversionError for another type or an invalid pose (see :func:`pose_to_matrix`).
+    """
+    if msgtype == 'nav_msgs/msg/Odometry':
+        return [odometry_to_pose(msg, topic)]
+    if msgtype == 'geometry_msgs/msg/PoseStamped':
+        return [(stamp_to_ns(msg.header.stamp), pose_to_matrix(msg.pose, topic))]
+    if msgtype == 'geometry_msgs/msg/PoseWithCovarianceStamped':
+        return [(stamp_to_ns(msg.header.stamp), pose_to_matrix(msg.pose.pose, topic, 'pose.pose'))]
+    if msgtype == 'nav_msgs/msg/Path':
+        return [
+            (stamp_to_ns(ps.header.stamp), pose_to_matrix(ps.pose, topic, f'poses[{i}].pose'))
+            for i, ps in enumerate(msg.poses)
+        ]
+    expected = ', '.join(POSE_TYPES)
+    raise ConversionError(f'{_where(topic)}{msgtype} carries no pose (expected one of {expected})')

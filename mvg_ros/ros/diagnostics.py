@@ -17,6 +17,7 @@ Example::
 
 from __future__ import annotations
 
+import math
 import typing
 from collections.abc import Callable
 
@@ -33,6 +34,8 @@ __all__ = [
     'NodeDiagnostics',
     'DIAGNOSTICS_TOPIC',
     'status_level',
+    'status_values',
+    'prefixed_counts',
 ]
 
 OK = int.from_bytes(DiagnosticStatus.OK, 'little')
@@ -151,3 +154,29 @@ def status_level(status: DiagnosticStatus) -> int:
     """The level of a received DiagnosticStatus as int (the field is a 1-byte ``bytes``)."""
     level = typing.cast(bytes | int, status.level)
     return level if isinstance(level, int) else int.from_bytes(level, 'little')
+
+
+def status_values(status: DiagnosticStatus) -> tuple[dict[str, float], dict[str, str]]:
+    """(numeric, text) key/values of a DiagnosticStatus: a value that parses as a float is numeric.
+
+    The one parser of received diagnostics (eval, inspect, the loss counts of :mod:`.flow`).
+    """
+    numeric: dict[str, float] = {}
+    text: dict[str, str] = {}
+    for kv in status.values:
+        try:
+            numeric[kv.key] = float(kv.value)
+        except ValueError:
+            text[kv.key] = kv.value
+    return numeric, text
+
+
+def prefixed_counts(status: DiagnosticStatus, prefix: str) -> dict[str, int]:
+    """Integer values of the keys ``prefix + name``, by name (e.g. ``received /stereo/left``)."""
+    numeric, _ = status_values(status)
+    return {
+        key[len(prefix) :]: int(v)
+        for key, v in numeric.items()
+        if key.startswith(prefix) and math.isfinite(v) and v == int(v)
+    }
+

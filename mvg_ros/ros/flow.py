@@ -39,7 +39,6 @@ RECEIVED = 'received '
 PUBLISHED = 'published '
 DROPPED = 'dropped '
 UNMATCHED = 'unmatched '
-_PREFIXES = (RECEIVED, PUBLISHED, DROPPED, UNMATCHED)
 #: the DiagnosticStatus name of the live player's report (``sent <topic>``, ``lost <edge>``, ...)
 PLAYER_STATUS = '/mvg_ros_bag_player'
 
@@ -62,20 +61,13 @@ class NodeFlow:
 
 def flow_of(status: Any) -> NodeFlow:
     """The NodeFlow of a diagnostic_msgs/DiagnosticStatus (keys ``received <topic>`` etc.)."""
+    from mvg_ros.ros.diagnostics import prefixed_counts
+
     flow = NodeFlow(status.name)
-    tables = {
-        RECEIVED: flow.received,
-        PUBLISHED: flow.published,
-        DROPPED: flow.dropped,
-        UNMATCHED: flow.unmatched,
-    }
-    for kv in status.values:
-        for prefix in _PREFIXES:
-            if kv.key.startswith(prefix):
-                try:
-                    tables[prefix][kv.key[len(prefix) :]] = int(kv.value)
-                except ValueError:
-                    pass  # not a count: ignored
+    flow.received = prefixed_counts(status, RECEIVED)
+    flow.published = prefixed_counts(status, PUBLISHED)
+    flow.dropped = prefixed_counts(status, DROPPED)
+    flow.unmatched = prefixed_counts(status, UNMATCHED)
     return flow
 
 
@@ -117,14 +109,9 @@ def format_losses(lost: Mapping[str, int]) -> str:
 
 def sent_of(status: Any) -> dict[str, int]:
     """``sent <topic>`` counts of the player's DiagnosticStatus."""
-    out = {}
-    for kv in status.values:
-        if kv.key.startswith('sent '):
-            try:
-                out[kv.key[5:]] = int(kv.value)
-            except ValueError:
-                pass
-    return out
+    from mvg_ros.ros.diagnostics import prefixed_counts
+
+    return prefixed_counts(status, 'sent ')
 
 
 class StatusListener:
