@@ -524,31 +524,40 @@ def test_sample_bags_listed_and_small():
 
 @pytest.mark.parametrize('name', sorted(_readme_commands()) if (REPO / 'bags' / 'README.md').exists() else [])
 def test_sample_bag_regenerates_identically(tmp_path, name):
-    """Regenerate a sample bag from its README command; compare the bytes of both files.
+    """Regenerate a sample bag from its README command; compare it with the committed one.
 
-    Byte identity is expected with the pinned library versions (requirements.txt). Should another
-    CPU round a float differently inside OpenCV / numpy, the failure message says which topics
-    differ and by how many grey levels, so the cause is visible at once.
+    Byte identity is expected with the pinned library versions (requirements.txt), except in the
+    last bit of float64 poses: numpy's BLAS rounds differently per CPU (the committed bags and
+    an AMD EPYC differ so in 9 of 90 ground-truth quaternions), so Odometry messages are compared
+    to 1e-12. Anything else that differs fails with the topics and the largest byte difference
+    (e.g. grey levels), so the cause is visible at once.
     """
-    from mvg_ros.bag.io import read_messages
+    from mvg_ros.bag.io import deserialize, read_messages
+    from mvg_ros.ros.convert import odometry_to_pose
 
     argv = _readme_commands()[name]
     out = tmp_path / name
     assert _cli(str(out), *argv[1:], '--no-progress') == 0
     committed = REPO / 'bags' / name
     files = ('metadata.yaml', f'{name}.mcap')
-    same = all((out / f).read_bytes() == (committed / f).read_bytes() for f in files)
-    if same:
+    if all((out / f).read_bytes() == (committed / f).read_bytes() for f in files):
         return
     a, b = list(read_messages(committed)), list(read_messages(out))
     assert [(m.topic, m.stamp_ns) for m in a] == [(m.topic, m.stamp_ns) for m in b]
-    differing = {x.topic for x, y in zip(a, b, strict=True) if x.data != y.data}
+    pairs = [(x, y) for x, y in zip(a, b, strict=True) if x.data != y.data]
+    for x, y in [(x, y) for x, y in pairs if x.msgtype == 'nav_msgs/msg/Odometry']:
+        (tx, Tx), (ty, Ty) = (odometry_to_pose(deserialize(m.data, m.msgtype)) for m in (x, y))
+        assert tx == ty and np.abs(Tx - Ty).max() <= 1e-12, f'{name}: {x.topic} at {x.stamp_ns} ns differs'
+    pairs = [(x, y) for x, y in pairs if x.msgtype != 'nav_msgs/msg/Odometry']
+    if not pairs:
+        return
     worst = max(
         (int(np.abs(np.frombuffer(x.data, np.uint8).astype(int) - np.frombuffer(y.data, np.uint8)).max())
-         for x, y in zip(a, b, strict=True) if x.data != y.data and len(x.data) == len(y.data)),
+         for x, y in pairs if len(x.data) == len(y.data)),
         default=-1,
     )
-    pytest.fail(f'{name}: bytes differ from the committed bag on {sorted(differing)} (max byte diff {worst})')
+    differing = sorted({x.topic for x, _ in pairs})
+    pytest.fail(f'{name}: bytes differ from the committed bag on {differing} (max byte diff {worst})')
 
 
 def test_sample_bags_dir_has_only_listed_bags():
