@@ -527,7 +527,7 @@ def test_sample_bag_regenerates_identically(tmp_path, name):
     """Regenerate a sample bag from its README command; compare it with the committed one.
 
     Byte identity is expected with the pinned library versions (requirements.txt), except in the
-    last bit of float64 poses: numpy's BLAS rounds differently per CPU (the committed bags and
+    last bit of float64 poses, which CPU-specific float kernels can round differently (the committed bags and
     an AMD EPYC differ so in 9 of 90 ground-truth quaternions), so Odometry messages are compared
     to 1e-12. Anything else that differs fails with the topics and the largest byte difference
     (e.g. grey levels), so the cause is visible at once.
