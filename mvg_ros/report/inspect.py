@@ -398,7 +398,7 @@ def _fill_frames(
                 arr = image_to_array(msg, topic=ft.topic)
                 row.frames[col] = to_gray8(arr, msg.encoding)
                 rgb_cols[col] = to_rgb8(arr, msg.encoding)
-            elif ft.kind == 'disparity' and scan.types[ft.topic] == DISPARITY:
+            elif ft.kind == 'disparity' and scan.stats[ft.topic].msgtype == DISPARITY:
                 disparity_px, _ = msg_to_disparity(msg, topic=ft.topic)
                 row.frames[col] = disparity_px
                 disp_frames.setdefault(ft.topic, []).append((col, disparity_px, msg))
@@ -418,7 +418,7 @@ def _fill_frames(
         if model is not None:
             xyz = disparity_to_points(disparity_px, model)
             source = f'{topic} + camera_info'
-        elif scan.types[topic] == DISPARITY:
+        elif scan.stats[topic].msgtype == DISPARITY:
             h, w = disparity_px.shape
             xyz = disparity_to_points(
                 disparity_px, fx=msg.f, fy=msg.f, cx=(w - 1) / 2, cy=(h - 1) / 2, baseline_m=msg.t
