@@ -442,13 +442,16 @@ class StereoOdometryNode(StereoNodeBase):
         pose.header.frame_id = self.node_params.odom_frame
         pose.pose = _pose_msg(result.T_odom_base)
         self._path.append(pose)
-        path = Path()
-        path.header = pose.header
-        path.poses = list(self._path)
-        self.pub_path.publish(path)
+        if self.wanted(self.pub_path):  # the whole path each frame: only for a subscriber
+            path = Path()
+            path.header = pose.header
+            path.poses = list(self._path)
+            self.pub_path.publish(path)
 
     def _publish_essential(self, result: FrameResult, stamp: Any, frame_id: str) -> None:
         if result.essential is None or result.essential_covariance is None:
+            return
+        if not self.wanted(self.pub_essential):
             return
         msg = PoseWithCovarianceStamped()
         msg.header.stamp = stamp
@@ -460,11 +463,12 @@ class StereoOdometryNode(StereoNodeBase):
     def _on_keyframe(self, kf: Keyframe, result: FrameResult) -> None:
         self.diag.count('keyframes')
         self._keyframe_poses.append(_pose_msg(kf.T_odom_base))
-        arr = PoseArray()
-        arr.header.stamp = convert.ns_to_stamp(kf.stamp_ns)
-        arr.header.frame_id = self.node_params.odom_frame
-        arr.poses = list(self._keyframe_poses)
-        self.pub_keyframes.publish(arr)
+        if self.wanted(self.pub_keyframes):  # all keyframe poses so far: only for a subscriber
+            arr = PoseArray()
+            arr.header.stamp = convert.ns_to_stamp(kf.stamp_ns)
+            arr.header.frame_id = self.node_params.odom_frame
+            arr.poses = list(self._keyframe_poses)
+            self.pub_keyframes.publish(arr)
         if self.pub_odom_opt is None:
             return
         if self.backend is None:
@@ -533,7 +537,7 @@ class StereoOdometryNode(StereoNodeBase):
             since = np.clip(np.diag(result.pose_covariance) - np.diag(cov_front_kf), 0.0, None)
             cov = cov_opt + np.diag(since)
         self.pub_odom_opt.publish(self._odometry_msg(T, cov, result, stamp))
-        if self._path_opt:
+        if self._path_opt and self.wanted(self.pub_path_opt):
             path = Path()
             path.header.stamp = stamp
             path.header.frame_id = self.node_params.odom_frame
