@@ -150,7 +150,7 @@
     camera_pitch_deg: 0.0
     # the same, yaw about z (deg; positive looks left); range [-180.0, 180.0]; read-only (set at start-up only)
     camera_yaw_deg: 0.0
-    # poses kept in path, keyframes and path_optimized (oldest dropped); each frame republishes the whole path: serialising it cost 3.6 ms at 1000 poses and 36-60 ms at 10000 (bench odometry); range [1, 1000000] step 1; read-only (set at start-up only)
+    # poses kept in path, keyframes and path_optimized (oldest dropped); while path is subscribed, each frame republishes it whole: serialising it cost 3.6 ms at 1000 poses and 36-60 ms at 10000 (bench odometry); range [1, 1000000] step 1; read-only (set at start-up only)
     path_max_poses: 1000
     # windowed bundle adjustment: 'gtsam' (smart stereo factors, fixed-lag smoother; publishes odom_optimized, path_optimized) or 'none'; read-only (set at start-up only)
     backend: gtsam

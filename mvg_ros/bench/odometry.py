@@ -40,7 +40,8 @@ so each line splits the difference: ``callback_python_ms`` (the node's callback 
 frontend: conversion, publishing, diagnostics, drawing) and ``transport_ms`` (the step minus the
 callback: rclpy executor, DDS delivery, deserialisation, sync). ``same_poses`` checks that the
 node's frontend ended where the core's did. A last node line times serialising ``path`` (the
-node republishes the whole path, up to ``path_max_poses`` poses (default 1000), every frame).
+node republishes the whole path, up to ``path_max_poses`` poses (default 1000), every frame
+while it is subscribed).
 
 **Graph** (``--graph``, issue 9): the KITTI excerpt is converted to a bag (``mvg-ros convert
 kitti``; without it, a synthetic KITTI-like bag) and replayed through :func:`run_bag` (what
@@ -474,7 +475,8 @@ def _print_path_cost(repeats: int = 5) -> None:
         med, p95 = _stats(ts)
         print(
             f'odometry node path message: serialising a path of {n} poses takes {med:.2f} ms (the node '
-            f'publishes the whole path every frame, up to path_max_poses)  poses={n} median_ms={med:.3f} '
+            f'publishes the whole path every frame while subscribed, up to path_max_poses)  poses={n} '
+            f'median_ms={med:.3f} '
             f'p95_ms={p95:.3f}'
         )
 

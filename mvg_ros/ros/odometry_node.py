@@ -114,8 +114,9 @@ class OdometryNodeParams:
     )
     path_max_poses: int = spec(
         1000,
-        'poses kept in path, keyframes and path_optimized (oldest dropped); each frame republishes the '
-        'whole path: serialising it cost 3.6 ms at 1000 poses and 36-60 ms at 10000 (bench odometry)',
+        'poses kept in path, keyframes and path_optimized (oldest dropped); while path is subscribed, '
+        'each frame republishes it whole: serialising it cost 3.6 ms at 1000 poses and 36-60 ms at '
+        '10000 (bench odometry)',
         low=1,
         high=1_000_000,
         step=1,
