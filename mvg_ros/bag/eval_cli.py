@@ -475,7 +475,7 @@ def evaluate_disparity(
 
 def evaluate_timing(result: Path, input_bag: Path | None, progress: bool = False) -> dict[str, Any]:
     """Per-topic count / rate / latency (see mvg_ros.bag.topic_stats) and /diagnostics numeric statistics."""
-    from mvg_ros.bag.topic_stats import collect
+    from mvg_ros.bag.topic_stats import TopicStats, add_message
     from mvg_ros.ros.diagnostics import status_values
 
     diag: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
@@ -488,9 +488,9 @@ def evaluate_timing(result: Path, input_bag: Path | None, progress: bool = False
         file=sys.stderr,
         disable=not progress,
     )
-    stats: dict[str, Any] = {}
+    stats: dict[str, TopicStats] = {}
     for m in msgs:
-        collect([m], stats)
+        add_message(stats, m.topic, m.msgtype, m.stamp_ns, m.data)
         if m.msgtype == 'diagnostic_msgs/msg/DiagnosticArray':
             for status in deserialize(m.data, m.msgtype).status:
                 for key, value in status_values(status)[0].items():  # text values are not summarised

@@ -27,7 +27,15 @@ import numpy as np
 
 from mvg_ros.bag.io import BagMessage, has_header, header_stamp_ns
 
-__all__ = ['TopicStats', 'StampOffsets', 'collect', 'nearest_index', 'stamp_offsets', 'stereo_pairs']
+__all__ = [
+    'TopicStats',
+    'StampOffsets',
+    'add_message',
+    'collect',
+    'nearest_index',
+    'stamp_offsets',
+    'stereo_pairs',
+]
 
 _NAN = float('nan')
 
@@ -140,16 +148,23 @@ class TopicStats:
         return {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in out.items()}
 
 
+def add_message(
+    stats: dict[str, TopicStats], topic: str, msgtype: str, log_ns: int, data: bytes | memoryview
+) -> None:
+    """Count one message into ``stats`` (topic -> TopicStats, created on its first message)."""
+    st = stats.get(topic)
+    if st is None:
+        st = stats[topic] = TopicStats(msgtype)
+    st.add(log_ns, data)
+
+
 def collect(
     messages: Iterable[BagMessage], stats: dict[str, TopicStats] | None = None
 ) -> dict[str, TopicStats]:
     """Topic -> TopicStats of ``messages`` (added to ``stats`` when given)."""
     stats = {} if stats is None else stats
     for m in messages:
-        st = stats.get(m.topic)
-        if st is None:
-            st = stats[m.topic] = TopicStats(m.msgtype)
-        st.add(m.stamp_ns, m.data)
+        add_message(stats, m.topic, m.msgtype, m.stamp_ns, m.data)
     return stats
 
 

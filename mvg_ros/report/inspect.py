@@ -175,7 +175,7 @@ def _messages(sources: dict[str, Path], topics: Iterable[str] | None = None) -> 
 
 def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
     from mvg_ros.bag.io import deserialize
-    from mvg_ros.bag.topic_stats import collect
+    from mvg_ros.bag.topic_stats import add_message
     from mvg_ros.ros.convert import stamp_to_ns
     from mvg_ros.ros.diagnostics import status_level, status_values
 
@@ -184,7 +184,7 @@ def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
     with tqdm(total=total, desc='inspect: scan', unit='msg', disable=not progress, file=sys.stderr) as bar:
         for m in _messages(sources):
             bar.update(1)
-            collect([m], scan.stats)
+            add_message(scan.stats, m.topic, m.msgtype, m.stamp_ns, m.data)
             first = m.topic not in scan.first_msg
             if m.msgtype == PATH:
                 last_path[m.topic] = m.data

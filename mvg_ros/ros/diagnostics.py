@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import typing
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
@@ -171,12 +171,13 @@ def status_values(status: DiagnosticStatus) -> tuple[dict[str, float], dict[str,
     return numeric, text
 
 
-def prefixed_counts(status: DiagnosticStatus, prefix: str) -> dict[str, int]:
-    """Integer values of the keys ``prefix + name``, by name (e.g. ``received /stereo/left``)."""
-    numeric, _ = status_values(status)
+def prefixed_counts(numeric: Mapping[str, float], prefix: str) -> dict[str, int]:
+    """Integer values of the keys ``prefix + name``, by name (e.g. ``received /stereo/left``).
+
+    ``numeric``: the first dict of :func:`status_values`.
+    """
     return {
         key[len(prefix) :]: int(v)
         for key, v in numeric.items()
         if key.startswith(prefix) and math.isfinite(v) and v == int(v)
     }
-

@@ -61,13 +61,14 @@ class NodeFlow:
 
 def flow_of(status: Any) -> NodeFlow:
     """The NodeFlow of a diagnostic_msgs/DiagnosticStatus (keys ``received <topic>`` etc.)."""
-    from mvg_ros.ros.diagnostics import prefixed_counts
+    from mvg_ros.ros.diagnostics import prefixed_counts, status_values
 
+    numeric, _ = status_values(status)
     flow = NodeFlow(status.name)
-    flow.received = prefixed_counts(status, RECEIVED)
-    flow.published = prefixed_counts(status, PUBLISHED)
-    flow.dropped = prefixed_counts(status, DROPPED)
-    flow.unmatched = prefixed_counts(status, UNMATCHED)
+    flow.received = prefixed_counts(numeric, RECEIVED)
+    flow.published = prefixed_counts(numeric, PUBLISHED)
+    flow.dropped = prefixed_counts(numeric, DROPPED)
+    flow.unmatched = prefixed_counts(numeric, UNMATCHED)
     return flow
 
 
@@ -109,9 +110,9 @@ def format_losses(lost: Mapping[str, int]) -> str:
 
 def sent_of(status: Any) -> dict[str, int]:
     """``sent <topic>`` counts of the player's DiagnosticStatus."""
-    from mvg_ros.ros.diagnostics import prefixed_counts
+    from mvg_ros.ros.diagnostics import prefixed_counts, status_values
 
-    return prefixed_counts(status, 'sent ')
+    return prefixed_counts(status_values(status)[0], 'sent ')
 
 
 class StatusListener:

@@ -31,8 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mvg_ros.bag.frames import TF_STATIC_TOPIC, TF_TOPIC, TF_TYPE, FrameDeriver
-from mvg_ros.bag.io import BagMessage
-from mvg_ros.bag.topic_stats import TopicStats, collect
+from mvg_ros.bag.topic_stats import TopicStats, add_message
 from mvg_ros.errors import BagError, ParameterError
 from mvg_ros.viz.foxglove import DEFAULT_HOST, DEFAULT_PORT, FoxgloveServer, parse_address
 
@@ -172,7 +171,7 @@ def serve_bags(
                     server.forward(tf_topic, cdr, stamp_ns)
                 summary.messages += 1
                 if summary.passes == 1:
-                    collect([BagMessage(topic, types[topic], stamp_ns, data)], summary.played)
+                    add_message(summary.played, topic, types[topic], stamp_ns, data)
             if not loop:
                 break
         if not stop.is_set() and linger_s > 0:
