@@ -68,6 +68,14 @@
     min_disparity_px: 0.5
     # stereo: largest disparity kept (px); sets the near limit; range [1.0, 5000.0]
     max_disparity_px: 300.0
+    # at each keyframe, align every feature (affine, gain and bias free) with its patch where it was detected and measure the motion again: frame-to-frame KLT drifts on patches that grow or turn
+    keyframe_alignment: true
+    # keyframe alignment: Gauss-Newton iterations at most; range [1, 100] step 1
+    alignment_iterations: 10
+    # keyframe alignment: smallest normalised cross-correlation with the first patch; below it the tracked position is kept; range [-1.0, 1.0]
+    alignment_min_zncc: 0.8
+    # keyframe alignment: largest move from the tracked position (px); beyond it the tracked position is kept; range [0.01, 50.0]
+    alignment_max_shift_px: 2.0
     # --- OdometryParams
     # triangulated points nearer than this are not used (m); range [0.0, 1000.0]
     min_depth_m: 0.1
@@ -91,6 +99,8 @@
     max_essential_pnp_deg: 1.0
     # estimate a constant disparity offset of the rig online (a slightly mis-rectified pair, e.g. a right camera yawed by a few hundredths of a degree) and correct the depths with it
     estimate_disparity_offset: true
+    # how the disparity offset varies over the image: 'yaw' (a right camera turned about its vertical axis: the offset grows by (1 + ((u - cx) / fx)^2) towards the image sides), 'constant' (a principal point error: the same everywhere) or 'both' (the two estimated together)
+    disparity_offset_model: constant
     # prior standard deviation of the disparity offset (px); range [0.001, 100.0]
     disparity_offset_prior_px: 0.5
     # one frame counts at most as a measurement of the offset with this standard deviation (px): frames share features, their errors are not independent; range [0.001, 100.0]
@@ -121,9 +131,9 @@
     keyframe_max_interval_s: 1.0
     # smallest pixel noise assumed for the motion covariance (px); range [0.01, 10.0]
     pixel_sigma_px: 0.5
-    # a metric motion whose translation standard deviation exceeds this plus max_motion_sigma_ratio times the predicted step is degenerate (features on edges only): the motion model is used (m); range [0.0, 100.0]
+    # a metric motion whose translation standard deviation exceeds this plus max_motion_sigma_ratio times the step since the keyframe is degenerate (features on edges only): the motion model is used (m); the step is the motion model's prediction, or the measured step while no velocity is known yet (start-up, after a long gap); range [0.0, 100.0]
     max_motion_sigma_m: 0.005
-    # see max_motion_sigma_m (share of the predicted step since the keyframe); range [0.0, 10.0]
+    # see max_motion_sigma_m (share of the step since the keyframe); range [0.0, 10.0]
     max_motion_sigma_ratio: 0.02
     # standard deviation of a motion taken from the constant-velocity model (LOST or rejected frames), per frame (m); range [0.0, 1000.0]
     motion_model_sigma_m: 0.5

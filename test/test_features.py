@@ -11,7 +11,16 @@ import cv2
 import numpy as np
 import pytest
 
-from mvg_ros.core.features import DETECTORS, FeatureParams, detect, match_stereo, track, triangulate
+from mvg_ros.core.features import (
+    DETECTORS,
+    FeatureParams,
+    align_affine,
+    detect,
+    make_templates,
+    match_stereo,
+    track,
+    triangulate,
+)
 from mvg_ros.core.lie import inv_pose
 from mvg_ros.core.synth import make_sequence
 from mvg_ros.errors import ParameterError
@@ -358,6 +367,55 @@ def test_match_stereo_empty():
 
 
 # ------------------------------------------------------------------------------------------ triangulate
+
+
+# ------------------------------------------------------------------------------------------ alignment
+def zoomed(img, scale, angle_deg, shift):
+    """img warped by a similarity about the image centre (scale, rotation, then shift): (image, 2x3)."""
+    a = np.radians(angle_deg)
+    A = scale * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    c = np.array([W / 2, H / 2])
+    M = np.hstack([A, (c - A @ c + shift)[:, None]])
+    return cv2.warpAffine(img, M, (W, H), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT), M
+
+
+def test_alignment_recovers_a_zoom_that_klt_drifts_on():
+    """A patch grown by 30 % and turned by 6 deg: the affine alignment with the first patch lands on the
+    true point (measured median 0.025 px) where translation-only KLT in ten small steps drifts (0.53 px)."""
+    img = to_u8(textured(4, sigma=2.0))
+    rng = np.random.default_rng(1)
+    uv = (rng.uniform(0, 1, (200, 2)) * [W - 240, H - 240] + 120).astype(np.float32)
+    templates = make_templates(img, uv, 11)
+    assert templates.ok.all()
+    prev, p = img, uv
+    for k in range(1, 11):
+        cur, M = zoomed(img, 1 + 0.03 * k, 0.6 * k, np.array([0.7, -0.4]) * k)
+        p, ok = track(prev, cur, p, FeatureParams())
+        assert ok.mean() > 0.95
+        prev = cur
+    truth = (uv @ M[:, :2].T + M[:, 2]).astype(np.float32)
+    klt_err = np.linalg.norm(p - truth, axis=1)
+    fit = align_affine(cur, templates, p, np.tile(np.eye(2, dtype=np.float32), (len(uv), 1, 1)))
+    err = np.linalg.norm(fit.uv - truth, axis=1)
+    print(f'KLT median {np.median(klt_err):.3f} px, aligned {np.median(err[fit.ok]):.3f} px')
+    assert fit.ok.mean() > 0.95 and np.median(err[fit.ok]) < 0.04 and np.percentile(err[fit.ok], 90) < 0.08
+    assert np.median(err[fit.ok]) < 0.5 * np.median(klt_err)
+    assert np.allclose(np.median(fit.A[fit.ok], axis=0), M[:, :2], atol=0.01)  # the local affine itself
+    assert (fit.zncc[fit.ok] > 0.95).all()
+
+
+def test_alignment_refuses_what_is_not_the_patch():
+    """Another texture where the patch should be: low ZNCC, not ok; a flat patch has no usable template."""
+    img, other = to_u8(textured(5, sigma=2.0)), to_u8(textured(6, sigma=2.0))
+    uv = np.array([[200.0, 200.0], [400.0, 300.0]], np.float32)
+    eye = np.tile(np.eye(2, dtype=np.float32), (2, 1, 1))
+    templates = make_templates(img, uv, 11)
+    assert align_affine(img, templates, uv + 0.5, eye).ok.all()
+    fit = align_affine(other, templates, uv, eye)
+    assert not fit.ok.any()  # it wanders off (beyond max_shift_px) or matches poorly (ZNCC)
+    flat = make_templates(np.full((H, W), 90, np.uint8), uv, 11)
+    assert not flat.ok.any()
+    assert len(align_affine(img, templates.take(np.zeros(2, bool)), uv[:0], eye[:0]).uv) == 0
 
 
 def test_triangulate_exact_disparity_gives_gt_depth(seq, frames):

@@ -20,6 +20,7 @@ from mvg_ros.core.motion import (
     project_stereo,
     refine_stereo,
     triangulate_obs,
+    with_offset,
 )
 
 CAM = Pinhole(450.0, 450.0, 320.0, 240.0, 0.12)
@@ -74,6 +75,48 @@ def test_project_and_triangulate_round_trip():
     assert np.allclose(cam.K, [[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1]])
 
 
+def turned_right_projection(X, cam, yaw_rad):
+    """u_right of points X seen by a right camera turned by yaw_rad about its y axis (exact)."""
+    Xr = (X - [cam.baseline_m, 0.0, 0.0]) @ exp_so3([0.0, yaw_rad, 0.0])
+    return cam.fx * Xr[:, 0] / Xr[:, 2] + cam.cx - cam.delta_cx
+
+
+def test_yaw_model_is_a_turned_right_camera():
+    """yaw_px = fx tan(yaw): the right columns of a turned camera to 0.002 px; triangulation undoes it."""
+    rng = np.random.default_rng(3)
+    z = rng.uniform(2.0, 25.0, 300)
+    u, v = rng.uniform(10, 630, 300), rng.uniform(10, 470, 300)
+    X = np.stack([(u - CAM.cx) / CAM.fx * z, (v - CAM.cy) / CAM.fy * z, z], axis=1)
+    for yaw_deg in (0.1, -0.08):
+        cam = dataclasses.replace(CAM, yaw_px=CAM.fx * math.tan(math.radians(yaw_deg)))
+        obs = project_stereo(X, cam)
+        assert np.abs(obs[:, 2] - turned_right_projection(X, CAM, math.radians(yaw_deg))).max() < 0.002
+        # its share grows towards the sides: 1 at the centre, 1 + (320/450)^2 = 1.51 at the edges
+        assert cam.yaw_shape(np.array([CAM.cx, 0.0]))[0] == pytest.approx(1.0)
+        assert cam.yaw_shape(np.array([0.0]))[0] == pytest.approx(1 + (320 / 450) ** 2)
+        assert np.allclose(triangulate_obs(obs, cam), X, rtol=2e-4)  # measured 4e-5
+    assert with_offset(CAM, [0.2], 'yaw').yaw_px == 0.2
+    assert with_offset(CAM, [0.2], 'constant').delta_cx == 0.2
+    both = with_offset(CAM, [0.2, -0.1], 'both')
+    assert (both.delta_cx, both.yaw_px) == (0.2, -0.1)
+
+
+def test_yaw_is_recovered_where_a_constant_offset_is_not():
+    """A right camera turned by 0.08 deg (0.63 px at the centre): the yaw model finds it exactly; a
+    constant offset fits its average and leaves the sides' depths wrong."""
+    yaw_px = CAM.fx * math.tan(math.radians(0.08))
+    true_cam = dataclasses.replace(CAM, yaw_px=yaw_px)
+    obs_ref, obs_cur, _ = correspondences(0, true_cam=true_cam)
+    yaw = refine_stereo(T_TRUE, obs_ref, obs_cur, CAM, estimate_offset=True, offset_model='yaw')
+    assert yaw.offset_px[0] == pytest.approx(yaw_px, abs=2e-4)  # measured 7e-5 (the prior, second order)
+    assert pose_error(yaw.T_ref_cur, T_TRUE)[1] < 1e-6
+    const = refine_stereo(T_TRUE, obs_ref, obs_cur, CAM, estimate_offset=True, offset_model='constant')
+    assert yaw_px < const.offset_px[0] < 1.5 * yaw_px  # the average share (measured 1.17 x)
+    assert const.rms_px > 100 * yaw.rms_px
+    both = refine_stereo(T_TRUE, obs_ref, obs_cur, CAM, estimate_offset=True, offset_model='both')
+    assert np.allclose(both.offset_px, [0.0, yaw_px], atol=2e-5) and both.offset_information.shape == (2, 2)
+
+
 # ------------------------------------------------------------------------------------------ exact data
 
 
@@ -91,7 +134,7 @@ def test_exact_data_recovers_the_motion():
     assert rot < 1e-6 and t < 1e-9  # measured 0 deg, 5e-16 m in 3 iterations
     assert m.inliers.all() and m.rms_px < 1e-6
     assert m.iterations < 10
-    assert m.offset_px == 0.0 and m.offset_information == 0.0
+    assert m.offset_px.size == 0 and m.offset_information.size == 0  # not estimated
 
 
 def test_refine_with_partial_stereo():
@@ -262,6 +305,22 @@ def test_offset_estimate_fusion():
     for offset, info in ((0.5, 0.0), (0.5, -1.0), (math.nan, 10.0), (0.5, math.nan)):
         e2.update(offset, info)
     assert e2.value_px == pytest.approx(100 * m / (100 + 4)) and e2.information == pytest.approx(104.0)
+
+
+def test_offset_estimate_of_two_parameters():
+    """'both': a constant and a yaw share, fused with their 2 x 2 information; value_px is the sum."""
+    e = OffsetEstimate(0.5, 0.02, 3.0, 100.0, size=2)
+    assert np.allclose(e.information, np.eye(2) * 4.0) and e.sigma_px == pytest.approx(math.sqrt(0.5))
+    W = np.array([[60.0, -50.0], [-50.0, 50.0]])  # the two strongly anti-correlated, as on real frames
+    e.update([0.1, 0.3], W)  # below the cap (largest eigenvalue 105.2 > 100: scaled by 0.95)
+    alpha = 100.0 / np.linalg.eigvalsh(W).max()
+    lam = np.eye(2) * 4.0
+    expected = np.linalg.solve(lam + alpha * W, alpha * (lam + W) @ [0.1, 0.3])
+    assert np.allclose(e.value, expected) and e.value_px == pytest.approx(expected.sum())
+    assert np.allclose(e.information, lam + alpha * W)
+    assert np.allclose(e.applied, e.value) and e.applied_px == pytest.approx(e.value_px)
+    e.update([math.nan, 0.0], W)
+    assert np.allclose(e.value, expected)
 
 
 def test_offset_estimate_is_bounded():

@@ -34,6 +34,7 @@ from mvg_ros.errors import ParameterError
 __all__ = ['DETECTORS', 'FeatureParams', 'StereoMatches', 'detect', 'track', 'match_stereo', 'triangulate']
 
 DETECTORS = ('gftt', 'fast', 'orb')
+_ALIGN_STEP_PX = 1e-3  # the affine alignment of a feature stops once its position moves less than this
 _MIN_FOR_ROW_OFFSET = 20  # converged matches needed to estimate the pair's row offset
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
@@ -109,6 +110,28 @@ class FeatureParams:
     )
     max_disparity_px: float = spec(
         300.0, 'stereo: largest disparity kept (px); sets the near limit', low=1.0, high=5000.0
+    )
+    keyframe_alignment: bool = spec(
+        True,
+        'at each keyframe, align every feature (affine, gain and bias free) with its patch where it was '
+        'detected and measure the motion again: frame-to-frame KLT drifts on patches that grow or turn',
+    )
+    alignment_iterations: int = spec(
+        10, 'keyframe alignment: Gauss-Newton iterations at most', low=1, high=100, step=1
+    )
+    alignment_min_zncc: float = spec(
+        0.8,
+        'keyframe alignment: smallest normalised cross-correlation with the first patch; below it the '
+        'tracked position is kept',
+        low=-1.0,
+        high=1.0,
+    )
+    alignment_max_shift_px: float = spec(
+        2.0,
+        'keyframe alignment: largest move from the tracked position (px); beyond it the tracked position '
+        'is kept',
+        low=0.01,
+        high=50.0,
     )
 
     def __post_init__(self) -> None:
@@ -349,3 +372,184 @@ def triangulate(
     x = (uv[:, 0].astype(np.float64) - cx) * z / fx
     y = (uv[:, 1].astype(np.float64) - cy) * z / fy
     return np.stack([x, y, z], axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class PatchTemplates:
+    """Reference patches of features for affine alignment (:func:`make_templates`, :func:`align_affine`).
+
+    ``patch`` (N, P) float32: the feature's grey values on a ``side x side`` grid around where it was
+    first seen, normalised to zero mean and unit variance (P = side^2); ``steepest`` (N, 6, P) and
+    ``hessian_inv`` (N, 6, 6): the inverse-compositional Gauss-Newton terms of the affine warp;
+    ``ok`` (N,): the patch has texture enough to align (a well-conditioned Hessian).
+    """
+
+    side: int
+    patch: npt.NDArray[np.float32]
+    steepest: npt.NDArray[np.float32]
+    hessian_inv: npt.NDArray[np.float32]
+    ok: Mask
+
+    def __len__(self) -> int:
+        return len(self.patch)
+
+    def take(self, rows: npt.NDArray[np.bool_] | npt.NDArray[np.intp]) -> PatchTemplates:
+        """The templates of the selected rows."""
+        return PatchTemplates(
+            self.side, self.patch[rows], self.steepest[rows], self.hessian_inv[rows], self.ok[rows]
+        )
+
+    @staticmethod
+    def empty(side: int) -> PatchTemplates:
+        """No templates."""
+        p = side * side
+        return PatchTemplates(
+            side,
+            np.zeros((0, p), np.float32),
+            np.zeros((0, 6, p), np.float32),
+            np.zeros((0, 6, 6), np.float32),
+            np.zeros(0, bool),
+        )
+
+    def append(self, other: PatchTemplates) -> PatchTemplates:
+        """These rows, then other's."""
+        return PatchTemplates(
+            self.side,
+            np.concatenate([self.patch, other.patch]),
+            np.concatenate([self.steepest, other.steepest]),
+            np.concatenate([self.hessian_inv, other.hessian_inv]),
+            np.concatenate([self.ok, other.ok]),
+        )
+
+
+def _grid(side: int) -> tuple[F32, F32]:
+    """Template coordinates (x, y), each (P,), of a ``side x side`` grid centred on 0."""
+    xs = np.arange(side, dtype=np.float32) - np.float32((side - 1) / 2)
+    gx, gy = np.meshgrid(xs, xs)
+    return gx.ravel(), gy.ravel()
+
+
+def _sample(gray: npt.NDArray[np.uint8], x: F32, y: F32) -> F32:
+    """Bilinear grey values at pixel coordinates x, y (N, P) -> (N, P) float32 (edge pixels repeated)."""
+    if x.shape[0] == 0:
+        return np.zeros(x.shape, np.float32)
+    out = cv2.remap(gray, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.asarray(out, np.float32)
+
+
+def _normalise(v: F32) -> tuple[F32, F32]:
+    """Rows to zero mean and unit variance; (normalised, standard deviation per row)."""
+    v = v - v.mean(axis=1, keepdims=True)
+    sd = np.sqrt((v * v).mean(axis=1, keepdims=True))
+    return v / np.maximum(sd, 1e-3), sd[:, 0]
+
+
+def make_templates(gray: npt.NDArray[np.uint8], uv: F32, side: int, min_std: float = 2.0) -> PatchTemplates:
+    """Templates of features ``uv`` (N, 2) in ``gray``: ``side x side`` patches (side odd), grey-normalised.
+
+    A patch whose grey standard deviation is below ``min_std`` grey levels, or whose translation
+    block of the Hessian is ill-conditioned (an edge: one direction unconstrained), is marked not ok.
+    """
+    n = len(uv)
+    ex, ey = _grid(side + 2)  # one pixel more on each side for the central differences
+    raw = _sample(gray, (uv[:, :1] + ex[None]).astype(np.float32), (uv[:, 1:] + ey[None]).astype(np.float32))
+    img = raw.reshape(n, side + 2, side + 2)
+    patch, std = _normalise(img[:, 1:-1, 1:-1].reshape(n, -1))
+    scale = (1.0 / np.maximum(std, 1e-3))[:, None]
+    gx = (0.5 * (img[:, 1:-1, 2:] - img[:, 1:-1, :-2])).reshape(n, -1) * scale
+    gy = (0.5 * (img[:, 2:, 1:-1] - img[:, :-2, 1:-1])).reshape(n, -1) * scale
+    x, y = _grid(side)
+    sd = np.stack([gx * x, gy * x, gx * y, gy * y, gx, gy], axis=1).astype(np.float32)  # (N, 6, P)
+    H = (sd @ sd.transpose(0, 2, 1)).astype(np.float64)
+    Ht = H[:, 4:, 4:]  # translation block: the Shi-Tomasi matrix of the normalised patch
+    spread = np.sqrt((Ht[:, 0, 0] - Ht[:, 1, 1]) ** 2 + 4 * Ht[:, 0, 1] ** 2)
+    eig_min = 0.5 * (Ht[:, 0, 0] + Ht[:, 1, 1] - spread)
+    ok = (std >= min_std) & (eig_min > 1e-2 * side * side)
+    H_inv = np.linalg.inv(H + np.eye(6)[None] * 1e-3 * side * side).astype(np.float32)
+    return PatchTemplates(side, patch.astype(np.float32), sd, H_inv, ok)
+
+
+@dataclasses.dataclass(frozen=True)
+class AffineFit:
+    """Result of :func:`align_affine`.
+
+    ``uv`` (N, 2), ``A`` (N, 2, 2) the local affine from template to image, ``zncc`` (N,) the
+    normalised cross-correlation at the end, ``ok`` (N,) converged inside the image with a plausible
+    warp.
+    """
+
+    uv: F32
+    A: npt.NDArray[np.float32]
+    zncc: F32
+    ok: Mask
+
+
+def _warp_points(M: npt.NDArray[np.float32], x: F32, y: F32) -> tuple[F32, F32]:
+    """Image coordinates (N, P) of template coordinates x, y under the affines M (N, 2, 3)."""
+    px = M[:, 0, :1] * x + M[:, 0, 1:2] * y + M[:, 0, 2:]
+    py = M[:, 1, :1] * x + M[:, 1, 1:2] * y + M[:, 1, 2:]
+    return px, py
+
+
+def align_affine(
+    gray: npt.NDArray[np.uint8],
+    templates: PatchTemplates,
+    uv: F32,
+    A: npt.NDArray[np.float32],
+    iterations: int = 10,
+    min_zncc: float = 0.8,
+    max_shift_px: float = 2.0,
+) -> AffineFit:
+    """Align the templates in ``gray`` starting at ``uv`` (N, 2) with local affines ``A`` (N, 2, 2).
+
+    Inverse-compositional Gauss-Newton on the six affine parameters with grey values normalised per
+    patch (gain and bias free). Frame-to-frame Lucas-Kanade re-centres on the previous frame's patch
+    and drifts when the patch grows or turns (a point the camera approaches); a template stays the
+    feature's first appearance, so its position does not drift. ``ok``: the template is usable, the
+    final ZNCC is at least ``min_zncc``, the position moved at most ``max_shift_px`` from ``uv``, and
+    the warp keeps a sane shape (singular values 0.33-3, no reflection) inside the image.
+    """
+    n = len(uv)
+    x, y = _grid(templates.side)
+    M = np.zeros((n, 2, 3), np.float32)
+    M[:, :, :2] = A
+    M[:, :, 2] = uv
+    active = np.arange(n)
+    for _ in range(iterations):
+        if not len(active):
+            break
+        Ma = M[active]
+        warped, _ = _normalise(_sample(gray, *_warp_points(Ma, x, y)))
+        b = templates.steepest[active] @ (warped - templates.patch[active])[:, :, None]
+        dp = (templates.hessian_inv[active] @ b)[:, :, 0]
+        # W(x; dp) = B x + c with B = I + [[p1, p3], [p2, p4]], c = (p5, p6); M <- M o W(dp)^-1:
+        # A <- A B^-1, t <- t - A B^-1 c
+        a, b_, c_, d = 1 + dp[:, 0], dp[:, 2], dp[:, 1], 1 + dp[:, 3]  # B = [[a, b_], [c_, d]]
+        det = a * d - b_ * c_
+        Binv = np.stack([np.stack([d, -b_], 1), np.stack([-c_, a], 1)], 1) / det[:, None, None]
+        A_new = Ma[:, :, :2] @ Binv
+        Ma[:, :, :2] = A_new
+        Ma[:, :, 2] -= (A_new @ dp[:, 4:, None])[:, :, 0]
+        M[active] = Ma
+        active = active[np.abs(dp[:, 4:]).max(axis=1) >= _ALIGN_STEP_PX]
+    px, py = _warp_points(M, x, y)
+    warped, _ = _normalise(_sample(gray, px, py))
+    zncc = (warped * templates.patch).mean(axis=1)
+    A_out = M[:, :, :2].copy()
+    new_uv = M[:, :, 2].copy()
+    sv = np.linalg.svd(A_out.astype(np.float64), compute_uv=False) if n else np.zeros((0, 2))
+    det = A_out[:, 0, 0] * A_out[:, 1, 1] - A_out[:, 0, 1] * A_out[:, 1, 0]
+    h, w = gray.shape[:2]
+    inside = (px.min(axis=1, initial=np.inf) >= 0) & (py.min(axis=1, initial=np.inf) >= 0) & (
+        px.max(axis=1, initial=-np.inf) <= w - 1) & (py.max(axis=1, initial=-np.inf) <= h - 1)
+    ok = (
+        templates.ok
+        & np.isfinite(new_uv).all(axis=1)
+        & (zncc >= min_zncc)
+        & (np.linalg.norm(new_uv - uv, axis=1) <= max_shift_px)
+        & (det > 0)
+        & (sv[:, 0] < 3.0)
+        & (sv[:, -1] > 0.33)
+        & inside
+    )
+    return AffineFit(new_uv.astype(np.float32), A_out.astype(np.float32), zncc.astype(np.float32), ok)

@@ -41,6 +41,8 @@ __all__ = [
     'project_stereo',
     'triangulate_obs',
     'OffsetEstimate',
+    'OFFSET_MODELS',
+    'with_offset',
 ]
 
 F64 = npt.NDArray[np.float64]
@@ -50,7 +52,14 @@ _MIN_OFFSET_PRIOR = 0.01  # 1/px^2: the offset estimate of a frame never leaves 
 
 @dataclasses.dataclass(frozen=True)
 class Pinhole:
-    """A rectified stereo pair: left intrinsics (px), baseline (m), ``delta_cx`` = left cx - right cx (px)."""
+    """A rectified stereo pair: left intrinsics (px), baseline (m), ``delta_cx`` = left cx - right cx (px).
+
+    ``yaw_px``: a right camera turned about its vertical axis by a small angle ``yaw_px / fx`` (rad)
+    that the calibration does not know. It shifts a right pixel of column ``u_r`` by
+    ``yaw_px * (1 + ((u_r - cx_right) / fx)^2)`` px along the row: a disparity offset of ``yaw_px``
+    at the image centre, half as much again at the edge of a 90 deg field of view. The disparity
+    of a match is ``u_left - u_right - offset_at(u_right)``.
+    """
 
     fx: float
     fy: float
@@ -58,11 +67,52 @@ class Pinhole:
     cy: float
     baseline_m: float
     delta_cx: float = 0.0
+    yaw_px: float = 0.0
 
     @property
     def K(self) -> F64:  # noqa: N802 - the usual name of the intrinsic matrix
         """3x3 intrinsic matrix of the left camera."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def yaw_shape(self, u_right: npt.NDArray[np.floating]) -> F64:
+        """``1 + ((u_r - cx_right) / fx)^2``: how much of ``yaw_px`` a right pixel of column u_r sees."""
+        a = (np.asarray(u_right, np.float64) - (self.cx - self.delta_cx)) / self.fx
+        return 1.0 + a * a
+
+    def offset_at(self, u_right: npt.NDArray[np.floating]) -> F64:
+        """Disparity offset (px) at right columns ``u_right``: ``delta_cx`` plus the yaw's share."""
+        if not self.yaw_px:
+            return np.full(np.shape(u_right), self.delta_cx)
+        return self.delta_cx + self.yaw_px * self.yaw_shape(u_right)
+
+    def disparity(self, u_left: npt.NDArray[np.floating], u_right: npt.NDArray[np.floating]) -> F64:
+        """Disparity (px) of matches: ``u_left - u_right - offset_at(u_right)``."""
+        return np.asarray(u_left, np.float64) - np.asarray(u_right, np.float64) - self.offset_at(u_right)
+
+
+#: how a disparity offset the calibration does not know varies over the image (see Pinhole): the
+#: parameters each model estimates, in order
+OFFSET_MODELS: dict[str, tuple[str, ...]] = {
+    'both': ('delta_cx', 'yaw_px'),
+    'yaw': ('yaw_px',),
+    'constant': ('delta_cx',),
+}
+
+
+def with_offset(cam: Pinhole, offset_px: npt.ArrayLike, model: str) -> Pinhole:
+    """``cam`` with the offset correction ``offset_px`` (one value per parameter of ``model``) added."""
+    values = np.atleast_1d(np.asarray(offset_px, np.float64))
+    return dataclasses.replace(
+        cam,
+        **{name: getattr(cam, name) + float(v) for name, v in zip(OFFSET_MODELS[model], values, strict=True)},
+    )
+
+
+def _offset_shares(cam: Pinhole, u_right: F64, model: str) -> F64:
+    """(N, k): how much of each offset parameter of ``model`` the right columns ``u_right`` see."""
+    names = OFFSET_MODELS[model]
+    cols = [np.ones(len(u_right)) if name == 'delta_cx' else cam.yaw_shape(u_right) for name in names]
+    return np.stack(cols, axis=1)
 
 
 def project_stereo(X: F64, cam: Pinhole) -> F64:
@@ -71,12 +121,15 @@ def project_stereo(X: F64, cam: Pinhole) -> F64:
     u = cam.fx * X[:, 0] / z + cam.cx
     v = cam.fy * X[:, 1] / z + cam.cy
     ur = u - cam.fx * cam.baseline_m / z - cam.delta_cx
+    if cam.yaw_px:  # the yaw's share at the right column it gives (one fixed-point step: what
+        # triangulate_obs reads from an observed column, to 1e-8 px for a 0.1 deg yaw)
+        ur = ur - cam.yaw_px * cam.yaw_shape(ur - cam.yaw_px * cam.yaw_shape(ur))
     return np.stack([u, v, ur], axis=1)
 
 
 def triangulate_obs(obs: F64, cam: Pinhole) -> F64:
     """(N, 3) ``[u_left, v, u_right]`` -> points (N, 3) of the left optical frame; NaN rows where d <= 0."""
-    d = obs[:, 0] - obs[:, 2] - cam.delta_cx
+    d = cam.disparity(obs[:, 0], obs[:, 2])
     with np.errstate(divide='ignore', invalid='ignore'):
         k = np.where(d > 0, cam.baseline_m / d, np.nan)
     return np.stack(
@@ -104,8 +157,9 @@ class StereoMotion:
 
     ``T_ref_cur`` (4x4), its 6x6 ``covariance`` (right perturbation, rad and m), ``inliers``
     over the input rows, ``rms_px`` of the inliers' residuals, ``iterations`` run;
-    ``offset_px`` / ``offset_information`` (1/px^2): the estimated correction of ``delta_cx``
-    and the information this frame adds about it (0 when not estimated).
+    ``offset_px`` (k,) / ``offset_information`` (k x k, 1/px^2): the estimated correction of the
+    offset model's parameters and the information this frame adds about them (empty when not
+    estimated).
     """
 
     T_ref_cur: F64
@@ -113,8 +167,8 @@ class StereoMotion:
     inliers: Mask
     rms_px: float
     iterations: int
-    offset_px: float = 0.0
-    offset_information: float = 0.0
+    offset_px: F64 = dataclasses.field(default_factory=lambda: np.zeros(0))
+    offset_information: F64 = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
 
 
 def pnp_ransac(
@@ -158,11 +212,12 @@ class _Side:
         self._X = np.zeros((0, 3))
         self._static: F64 | None = None  # the part of _dY_dxi that depends on _X only
 
-    def residuals(self, R: F64, t: F64, cam: Pinhole, estimate_offset: bool) -> tuple[F64, F64, Mask]:
-        """Residuals (N, 3), Jacobians (N, 3, 6 or 7) and the rows in front of camera B.
+    def residuals(self, R: F64, t: F64, cam: Pinhole, offset_model: str | None) -> tuple[F64, F64, Mask]:
+        """Residuals (N, 3), Jacobians (N, 3, 6 + k) and the rows in front of camera B.
 
         The points of A are moved into B by ``X_b = R X_a + t``, where R, t are such that the
-        pose perturbation ``xi`` enters as in :func:`refine_stereo`.
+        pose perturbation ``xi`` enters as in :func:`refine_stereo`; with an ``offset_model`` the k
+        last columns are the derivatives with respect to its offset parameters.
         """
         if cam != self._cam:  # A's points change only with the calibration (the offset estimate)
             X = triangulate_obs(self.obs_a, cam)
@@ -172,15 +227,18 @@ class _Side:
         Y = X @ R.T + t
         front = self.rows & (Y[:, 2] > 1e-6)
         Y[:, 2] = np.where(front, Y[:, 2], 1.0)
-        res = np.where(self.mask, project_stereo(Y, cam) - self.obs_b, 0.0)
+        proj = project_stereo(Y, cam)
+        res = np.where(self.mask, proj - self.obs_b, 0.0)
         Jp = _stereo_jacobian(Y, cam)
         cols = [Jp @ self._dY_dxi(Y, X, R)]
-        if estimate_offset:
-            d = self.obs_a[:, 0] - self.obs_a[:, 2] - cam.delta_cx
-            dX = X / np.where(d > 0, d, 1.0)[:, None]  # d X / d (delta_cx): X = b (u, v, f) / d
-            dr = np.einsum('nij,nj->ni', Jp, dX @ R.T)
-            dr[:, 2] -= 1.0  # u_right = u - f b / z - delta_cx
-            cols.append(dr[:, :, None])
+        if offset_model is not None:
+            d = cam.disparity(self.obs_a[:, 0], self.obs_a[:, 2])
+            share_a = _offset_shares(cam, self.obs_a[:, 2], offset_model)
+            share_b = _offset_shares(cam, proj[:, 2], offset_model)
+            dXR = (X / np.where(d > 0, d, 1.0)[:, None]) @ R.T  # d X / d offset = X / d: X = b (u, v, f) / d
+            dr = np.einsum('nij,nj->ni', Jp, dXR)[:, :, None] * share_a[:, None, :]
+            dr[:, 2, :] -= share_b  # u_right = u - f b / z - offset
+            cols.append(dr)
         J = (np.concatenate(cols, axis=2) if len(cols) > 1 else cols[0]) * self.mask[:, :, None]
         return res, J, front
 
@@ -225,7 +283,8 @@ def refine_stereo(
     inlier_px: float = 3.0,
     iterations: int = 10,
     estimate_offset: bool = False,
-    offset_prior_information: float = 0.0,
+    offset_prior_information: npt.ArrayLike = 0.0,
+    offset_model: str = 'constant',
     step_tolerance: float = 1e-7,
 ) -> StereoMotion:
     """Robust two-way stereo refinement of ``T_ref_cur`` (see module doc).
@@ -234,7 +293,8 @@ def refine_stereo(
     the current pair; NaN ``u_right`` = no stereo match there (the feature then only gives
     residuals in the direction where it has one). A feature is an inlier when its worst
     residual component (either direction) is at most ``inlier_px``. With ``estimate_offset`` a
-    seventh unknown, the correction of ``cam.delta_cx``, is solved for too, with a prior of
+    seventh unknown, the disparity-offset correction of ``offset_model`` (:func:`with_offset`: of
+    ``cam.yaw_px``, 'yaw', or of ``cam.delta_cx``, 'constant'), is solved for too, with a prior of
     zero and ``offset_prior_information`` (1/px^2; at least 0.01, i.e. 10 px) that keeps it bounded
     when the motion does not observe it (no translation); the pose covariance is then the marginal one, and
     ``offset_information`` the information the frame adds beyond the prior. The iterations stop
@@ -246,45 +306,47 @@ def refine_stereo(
     residual sets are not independent (Monte-Carlo on synthetic pairs: without the factor 2 the
     normalised squared error averaged 10.7-12.5 instead of 6).
     """
-    prior = max(offset_prior_information, _MIN_OFFSET_PRIOR)
+    model = offset_model if estimate_offset else None
+    k = len(OFFSET_MODELS[offset_model]) if model is not None else 0
+    prior = _floor_information(np.atleast_2d(np.asarray(offset_prior_information, np.float64)), k)
     fwd, bwd = _Forward(obs_ref, obs_cur), _Backward(obs_cur, obs_ref)
     T = T_ref_cur.copy()
-    n_par = 7 if estimate_offset else 6
-    offset = 0.0
+    n_par = 6 + k
+    offset = np.zeros(k)
     H = np.eye(n_par)
     var = 2.0
 
     def linearise(T: F64, c: Pinhole) -> tuple[F64, F64, Mask]:
         R, t = T[:3, :3], T[:3, 3]
         Rt = R.T
-        rf, Jf, ff = fwd.residuals(Rt, -Rt @ t, c, estimate_offset)
-        rb, Jb, fb = bwd.residuals(R, t, c, estimate_offset)
+        rf, Jf, ff = fwd.residuals(Rt, -Rt @ t, c, model)
+        rb, Jb, fb = bwd.residuals(R, t, c, model)
         return np.concatenate([rf, rb]), np.concatenate([Jf, Jb]), np.concatenate([ff, fb])
+
+    def calibrated(offset: F64) -> Pinhole:
+        return with_offset(cam, offset, offset_model) if k else cam
 
     it = 0
     for it in range(1, iterations + 1):  # noqa: B007 - the count is reported
-        c = dataclasses.replace(cam, delta_cx=cam.delta_cx + offset)
-        res, J, valid = linearise(T, c)
+        res, J, valid = linearise(T, calibrated(offset))
         norm = np.linalg.norm(res, axis=1)
         w = np.where(norm <= huber_px, 1.0, huber_px / np.maximum(norm, 1e-12)) * valid
         Jw = J * w[:, None, None]
         H = Jw.reshape(-1, n_par).T @ J.reshape(-1, n_par)
         g = Jw.reshape(-1, n_par).T @ res.reshape(-1)
         var = _residual_variance(res, valid, np.concatenate([fwd.mask, bwd.mask]), inlier_px, n_par)
-        if estimate_offset:  # H is in units of var: the prior (1/px^2) enters scaled by it
-            H[6, 6] += prior * var
-            g[6] += prior * var * offset
+        if k:  # H is in units of var: the prior (1/px^2) enters scaled by it
+            H[6:, 6:] += prior * var
+            g[6:] += prior @ offset * var
         try:
             dx = -np.linalg.solve(H + 1e-9 * np.eye(n_par), g)
         except np.linalg.LinAlgError:
             break
         T = T @ exp_se3(dx[:6])
-        if estimate_offset:
-            offset += float(dx[6])
+        offset = offset + dx[6:]
         if float(np.abs(dx).max()) < step_tolerance:
             break
-    c = dataclasses.replace(cam, delta_cx=cam.delta_cx + offset)
-    res, J, valid = linearise(T, c)
+    res, J, valid = linearise(T, calibrated(offset))
     n = len(obs_ref)
     worst = np.abs(res).max(axis=1)
     worst = np.where(valid, worst, np.where(np.concatenate([fwd.rows, bwd.rows]), np.inf, 0.0))
@@ -298,24 +360,37 @@ def refine_stereo(
     except np.linalg.LinAlgError:
         cov_all = np.eye(n_par)
     cov = cov_all[:6, :6]
-    info = max(1.0 / cov_all[6, 6] - prior, 0.0) if estimate_offset else 0.0
+    info = np.zeros((k, k))
+    if k:
+        info = np.linalg.inv(cov_all[6:, 6:]) - prior
+        info = 0.5 * (info + info.T)
     return StereoMotion(
         T, 0.5 * (cov + cov.T), inliers, math.sqrt(ss / max(n_inlier_res, 1)), it, offset, info
     )
 
 
+def _floor_information(info: F64, k: int) -> F64:
+    """A k x k information matrix (a scalar: isotropic), at least ``_MIN_OFFSET_PRIOR`` in every direction."""
+    if k == 0:
+        return np.zeros((0, 0))
+    m = np.eye(k) * float(info[0, 0]) if info.size == 1 else np.array(info, np.float64)
+    lo = float(np.linalg.eigvalsh(0.5 * (m + m.T)).min())
+    return m + np.eye(k) * max(_MIN_OFFSET_PRIOR - lo, 0.0)
+
+
 @dataclasses.dataclass
 class OffsetEstimate:
-    """Running estimate of the ``delta_cx`` correction (px), fused over frames.
+    """Running estimate of the disparity-offset correction (px), fused over frames.
 
-    Each frame's estimate enters with its information, capped at ``max_frame_information``
-    (frames share features, so their errors are not independent); a frame knowing less than the
-    prior (information below ``1 / prior_sigma_px^2``: little translation, e.g. a still camera)
-    is not fused at all, since what such a frame estimates is its non-Gaussian noise; the prior
-    is 0 with ``prior_sigma_px``; the total information is capped by ``min_sigma_px`` so the
-    estimate can follow a slow change. The value is clamped to +-``limit_px``. :attr:`applied_px`
-    is what corrects the calibration: the value shrunk towards 0 by ``dead_zone_px`` (soft
-    threshold: 0 inside the dead zone, continuous outside, so the depths never jump).
+    ``size`` parameters (those of one of :data:`OFFSET_MODELS`; each with a zero prior of
+    ``prior_sigma_px``): ``value`` (size,) px and its ``information`` (size x size, 1/px^2). Each
+    frame's estimate enters with its information, scaled down to at most ``max_frame_information``
+    in its best-known direction (frames share features, so their errors are not independent); a
+    frame knowing less than the prior in every direction (a still camera) is not fused at all,
+    since what such a frame estimates is its non-Gaussian noise; the total information is capped
+    at ``1 / min_sigma_px^2`` in every direction so the estimate can follow a slow change. Each value
+    is clamped to +-``limit_px``. :attr:`applied` is what corrects the calibration: the value once
+    the offset it makes at the image centre (:attr:`value_px`) exceeds ``dead_zone_px``, else 0.
     """
 
     prior_sigma_px: float
@@ -323,34 +398,56 @@ class OffsetEstimate:
     limit_px: float
     max_frame_information: float
     dead_zone_px: float = 0.0
-    value_px: float = 0.0
-    information: float = 0.0
+    size: int = 1
+    value: F64 = dataclasses.field(default_factory=lambda: np.zeros(0))
+    information: F64 = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
 
     def __post_init__(self) -> None:
-        self.information = 1.0 / self.prior_sigma_px**2
+        self.value = np.zeros(self.size)
+        self.information = np.eye(self.size) / self.prior_sigma_px**2
 
-    def update(self, frame_offset_px: float, frame_information: float) -> None:
+    def update(self, frame_offset_px: npt.ArrayLike, frame_information: npt.ArrayLike) -> None:
         """Fuse one frame's estimate of the remaining correction.
 
-        ``frame_offset_px`` is the frame's estimate *with* this estimate's information as its prior
-        (:func:`refine_stereo` with ``offset_prior_information=self.information``), i.e. already the
-        fused correction when the frame's information needs no cap; ``frame_information`` what the
-        frame added.
+        ``frame_offset_px`` (size,) is the frame's estimate *with* this estimate's information as its
+        prior (:func:`refine_stereo` with ``offset_prior_information=self.information``), i.e. already
+        the fused correction when the frame's information needs no cap; ``frame_information``
+        (size x size) what the frame added.
         """
-        if not (frame_information >= 1.0 / self.prior_sigma_px**2 and math.isfinite(frame_offset_px)):
+        delta = np.atleast_1d(np.asarray(frame_offset_px, np.float64))
+        W = np.atleast_2d(np.asarray(frame_information, np.float64))
+        if not (np.isfinite(delta).all() and np.isfinite(W).all()):
             return
-        w = min(frame_information, self.max_frame_information)
+        W = 0.5 * (W + W.T)
+        top = float(np.linalg.eigvalsh(W).max())
+        if not top >= 1.0 / self.prior_sigma_px**2:
+            return
+        alpha = min(1.0, self.max_frame_information / top)
         lam = self.information
-        step = frame_offset_px * (w / frame_information) * (frame_information + lam) / (w + lam)
-        self.value_px = float(np.clip(self.value_px + step, -self.limit_px, self.limit_px))
-        self.information = min(lam + w, 1.0 / self.min_sigma_px**2)
+        # the capped frame: (lam + alpha W)^-1 alpha W delta_ml, where W delta_ml = (lam + W) delta
+        step = np.linalg.solve(lam + alpha * W, alpha * ((lam + W) @ delta))
+        self.value = np.clip(self.value + step, -self.limit_px, self.limit_px)
+        evals, evecs = np.linalg.eigh(lam + alpha * W)
+        evals = np.minimum(evals, 1.0 / self.min_sigma_px**2)
+        self.information = (evecs * evals) @ evecs.T
+
+    @property
+    def value_px(self) -> float:
+        """The offset the estimate makes at the image centre (px): the sum of its parameters."""
+        return float(self.value.sum())
+
+    @property
+    def applied(self) -> F64:
+        """The correction to apply (size,): the value once :attr:`value_px` leaves the dead zone, else 0s."""
+        return self.value.copy() if abs(self.value_px) > self.dead_zone_px else np.zeros(self.size)
 
     @property
     def applied_px(self) -> float:
-        """The correction to apply (px): the value soft-thresholded by the dead zone."""
-        return self.value_px if abs(self.value_px) > self.dead_zone_px else 0.0
+        """The applied offset at the image centre (px)."""
+        return float(self.applied.sum())
 
     @property
     def sigma_px(self) -> float:
-        """Standard deviation of the estimate (px)."""
-        return 1.0 / math.sqrt(self.information)
+        """Standard deviation of :attr:`value_px` (px)."""
+        ones = np.ones(self.size)
+        return math.sqrt(float(ones @ np.linalg.solve(self.information, ones)))

@@ -47,15 +47,26 @@ import numpy.typing as npt
 
 from mvg_ros.core import epipolar
 from mvg_ros.core.camera import R_BODY_OPTICAL
-from mvg_ros.core.features import FeatureParams, detect, match_stereo, track, triangulate
+from mvg_ros.core.features import (
+    FeatureParams,
+    PatchTemplates,
+    align_affine,
+    detect,
+    make_templates,
+    match_stereo,
+    track,
+    triangulate,
+)
 from mvg_ros.core.lie import adjoint, exp_so3, inv_pose, log_so3, make_pose, rotation_angle_rad
 from mvg_ros.core.motion import (
+    OFFSET_MODELS,
     OffsetEstimate,
     Pinhole,
     StereoMotion,
     pnp_ransac,
     project_stereo,
     refine_stereo,
+    with_offset,
 )
 from mvg_ros.core.params import spec
 from mvg_ros.core.tracks import OBSERVATION_DTYPE, Keyframe, StereoRig
@@ -129,6 +140,12 @@ class OdometryParams:
         'estimate a constant disparity offset of the rig online (a slightly mis-rectified pair, e.g. a '
         'right camera yawed by a few hundredths of a degree) and correct the depths with it',
     )
+    disparity_offset_model: str = spec(
+        'constant',
+        "how the disparity offset varies over the image: 'yaw' (a right camera turned about its vertical "
+        "axis: the offset grows by (1 + ((u - cx) / fx)^2) towards the image sides), 'constant' (a "
+        "principal point error: the same everywhere) or 'both' (the two estimated together)",
+    )
     disparity_offset_prior_px: float = spec(
         0.5, 'prior standard deviation of the disparity offset (px)', low=0.001, high=100.0
     )
@@ -196,12 +213,14 @@ class OdometryParams:
     max_motion_sigma_m: float = spec(
         0.005,
         'a metric motion whose translation standard deviation exceeds this plus max_motion_sigma_ratio '
-        'times the predicted step is degenerate (features on edges only): the motion model is used (m)',
+        'times the step since the keyframe is degenerate (features on edges only): the motion model is '
+        'used (m); the step is the motion model\'s prediction, or the measured step while no velocity is '
+        'known yet (start-up, after a long gap)',
         low=0.0,
         high=100.0,
     )
     max_motion_sigma_ratio: float = spec(
-        0.02, 'see max_motion_sigma_m (share of the predicted step since the keyframe)', low=0.0, high=10.0
+        0.02, 'see max_motion_sigma_m (share of the step since the keyframe)', low=0.0, high=10.0
     )
     motion_model_sigma_m: float = spec(
         0.5,
@@ -227,6 +246,11 @@ class OdometryParams:
     )
 
     def __post_init__(self) -> None:
+        if self.disparity_offset_model not in OFFSET_MODELS:
+            raise ParameterError(
+                f'disparity_offset_model={self.disparity_offset_model!r}; '
+                f'accepted: {", ".join(OFFSET_MODELS)}'
+            )
         if self.essential_method not in epipolar.ESSENTIAL_METHODS:
             raise ParameterError(
                 f'essential_method={self.essential_method!r}; '
@@ -276,7 +300,8 @@ class FrameResult:
 
 # to ROS covariance order (x y z roll pitch yaw) from GTSAM's (rx ry rz tx ty tz)
 _SWAP = np.block([[np.zeros((3, 3)), np.eye(3)], [np.eye(3), np.zeros((3, 3))]])
-_FIELDS = ('ids', 'uv', 'uv_prev', 'obs', 'X', 'X_prev', 'kf_obs', 'kf_X', 'kf_uv', 'disparity_guess')
+_OFFSET_CHANGE_PX = 0.05  # an applied disparity offset that moved more than this re-runs the refinement
+_FIELDS = ('ids', 'uv', 'uv_prev', 'obs', 'X', 'X_prev', 'kf_obs', 'kf_X', 'kf_uv', 'disparity_guess', 'A')
 
 
 class _Tracks:
@@ -288,7 +313,7 @@ class _Tracks:
     previous frame's; ``kf_*``: the same at the last keyframe.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, template_side: int) -> None:
         self.ids = np.zeros(0, np.int64)
         self.uv = np.zeros((0, 2), np.float32)
         self.uv_prev = np.zeros((0, 2), np.float32)
@@ -299,6 +324,8 @@ class _Tracks:
         self.kf_X = np.zeros((0, 3))
         self.kf_uv = np.zeros((0, 2), np.float32)
         self.disparity_guess = np.zeros(0, np.float32)  # for this frame's stereo search (px, NaN: none)
+        self.A = np.zeros((0, 2, 2), np.float32)  # local affine from the template to the current image
+        self.templates = PatchTemplates.empty(template_side)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -307,10 +334,14 @@ class _Tracks:
         """Keep the rows where mask is true."""
         for name in _FIELDS:
             setattr(self, name, getattr(self, name)[mask])
+        self.templates = self.templates.take(mask)
 
-    def append(self, ids: npt.NDArray[np.int64], uv: F32, obs: F64, X: F64) -> None:
+    def append(
+        self, ids: npt.NDArray[np.int64], uv: F32, obs: F64, X: F64, templates: PatchTemplates
+    ) -> None:
         """Add new features seen (and matched) in the current frame only."""
         n = len(ids)
+        self.templates = self.templates.append(templates)
         nan2 = np.full((n, 2), np.nan, np.float32)
         nan3 = np.full((n, 3), np.nan)
         for name, value in (
@@ -324,6 +355,7 @@ class _Tracks:
             ('kf_obs', obs),
             ('kf_X', X),
             ('kf_uv', uv),
+            ('A', np.tile(np.eye(2, dtype=np.float32), (n, 1, 1))),
         ):
             setattr(self, name, np.concatenate([getattr(self, name), value]))
 
@@ -373,7 +405,7 @@ class StereoOdometry:
     # ------------------------------------------------------------------ state
     def _start_over(self, reset: bool) -> None:
         """Forget every track; the next frame becomes a keyframe at the current pose."""
-        self._tracks = _Tracks()
+        self._tracks = _Tracks(self.features.klt_window_px)
         self._prev_gray: npt.NDArray[np.uint8] | None = None
         self._kf_T_odom_cam = self._T_odom_cam.copy()
         self._kf_cov = self._cov.copy()
@@ -381,6 +413,7 @@ class StereoOdometry:
         self._kf_features = 0
         self._kf_linked = False  # the next keyframe follows the previous one (no reset between)
         self._T_kf_prev = np.eye(4)  # previous frame in the keyframe (camera)
+        self._prev_measured = True  # the previous frame's pose was measured (not the motion model's)
         self._cov_kf_prev = np.zeros((6, 6))
         self._recovering = self.params.recover_frames if reset else 0
         self._pending_reset = reset
@@ -401,14 +434,13 @@ class StereoOdometry:
             p.disparity_offset_limit_px,
             1.0 / p.disparity_offset_frame_sigma_px**2,
             p.disparity_offset_dead_zone_px,
+            len(OFFSET_MODELS[p.disparity_offset_model]),
         )
 
     def _apply_offset(self) -> None:
         """The calibration used from here on: ``delta_cx`` corrected by the applied disparity offset."""
         assert self.calibration is not None
-        self.cam = dataclasses.replace(
-            self.calibration, delta_cx=self.calibration.delta_cx + self.offset.applied_px
-        )
+        self.cam = with_offset(self.calibration, self.offset.applied, self.params.disparity_offset_model)
 
     def rig(self) -> StereoRig:
         """The calibration and extrinsic the backend needs (after the first frame)."""
@@ -479,7 +511,9 @@ class StereoOdometry:
         if motion is not None:
             essential, ess_cov = self._essential(inv_pose(self._T_kf_prev) @ motion[0], stats)
             angle = stats['essential_pnp_angle_deg']
-            if math.isfinite(angle) and angle > p.max_essential_pnp_deg:
+            # compared only when the previous frame's pose was measured: against a motion-model pose
+            # the PnP step since then is not a measurement the essential matrix can contradict
+            if self._prev_measured and math.isfinite(angle) and angle > p.max_essential_pnp_deg:
                 # they disagree: the better supported one wins (inlier share of the features each used)
                 pnp_ratio = n_inl / max(int(tr.in_keyframe.sum()), 1)
                 if stats['essential_inlier_ratio'] > pnp_ratio and essential is not None:
@@ -495,7 +529,11 @@ class StereoOdometry:
         if motion is not None and not lost and not rejected:
             sigma_t = float(np.sqrt(np.linalg.eigvalsh(motion[1][3:, 3:]).max()))
             stats['motion_sigma_m'] = sigma_t
-            step_m = float(np.linalg.norm((self._T_kf_prev @ T_prev_cur_pred)[:3, 3]))
+            # the step the uncertainty is compared with: the motion model's while it has a velocity,
+            # the measured one before (start-up, after a gap): never a prediction of zero
+            step_m = float(np.linalg.norm(
+                (self._T_kf_prev @ T_prev_cur_pred)[:3, 3] if self._velocity is not None else motion[0][:3, 3]
+            ))
             if sigma_t > p.max_motion_sigma_m + p.max_motion_sigma_ratio * step_m:
                 degenerate = True
                 self.frames_degenerate += 1
@@ -532,6 +570,13 @@ class StereoOdometry:
             tr.keep(inl | ~tr.in_keyframe)  # drop motion outliers; keep features without keyframe stereo
         if self._recovering and not first:
             self._recovering -= 1
+        make_keyframe = not lost and (first or self._need_keyframe(T_kf_cur, stamp_ns))
+        t0 = time.perf_counter()
+        if make_keyframe and not first and self.features.keyframe_alignment:
+            stats['aligned'] = self._align(left, right)
+            if not (rejected or degenerate or motion is None):  # the motion again from the aligned features
+                T_kf_cur, cov_kf_cur = self._refine_motion(T_kf_cur, cov_kf_cur)
+        times['align_ms'] = (time.perf_counter() - t0) * 1e3
         T_prev_cur = inv_pose(self._T_kf_prev) @ T_kf_cur
         self._T_odom_cam = self._kf_T_odom_cam @ T_kf_cur
         A = adjoint(inv_pose(T_kf_cur))
@@ -546,10 +591,11 @@ class StereoOdometry:
             self._start_over(reset=True)
             self._recovering = p.recover_frames
             keyframe = self._make_keyframe(left, right, stamp_ns, np.eye(4), cov_kf_cur)
-        elif first or self._need_keyframe(T_kf_cur, stamp_ns):
+        elif make_keyframe:
             keyframe = self._make_keyframe(left, right, stamp_ns, T_kf_cur, cov_kf_cur)
         else:
             self._T_kf_prev, self._cov_kf_prev = T_kf_cur, cov_kf_cur
+            self._prev_measured = not (motion is None or degenerate)
         times['keyframe_ms'] = (time.perf_counter() - t0) * 1e3
         self._prev_gray = left
         self._prev_stamp = stamp_ns
@@ -635,9 +681,8 @@ class StereoOdometry:
         cam, p = self.cam, self.params
         assert cam is not None
         m = match_stereo(left, right, uv, self.features, cam.delta_cx, guess)
-        X = triangulate(
-            uv, np.where(m.ok, m.disparity, np.nan), cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline_m
-        )
+        disparity = cam.disparity(uv[:, 0], m.u_right) if cam.yaw_px else m.disparity
+        X = triangulate(uv, np.where(m.ok, disparity, np.nan), cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline_m)
         with np.errstate(invalid='ignore'):
             good = m.ok & (X[:, 2] >= p.min_depth_m)
         X[~good] = np.nan
@@ -658,45 +703,97 @@ class StereoOdometry:
         found = pnp_ransac(tr.kf_X[idx], tr.uv[idx], cam, p.pnp_threshold_px, p.pnp_iterations)
         if found is None:
             return None
-
-        def refine(
-            T: F64, rows: npt.NDArray[np.intp], iterations: int, with_cam: Pinhole = cam, offset: bool = False
-        ) -> StereoMotion:
-            return refine_stereo(
-                T,
-                tr.kf_obs[rows],
-                tr.obs[rows],
-                with_cam,
-                huber_px=p.refine_huber_px,
-                inlier_px=p.refine_inlier_px,
-                iterations=iterations,
-                estimate_offset=offset,
-                offset_prior_information=self.offset.information,
-            )
-
-        first = refine(found[0], idx[found[1]], p.refine_iterations)
+        first = self._refine(found[0], idx[found[1]], p.refine_iterations)
         # every keyframe feature is tested against the refined motion: PnP outliers may come back
-        rows = idx[refine(first.T_ref_cur, idx, 0).inliers]
+        rows = idx[self._refine(first.T_ref_cur, idx, 0).inliers]
         if len(rows) < 6:
             return None
-        final = refine(first.T_ref_cur, rows, p.refine_iterations)
+        final = self._refine(first.T_ref_cur, rows, p.refine_iterations)
         t = final.T_ref_cur[:3, 3]
         along_axis = abs(float(t[2])) / max(float(np.linalg.norm(t)), 1e-12)
         if p.estimate_disparity_offset and along_axis >= p.disparity_offset_min_forward:
             # the estimate is updated around its own value (which may still be inside the dead zone)
             assert self.calibration is not None
-            estimating = dataclasses.replace(
-                self.calibration, delta_cx=self.calibration.delta_cx + self.offset.value_px
-            )
-            est = refine(final.T_ref_cur, rows[final.inliers], 3, estimating, offset=True)
+            estimating = with_offset(self.calibration, self.offset.value, p.disparity_offset_model)
+            est = self._refine(final.T_ref_cur, rows[final.inliers], 3, estimating, offset=True)
+            applied = self.offset.applied
             self.offset.update(est.offset_px, est.offset_information)
             self._apply_offset()
+            if np.abs(self.offset.applied - applied).max() > _OFFSET_CHANGE_PX:
+                # the depths changed (the first frames of a mis-calibrated rig): the motion again with them
+                final = self._refine(final.T_ref_cur, rows, p.refine_iterations)
         inl = np.zeros(len(tr), bool)
         inl[rows[final.inliers]] = True
-        # the residual variance, but never below the assumed pixel noise
-        cov = final.covariance * max(1.0, (p.pixel_sigma_px / max(final.rms_px, 1e-6)) ** 2)
-        self._last_rms_px = final.rms_px
-        return final.T_ref_cur, cov, inl
+        return final.T_ref_cur, self._motion_covariance(final), inl
+
+    def _align(self, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8]) -> int:
+        """Align every feature's template in the new keyframe image and match it in the right image again.
+
+        Frame-to-frame KLT drifts when a patch grows or turns (measured on synthetic streets with exact
+        truth: 0.6 px after four keyframes on features the camera approaches); aligning each feature's
+        first appearance (affine, :func:`mvg_ros.core.features.align_affine`) puts the keyframe
+        observations back on the point that was detected. Features whose alignment fails keep their
+        tracked position. Returns the number aligned.
+        """
+        tr, cam, f = self._tracks, self.cam, self.features
+        assert cam is not None
+        if not len(tr):
+            return 0
+        fit = align_affine(
+            left,
+            tr.templates,
+            tr.uv,
+            tr.A,
+            f.alignment_iterations,
+            f.alignment_min_zncc,
+            f.alignment_max_shift_px,
+        )
+        tr.uv = np.where(fit.ok[:, None], fit.uv, tr.uv)
+        tr.A = np.where(fit.ok[:, None, None], fit.A, tr.A)
+        guess = cam.disparity(tr.obs[:, 0], tr.obs[:, 2]).astype(np.float32)
+        tr.obs, tr.X, _ = self._stereo(left, right, tr.uv, guess)
+        return int(fit.ok.sum())
+
+    def _refine_motion(self, T_kf_cur: F64, cov_kf_cur: F64) -> tuple[F64, F64]:
+        """The stereo refinement of ``T_kf_cur`` again over the current observations (after alignment)."""
+        tr, p = self._tracks, self.params
+        rows = np.flatnonzero(tr.in_keyframe)
+        if len(rows) < max(6, p.min_inliers_lost):
+            return T_kf_cur, cov_kf_cur
+        m = self._refine(T_kf_cur, rows, p.refine_iterations)
+        if int(m.inliers.sum()) < p.min_inliers_lost:
+            return T_kf_cur, cov_kf_cur
+        return m.T_ref_cur, self._motion_covariance(m)
+
+    def _refine(
+        self,
+        T: F64,
+        rows: npt.NDArray[np.intp],
+        iterations: int,
+        cam: Pinhole | None = None,
+        offset: bool = False,
+    ) -> StereoMotion:
+        """Two-way stereo refinement of ``T`` (keyframe -> current camera) over the track rows."""
+        tr, p = self._tracks, self.params
+        with_cam = self.cam if cam is None else cam
+        assert with_cam is not None
+        return refine_stereo(
+            T,
+            tr.kf_obs[rows],
+            tr.obs[rows],
+            with_cam,
+            huber_px=p.refine_huber_px,
+            inlier_px=p.refine_inlier_px,
+            iterations=iterations,
+            estimate_offset=offset,
+            offset_prior_information=self.offset.information,
+            offset_model=p.disparity_offset_model,
+        )
+
+    def _motion_covariance(self, m: StereoMotion) -> F64:
+        """The refinement's covariance, from its residual variance but never below the assumed pixel noise."""
+        self._last_rms_px = m.rms_px
+        return m.covariance * max(1.0, (self.params.pixel_sigma_px / max(m.rms_px, 1e-6)) ** 2)
 
     def _essential(self, T_prev_cur_pnp: F64, stats: dict[str, float]) -> tuple[F64 | None, F64 | None]:
         """Essential-matrix ``T_prev_cur`` scaled by stereo, its covariance (GTSAM order); fills stats."""
@@ -775,7 +872,7 @@ class StereoOdometry:
             obs, X, _ = self._stereo(left, right, new_uv, self._neighbour_disparity(new_uv))
             ids = np.arange(self._next_landmark, self._next_landmark + len(new_uv), dtype=np.int64)
             self._next_landmark += len(new_uv)
-            tr.append(ids, new_uv, obs, X)
+            tr.append(ids, new_uv, obs, X, make_templates(left, new_uv, self.features.klt_window_px))
         tr.kf_obs, tr.kf_X, tr.kf_uv = tr.obs.copy(), tr.X.copy(), tr.uv.copy()
         stereo = tr.in_keyframe
         self._kf_features = int(stereo.sum())
@@ -789,7 +886,8 @@ class StereoOdometry:
         obs_arr['keyframe_id'] = self._next_keyframe
         obs_arr['u_left_px'] = tr.kf_obs[stereo, 0]
         obs_arr['v_px'] = tr.kf_obs[stereo, 1]
-        obs_arr['u_right_px'] = tr.kf_obs[stereo, 2] + cam.delta_cx  # as an ideal pair (equal cx) sees it
+        # as an ideal pair (equal cx, no yaw) sees it
+        obs_arr['u_right_px'] = tr.kf_obs[stereo, 2] + cam.offset_at(tr.kf_obs[stereo, 2])
         obs_arr['stamp_ns'] = stamp_ns
         kf = Keyframe(
             self._next_keyframe,
@@ -808,6 +906,7 @@ class StereoOdometry:
         self._pending_reset = False
         self._T_kf_prev = np.eye(4)
         self._cov_kf_prev = np.zeros((6, 6))
+        self._prev_measured = True
         return kf
 
     # ------------------------------------------------------------------ output conversions
