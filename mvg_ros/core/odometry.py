@@ -37,6 +37,7 @@ the frontend to the origin and says so in :attr:`FrameResult.event`.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import enum
 import math
@@ -301,6 +302,7 @@ class FrameResult:
 # to ROS covariance order (x y z roll pitch yaw) from GTSAM's (rx ry rz tx ty tz)
 _SWAP = np.block([[np.zeros((3, 3)), np.eye(3)], [np.eye(3), np.zeros((3, 3))]])
 _OFFSET_CHANGE_PX = 0.05  # an applied disparity offset that moved more than this re-runs the refinement
+_OFFSET_ROUNDS = 3  # at most this many inlier selections per frame while the offset moves that much
 _FIELDS = ('ids', 'uv', 'uv_prev', 'obs', 'X', 'X_prev', 'kf_obs', 'kf_X', 'kf_uv', 'disparity_guess', 'A')
 
 
@@ -715,13 +717,22 @@ class StereoOdometry:
             # the estimate is updated around its own value (which may still be inside the dead zone)
             assert self.calibration is not None
             estimating = with_offset(self.calibration, self.offset.value, p.disparity_offset_model)
-            est = self._refine(final.T_ref_cur, rows[final.inliers], 3, estimating, offset=True)
-            applied = self.offset.applied
-            self.offset.update(est.offset_px, est.offset_information)
-            self._apply_offset()
-            if np.abs(self.offset.applied - applied).max() > _OFFSET_CHANGE_PX:
-                # the depths changed (the first frames of a mis-calibrated rig): the motion again with them
-                final = self._refine(final.T_ref_cur, rows, p.refine_iterations)
+            before = copy.deepcopy(self.offset)
+            used = before.applied  # the applied offset the current rows and motion were made with
+            for _ in range(_OFFSET_ROUNDS):
+                est = self._refine(final.T_ref_cur, rows[final.inliers], 3, estimating, offset=True)
+                self.offset = copy.deepcopy(before)  # a frame is fused once: from its last round
+                self.offset.update(est.offset_px, est.offset_information)
+                self._apply_offset()
+                if np.abs(self.offset.applied - used).max() <= _OFFSET_CHANGE_PX:
+                    break
+                # the depths changed (the first frames of a mis-calibrated rig): the inliers and the
+                # motion again with them, then the frame's offset estimate again from those inliers
+                used = self.offset.applied
+                rows = idx[self._refine(est.T_ref_cur, idx, 0).inliers]
+                if len(rows) < 6:
+                    return None
+                final = self._refine(est.T_ref_cur, rows, p.refine_iterations)
         inl = np.zeros(len(tr), bool)
         inl[rows[final.inliers]] = True
         return final.T_ref_cur, self._motion_covariance(final), inl
