@@ -188,10 +188,20 @@
       relinearize_threshold: 0.01
       # Smart factor of a landmark seen by the pose leaving the window: 'marginalize' (marginalised with the pose, its information kept; the track restarts from its next observation) or 'drop' (Kimera-VIO: rebuilt without that observation, which is lost)
       leaving_observations: marginalize
+      # Vision factors: 'landmarks' (a GenericStereoFactor3D per observation on an explicit landmark, full (u_left, u_right, v) covariance, LandmarkStereoBackend) or 'smart' (SmartStereoProjectionPoseFactor per track, isotropic noise, SmartStereoBackend)
+      factors: landmarks
+      # 'landmarks': noise of a feature's position along its track, on u and v (pixels); range [0.001, 100.0]
+      track_sigma_px: 0.15
+      # 'landmarks': noise of a stereo match's disparity u_left - u_right (pixels); u_left and u_right share the track noise, so they are correlated; range [0.001, 100.0]
+      disparity_sigma_px: 0.05
+      # 'landmarks': Huber threshold on an observation's whitened residual (sigmas; 0 = Gaussian); range [0.0, 100.0]
+      observation_huber_k: 1.345
+      # 'landmarks': a landmark's observations are used while its disparity stays within this factor of its first one (dimensionless); the feature's patch grows or shrinks with it and its alignment error with it (measured on synthetic streets: 0.15 px below 1.1, 0.5-0.65 px at 1.2-1.5); range [1.0, 100.0]
+      max_track_scale_change: 1.25
       # Stereo measurement noise, isotropic on (u_left, u_right, v) (pixels); range [0.01, 100.0]
       pixel_sigma_px: 1.0
       # Observations inside the window a landmark needs before its factor enters the graph (keyframes); range [2, 200] step 1
-      min_track_observations: 3
+      min_track_observations: 2
       # Smart factor linearisation: HESSIAN or JACOBIAN_SVD (GTSAM's IMPLICIT_SCHUR and JACOBIAN_Q are refused: the stereo smart factor does not implement them)
       linearization_mode: HESSIAN
       # Degenerate, outlier or far landmarks: ZERO_ON_DEGENERACY (they add nothing), IGNORE_DEGENERACY or HANDLE_INFINITY (GTSAM throws on them: each throw is a counted failure and the landmark is dropped)

@@ -89,7 +89,7 @@ def test_params_defaults_ranges_and_units():
     assert p.window_keyframes == 25 and p.smoother == 'incremental'
     units = re.compile(r'\((?:[^()]*\b(?:pixels|rad|metres|keyframes|count|dimensionless|sigmas|'
                        r'tangent units|on/off)\b[^()]*)\)|BatchFixedLagSmoother|HESSIAN|ZERO_ON_DEGENERACY|'
-                       r"'frontend'|'marginalize'")
+                       r"'frontend'|'marginalize'|'landmarks'")
     for name, (field, ps) in specs_of(BackendParams).items():
         assert units.search(ps.description), f'{name}: no unit in {ps.description!r}'
         if isinstance(field.default, (int, float)) and not isinstance(field.default, bool):

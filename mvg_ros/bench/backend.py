@@ -104,6 +104,7 @@ def make_track_sequence(
     step_m: float = 1.0,
     depth_range_m: tuple[float, float] = (3.0, 40.0),
     pixel_sigma_px: float = 0.0,
+    disparity_sigma_px: float | None = None,
     outlier_fraction: float = 0.0,
     outlier_px: tuple[float, float] = (10.0, 40.0),
     frontend_rotation_sigma_rad: float = 0.0,
@@ -118,7 +119,10 @@ def make_track_sequence(
     Each keyframe keeps the tracks still in view (each lost with probability ``track_loss``) and
     spawns new landmarks in its own view (uniform pixel, depth uniform in ``depth_range_m``) up to
     ``landmarks_per_keyframe``. Observations are exact projections plus ``pixel_sigma_px`` Gaussian
-    noise on u_left, u_right and v; ``outlier_fraction`` of the spawned tracks get gross errors
+    noise on u_left, u_right and v, each independent; with ``disparity_sigma_px`` the noise is that of
+    a tracked feature instead: ``pixel_sigma_px`` on u_left and v, and u_right follows u_left with
+    ``disparity_sigma_px`` of its own (u_left and u_right correlated); ``outlier_fraction`` of the
+    spawned tracks get gross errors
     (each coordinate of every observation off by a uniform ``outlier_px`` magnitude, random sign).
     The frontend chains ``T_prev_curr = T_true @ Exp(xi)``, ``xi ~ N(0, diag(sr^2 I, st^2 I))``, and
     reports that covariance (floored at 1e-4 rad and 1e-3 m). At the indices in ``resets`` the
@@ -171,7 +175,10 @@ def make_track_sequence(
             next_id += 1
         P = np.array([points[i] for i in active]).reshape(-1, 3)
         z_all, _ = _project(rig, T_cam, P)
-        z_all = z_all + rng.normal(0.0, 1.0, z_all.shape) * pixel_sigma_px
+        noise = rng.normal(0.0, 1.0, z_all.shape) * pixel_sigma_px
+        if disparity_sigma_px is not None:  # u_right = the noisy u_left minus a noisy disparity
+            noise[:, 1] = noise[:, 0] + rng.normal(0.0, disparity_sigma_px, len(z_all))
+        z_all = z_all + noise
         for j, lid in enumerate(active):
             if lid in outliers:
                 mag = rng.uniform(*outlier_px, size=3) * rng.choice([-1.0, 1.0], size=3)

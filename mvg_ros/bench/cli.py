@@ -15,6 +15,8 @@ BENCHES = {
     'stereo': 'disparity node (real messages and sync) against raw OpenCV on the same frames',
     'batch': 'the same small corpus through mvg-ros batch on 1 and on 2 Dask workers (speed-up)',
     'backend': 'smart-stereo fixed-lag backend update per keyframe against plain LM on the same window',
+    'drift': 'a kilometre of KITTI-size synthetic street with exact truth through the odometry node: '
+    'KITTI drift of odom and odom_optimized over 100-800 m (--rig-error DEG: a yawed right camera too)',
     'graph': 'KITTI-size frames through stereo_node (with clouds), odometry and backend: per-stage cost, '
     'transport floors, realtime_factor',
     'view': 'Foxglove WebSocket forwarding (MB/s) to a real client against a plain bytes copy',

@@ -1,6 +1,15 @@
-"""GTSAM smart-stereo fixed-lag smoother over the frontend's keyframes (pure: GTSAM + numpy).
+"""GTSAM fixed-lag smoothers over the frontend's keyframes (pure: GTSAM + numpy).
 
-The graph (keys ``X(i)`` of :mod:`gtsam.symbol_shorthand`, ``i`` the backend's own keyframe index,
+Two backends share the window, the between factors, the priors and the results
+(``BackendParams.factors``; :func:`make_backend`): :class:`LandmarkStereoBackend` (the default:
+explicit landmarks, one ``GenericStereoFactor3D`` per observation with the correlated
+``(u_left, u_right, v)`` covariance of a tracked feature; see its docstring) and
+:class:`SmartStereoBackend`, described here. Over the sample bags, synthetic runs and the KITTI
+excerpt the landmark backend's ``odom_optimized`` averaged 0.93 x the frontend's ATE and 0.89 x its
+drift, the smart one 1.01 x and 1.02 x (the README's table).
+
+The smart backend's graph (keys ``X(i)`` of :mod:`gtsam.symbol_shorthand`, ``i`` the backend's own
+keyframe index,
 which is also the smoother timestamp, so the window is counted in keyframes, not seconds):
 
 - one ``gtsam_unstable.SmartStereoProjectionPoseFactor`` per landmark track (the landmark is
@@ -61,14 +70,17 @@ import gtsam
 import gtsam_unstable
 import numpy as np
 import numpy.typing as npt
-from gtsam.symbol_shorthand import X
+from gtsam.symbol_shorthand import L, X
 
 from mvg_ros.core.params import spec
 from mvg_ros.core.tracks import OBSERVATION_DTYPE, Keyframe, StereoRig
 from mvg_ros.errors import CalibrationError, MvgError, ParameterError
 
 __all__ = [
+    'FACTORS',
     'SMOOTHERS',
+    'LandmarkStereoBackend',
+    'make_backend',
     'LINEARIZATION_MODES',
     'DEGENERACY_MODES',
     'BETWEEN_NOISE_SOURCES',
@@ -83,6 +95,7 @@ __all__ = [
 FloatArray = npt.NDArray[np.float64]
 
 SMOOTHERS = ('incremental', 'batch')
+FACTORS = ('landmarks', 'smart')
 #: GTSAM's linearisation modes; the stereo smart factor implements HESSIAN and JACOBIAN_SVD only
 LINEARIZATION_MODES = ('HESSIAN', 'IMPLICIT_SCHUR', 'JACOBIAN_Q', 'JACOBIAN_SVD')
 _STEREO_LINEARIZATION = ('HESSIAN', 'JACOBIAN_SVD')
@@ -117,11 +130,31 @@ class BackendParams:
         'marginalize', "Smart factor of a landmark seen by the pose leaving the window: 'marginalize' "
         '(marginalised with the pose, its information kept; the track restarts from its next '
         "observation) or 'drop' (Kimera-VIO: rebuilt without that observation, which is lost)")
+    # --- which factors
+    factors: str = spec(
+        'landmarks', "Vision factors: 'landmarks' (a GenericStereoFactor3D per observation on an explicit "
+        "landmark, full (u_left, u_right, v) covariance, LandmarkStereoBackend) or 'smart' "
+        '(SmartStereoProjectionPoseFactor per track, isotropic noise, SmartStereoBackend)')
+    # --- explicit landmarks
+    track_sigma_px: float = spec(
+        0.15, "'landmarks': noise of a feature's position along its track, on u and v (pixels)",
+        low=0.001, high=100.0)
+    disparity_sigma_px: float = spec(
+        0.05, "'landmarks': noise of a stereo match's disparity u_left - u_right (pixels); u_left and "
+        'u_right share the track noise, so they are correlated', low=0.001, high=100.0)
+    observation_huber_k: float = spec(
+        1.345, "'landmarks': Huber threshold on an observation's whitened residual (sigmas; 0 = Gaussian)",
+        low=0.0, high=100.0)
+    max_track_scale_change: float = spec(
+        1.25, "'landmarks': a landmark's observations are used while its disparity stays within this "
+        "factor of its first one (dimensionless); the feature's patch grows or shrinks with it and its "
+        'alignment error with it (measured on synthetic streets: 0.15 px below 1.1, 0.5-0.65 px at 1.2-1.5)',
+        low=1.0, high=100.0)
     # --- smart stereo factors
     pixel_sigma_px: float = spec(
         1.0, 'Stereo measurement noise, isotropic on (u_left, u_right, v) (pixels)', low=0.01, high=100.0)
     min_track_observations: int = spec(
-        3, 'Observations inside the window a landmark needs before its factor enters the graph '
+        2, 'Observations inside the window a landmark needs before its factor enters the graph '
         '(keyframes)', low=2, high=200, step=1)
     linearization_mode: str = spec(
         'HESSIAN', 'Smart factor linearisation: HESSIAN or JACOBIAN_SVD (GTSAM\'s IMPLICIT_SCHUR and '
@@ -210,7 +243,7 @@ class BackendParams:
 
 
 _SPECS = {f.name: (f, f.metadata['spec']) for f in dataclasses.fields(BackendParams)}
-_CHOICES = {'smoother': SMOOTHERS, 'linearization_mode': LINEARIZATION_MODES,
+_CHOICES = {'factors': FACTORS, 'smoother': SMOOTHERS, 'linearization_mode': LINEARIZATION_MODES,
             'degeneracy_mode': DEGENERACY_MODES, 'between_noise': BETWEEN_NOISE_SOURCES,
             'leaving_observations': LEAVING}
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(BackendParams)}
@@ -733,6 +766,190 @@ class SmartStereoBackend:
         self._record_indices(graph, added)
         self._iterate()
         self._read_estimates()
+
+
+@dataclasses.dataclass
+class _Landmark:
+    """A landmark variable ``L(key)``: the last pose index that saw it, its first disparity (px)."""
+
+    key: int
+    last: int
+    first_disparity_px: float
+
+
+@dataclasses.dataclass
+class _Pending:
+    """Observations of a landmark not yet in the graph (fewer than ``min_track_observations``)."""
+
+    first_disparity_px: float
+    observations: list[tuple[int, Any]]  # (pose index, gtsam.StereoPoint2)
+
+
+class LandmarkStereoBackend(SmartStereoBackend):
+    """Windowed bundle adjustment of keyframe poses and explicit landmarks (``factors: landmarks``).
+
+    Every stereo observation is a ``gtsam.GenericStereoFactor3D`` between its keyframe pose and a
+    landmark variable ``L(k)``, with the full covariance of ``(u_left, u_right, v)``: the track
+    noise ``track_sigma_px`` moves u_left and u_right together, the stereo match adds
+    ``disparity_sigma_px`` to u_right only (measured on the frontend's synthetic tracks: u_left and
+    u_right correlated 0.95-0.99, the disparity 3-4 x better than the position), under a Huber kernel.
+    A smart factor must use an isotropic noise, which weights the disparity (the scale) far too little.
+    A landmark enters the graph with its ``min_track_observations``-th observation inside the window,
+    at the stereo point of that observation; an observation whose disparity left
+    ``max_track_scale_change`` of the landmark's first one is not used. Each landmark's smoother
+    timestamp is the index of the last pose that saw it, so it is marginalised with that pose; one
+    seen again after that starts as a new landmark. The frontend's motion between keyframes enters
+    as the same between factor as in :class:`SmartStereoBackend` (rig checks, smoother, priors,
+    covariance and the result are shared with it). A failed update starts a new segment at the
+    keyframe's initial guess (counted in ``failures``).
+    """
+
+    def __init__(self, rig: StereoRig, params: BackendParams | None = None) -> None:
+        super().__init__(rig, params)
+        p = self.params
+        su, sd = p.track_sigma_px, p.disparity_sigma_px
+        # (uL, uR, v) px^2: u_right = u_left - disparity
+        cov = np.array([[su**2, su**2, 0.0], [su**2, su**2 + sd**2, 0.0], [0.0, 0.0, su**2]])
+        gauss = gtsam.noiseModel.Gaussian.Covariance(cov)
+        self._observation_noise = (
+            gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(p.observation_huber_k),
+                                           gauss)
+            if p.observation_huber_k > 0 else gauss
+        )
+        self._max_log_scale = math.log(p.max_track_scale_change)
+
+    def reset(self) -> None:
+        """Forget everything (window, landmarks, history); the next keyframe starts a new run."""
+        super().reset()
+        self._landmarks: dict[int, _Landmark] = {}
+        self._pending: dict[int, _Pending] = {}
+        self._next_key = 0
+
+    def window_graph(self) -> tuple[Any, Any]:
+        """The smoother's own graph and estimate (landmarks are variables: nothing to rebuild)."""
+        return self._smoother.getFactors(), self._smoother.calculateEstimate()
+
+    def add_keyframe(self, kf: Keyframe) -> BackendResult:
+        """Add one keyframe, optimise the window; the keyframe's optimised pose and counts (BackendResult)."""
+        t0 = time.perf_counter()
+        T_front = self._check_keyframe(kf)
+        n = self._next_index
+        self._next_index += 1
+        failures_before = self.failures
+        new_segment = not self._window or kf.reset or kf.T_prev_curr is None
+        if new_segment:
+            self._landmarks.clear()
+            self._pending.clear()
+        graph = gtsam.NonlinearFactorGraph()
+        initial = self._link(kf, n, T_front, new_segment)
+        assert self._anchor is not None
+        graph.add(self._anchor[1] if new_segment else self._betweens[n])
+        self._window.append(_Pose(n, kf.keyframe_id, int(kf.stamp_ns), T_front))
+        self._estimates[n] = initial
+        self._history[n] = PoseEstimate(kf.keyframe_id, int(kf.stamp_ns), initial.matrix())
+        values = gtsam.Values()
+        values.insert(X(n), initial)
+        stamps = {X(n): float(n)}
+        lo = n - (self.params.window_keyframes - 1)  # oldest pose index that survives this update
+        leaving = [p for p in self._window if p.index < lo]
+        invalid = self._observe(n, lo, kf.observations, initial, graph, values, stamps)
+        for p in leaving:
+            self._betweens.pop(p.index, None)
+        t_build = time.perf_counter()
+        try:
+            self._smoother.update(graph, values, stamps)
+            self._iterate()
+            self._drop_left(leaving)
+            self._read_estimates()
+        except (RuntimeError, ValueError, IndexError):  # GTSAM's C++ exceptions, translated
+            self.failures += 1
+            self._landmarks.clear()
+            self._pending.clear()
+            self._start_segment(n, initial)
+            new_segment = True
+        for lid in [lid for lid, lm in self._landmarks.items() if lm.last < lo]:
+            del self._landmarks[lid]  # marginalised with the last pose that saw it
+        cov = self._covariance(n)
+        t_end = time.perf_counter()
+        return BackendResult(
+            keyframe_id=kf.keyframe_id,
+            stamp_ns=int(kf.stamp_ns),
+            T_odom_base=self._history[n].T_odom_base,
+            covariance=cov,
+            update_ms=(t_end - t0) * 1e3,
+            build_ms=(t_build - t0) * 1e3,
+            optimize_ms=(t_end - t_build) * 1e3,
+            landmarks=len(self._landmarks),
+            factors=int(self._smoother.getFactors().nrFactors()),
+            window_size=len(self._window),
+            failures=self.failures,
+            failed=self.failures > failures_before,
+            recovered=False,
+            new_segment=new_segment,
+            dropped_landmarks=0,
+            invalid_observations=invalid,
+        )
+
+    def _observe(
+        self, n: int, lo: int, obs: np.ndarray, pose: gtsam.Pose3, graph: Any, values: Any,
+        stamps: dict[int, float],
+    ) -> int:
+        """Stereo factors of keyframe n's observations (new landmarks into values); the rows refused."""
+        invalid = 0
+        seen: set[int] = set()
+        camera = gtsam.StereoCamera(pose.compose(self._body_P_cam), self._K)
+        order = np.argsort(obs['landmark_id'], kind='stable')
+        for row in obs[order]:
+            lid = int(row['landmark_id'])
+            uL, uR, v = float(row['u_left_px']), float(row['u_right_px']), float(row['v_px'])
+            if lid in seen or not (math.isfinite(uL) and math.isfinite(v)) or math.isinf(uR):
+                invalid += 1  # duplicate row or non-finite pixels (u_right NaN = no stereo match: unused)
+                continue
+            seen.add(lid)
+            disparity = uL - uR
+            if not disparity > 0:
+                continue
+            measured = gtsam.StereoPoint2(uL, uR, v)
+            lm = self._landmarks.get(lid)
+            if lm is not None and lm.last >= lo:
+                if abs(math.log(disparity / lm.first_disparity_px)) <= self._max_log_scale:
+                    graph.add(self._stereo_factor(measured, n, lm.key))
+                    lm.last = n
+                    stamps[L(lm.key)] = float(n)
+                continue
+            pend = self._pending.get(lid)
+            if pend is None:
+                pend = self._pending[lid] = _Pending(disparity, [])
+            elif abs(math.log(disparity / pend.first_disparity_px)) > self._max_log_scale:
+                continue
+            pend.observations = [o for o in pend.observations if o[0] >= lo] + [(n, measured)]
+            if len(pend.observations) < self.params.min_track_observations:
+                continue
+            try:
+                point = camera.backproject(measured)
+            except RuntimeError:
+                continue
+            key = self._next_key
+            self._next_key += 1
+            values.insert(L(key), point)
+            stamps[L(key)] = float(n)
+            for i, m in pend.observations:
+                graph.add(self._stereo_factor(m, i, key))
+            self._landmarks[lid] = _Landmark(key, n, pend.first_disparity_px)
+            del self._pending[lid]
+        for lid in [lid for lid, pend in self._pending.items() if pend.observations[-1][0] < lo]:
+            del self._pending[lid]
+        return invalid
+
+    def _stereo_factor(self, measured: Any, pose_index: int, key: int) -> Any:
+        return gtsam.GenericStereoFactor3D(measured, self._observation_noise, X(pose_index), L(key), self._K,
+                                           self._body_P_cam)
+
+
+def make_backend(rig: StereoRig, params: BackendParams | None = None) -> SmartStereoBackend:
+    """The backend ``params.factors`` names: :class:`LandmarkStereoBackend` or :class:`SmartStereoBackend`."""
+    p = params if params is not None else BackendParams()
+    return LandmarkStereoBackend(rig, p) if p.factors == 'landmarks' else SmartStereoBackend(rig, p)
 
 
 def _positive_definite(c: FloatArray) -> bool:

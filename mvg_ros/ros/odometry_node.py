@@ -17,7 +17,8 @@ Publishes (in the node's namespace, ``/stereo`` under ``mvg-ros run``):
   (geometry_msgs/PoseArray, frontend poses of the keyframes);
 - ``features/image`` (sensor_msgs/Image bgr8, only while subscribed): the left image with the
   tracks (green: motion inliers, red: not used, yellow: new), the state and the counts;
-- with ``backend: gtsam``: ``odom_optimized`` (nav_msgs/Odometry at the frame rate: the latest
+- with ``backend: gtsam`` (``gtsam.factors``: explicit landmarks or smart factors, see
+  :mod:`mvg_ros.core.backend`): ``odom_optimized`` (nav_msgs/Odometry at the frame rate: the latest
   keyframe's optimised pose composed with the frontend's motion since; covariance from the
   smoother's marginals plus the frontend's since) and ``path_optimized`` (nav_msgs/Path of the
   optimised keyframe poses in the window and before);
@@ -55,7 +56,7 @@ from geometry_msgs.msg import Pose, PoseArray, PoseStamped, PoseWithCovarianceSt
 from nav_msgs.msg import Odometry, Path
 from sensor_msgs.msg import Image
 
-from mvg_ros.core.backend import BackendParams, SmartStereoBackend
+from mvg_ros.core.backend import BackendParams, SmartStereoBackend, make_backend
 from mvg_ros.core.epipolar import RigCheck
 from mvg_ros.core.features import FeatureParams
 from mvg_ros.core.lie import exp_so3, inv_pose, make_pose
@@ -199,7 +200,7 @@ def _backend_worker(
     rig: StereoRig, params: BackendParams, conn: multiprocessing.connection.Connection
 ) -> None:
     """Child process of ``backend_async``: keyframes in, (result, window poses) out, until None."""
-    backend = SmartStereoBackend(rig, params)
+    backend = make_backend(rig, params)
     while True:
         item = conn.recv()
         if item is None:
@@ -230,7 +231,7 @@ class _Backend:
             child.close()
             self._conn = parent
         else:
-            self.inline = SmartStereoBackend(rig, params)
+            self.inline = make_backend(rig, params)
 
     @property
     def pid(self) -> int | None:
