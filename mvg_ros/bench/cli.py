@@ -14,6 +14,8 @@ BENCHES = {
     'synth': 'rendering one synthetic stereo frame with ground truth',
     'stereo': 'disparity node (real messages and sync) against raw OpenCV on the same frames',
     'batch': 'the same small corpus through mvg-ros batch on 1 and on 2 Dask workers (speed-up)',
+    'accuracy': 'bags with truth through the odometry node: ATE, drift and rotational drift of odom and '
+    'odom_optimized, their ratios and means',
     'backend': 'smart-stereo fixed-lag backend update per keyframe against plain LM on the same window',
     'drift': 'a kilometre of KITTI-size synthetic street with exact truth through the odometry node: '
     'KITTI drift of odom and odom_optimized over 100-800 m (--rig-error DEG: a yawed right camera too)',
