@@ -1,9 +1,11 @@
-"""`mvg-ros bench backend`: update time per keyframe of the smart-stereo fixed-lag backend.
+"""`mvg-ros bench backend`: update time per keyframe of the fixed-lag backend (``--factors``).
 
 A synthetic sequence (:func:`make_track_sequence`: points in front of an ideal stereo rig, a
-gently curving 1 m-per-keyframe drive, ~150 tracked landmarks per keyframe, 0.5 px pixel noise,
-5 % outlier tracks, a frontend chaining relative motions with 0.001 rad and 0.01 m noise per
-keyframe) runs through :class:`SmartStereoBackend` at each window size. One line per window,
+gently curving 1 m-per-keyframe drive, ~150 tracked landmarks per keyframe, ``--noise`` (tracked:
+0.15 px on u and v, 0.05 px on the disparity; independent: 0.5 px on each coordinate), 5 % outlier
+tracks, a frontend chaining relative motions with 0.001 rad and 0.01 m noise per
+keyframe) runs through the backend ``--factors`` names (:func:`mvg_ros.core.backend.make_backend`:
+``landmarks``, the default, or ``smart``) at each window size. One line per window,
 ending in ``window=<n> median_ms=<float> p95_ms=<float>`` (over the keyframes after the window
 first fills), with the Python share (bookkeeping + factor construction, ``build_ms``) and the
 GTSAM share (``optimize_ms``) beside it, and the ATE (SE(3)-aligned RMSE) of the backend's
@@ -30,7 +32,7 @@ import gtsam
 import numpy as np
 import numpy.typing as npt
 
-from mvg_ros.core.backend import BackendParams, SmartStereoBackend
+from mvg_ros.core.backend import BackendParams, SmartStereoBackend, make_backend
 from mvg_ros.core.camera import R_BODY_OPTICAL
 from mvg_ros.core.metrics import ate
 from mvg_ros.core.tracks import OBSERVATION_DTYPE, Keyframe, StereoRig
@@ -209,24 +211,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--landmarks', type=int, default=150,
                         help='landmarks tracked per keyframe (default %(default)s)')
     parser.add_argument('--windows', default='10,25', help='window sizes in keyframes (default %(default)s)')
+    parser.add_argument('--factors', default='landmarks',
+                        help='landmarks or smart (default %(default)s)')
     parser.add_argument('--smoother', default='incremental',
                         help='incremental or batch (default %(default)s)')
     parser.add_argument('--leaving', default='marginalize',
                         help="leaving_observations: marginalize or drop (default %(default)s)")
     parser.add_argument('--pixel-sigma', type=float, default=1.0,
                         help='pixel_sigma_px of the smart factors (default %(default)s; the data has 0.5 px)')
+    parser.add_argument('--noise', default='tracked', choices=('tracked', 'independent'),
+                        help="observation noise: 'tracked' (0.15 px on u and v, u_right following u_left "
+                        "with 0.05 px of disparity noise: the frontend's tracks) or 'independent' (0.5 px "
+                        'on each of u_left, u_right, v); default %(default)s')
     parser.add_argument('--baseline-every', type=int, default=10,
                         help='time the plain LM baseline at every N-th keyframe (default %(default)s)')
     parser.add_argument('--seed', type=int, default=0, help='sequence seed (default %(default)s)')
 
 
-def _lm_baseline_ms(backend: SmartStereoBackend) -> float:
+def _lm_baseline_ms(backend: SmartStereoBackend) -> float:  # or its LandmarkStereoBackend subclass
     """Time of one plain LevenbergMarquardtOptimizer over the backend's current window (see module doc)."""
     t0 = time.perf_counter()
     graph, values = backend.window_graph()
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
     for key in result.keys():
-        result.atPose3(key).matrix()
+        if gtsam.Symbol(key).chr() == ord('x'):  # the poses (landmarks are read as points)
+            result.atPose3(key).matrix()
     return (time.perf_counter() - t0) * 1e3
 
 
@@ -235,14 +244,16 @@ def run(args: argparse.Namespace) -> int:
     windows = [int(w) for w in str(args.windows).split(',') if w.strip()]
     if args.keyframes < 3 or not windows or args.baseline_every < 1:
         raise ParameterError('need --keyframes >= 3, at least one window and --baseline-every >= 1')
-    seq = make_track_sequence(args.keyframes, args.landmarks, pixel_sigma_px=0.5, outlier_fraction=0.05,
+    tracked = args.noise == 'tracked'
+    noise = dict(pixel_sigma_px=0.15, disparity_sigma_px=0.05) if tracked else dict(pixel_sigma_px=0.5)
+    seq = make_track_sequence(args.keyframes, args.landmarks, outlier_fraction=0.05,
                               frontend_rotation_sigma_rad=0.001, frontend_translation_sigma_m=0.01,
-                              seed=args.seed)
+                              seed=args.seed, **noise)
     ate_front = ate(seq.T_gt, seq.T_frontend)[0].rmse
     for w in windows:
-        params = BackendParams(window_keyframes=w, smoother=args.smoother, leaving_observations=args.leaving,
-                               pixel_sigma_px=args.pixel_sigma)
-        backend = SmartStereoBackend(seq.rig, params)
+        params = BackendParams(factors=args.factors, window_keyframes=w, smoother=args.smoother,
+                               leaving_observations=args.leaving, pixel_sigma_px=args.pixel_sigma)
+        backend = make_backend(seq.rig, params)
         total, build, opt, lm, landmarks, factors = [], [], [], [], [], []
         for k, kf in enumerate(seq.keyframes):
             res = backend.add_keyframe(kf)
@@ -262,7 +273,8 @@ def run(args: argparse.Namespace) -> int:
         lm_med = statistics.median(lm) if lm else float('nan')
         ate_back = ate(seq.T_gt, np.array([p.T_odom_base for p in backend.trajectory()]))[0].rmse
         print(
-            f'backend {args.smoother} window {w}: {med:.1f} ms per keyframe (median of {len(total)}), '
+            f'backend {args.factors} {args.smoother} window {w}: {med:.1f} ms per keyframe '
+            f'(median of {len(total)}), '
             f'python {statistics.median(build):.1f} ms + gtsam {statistics.median(opt):.1f} ms, '
             f'{statistics.median(landmarks):.0f} landmarks {statistics.median(factors):.0f} factors, '
             f'plain LM on the same window {lm_med:.1f} ms; ATE {ate_back:.4f} m, frontend {ate_front:.4f} m '
