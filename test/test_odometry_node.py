@@ -444,13 +444,14 @@ NON_DEFAULT = {
         detector='orb', max_features=400, grid_cols=8, grid_rows=6, min_distance_px=8, gftt_quality=0.01,
         fast_threshold=20, border_px=10, klt_window_px=15, klt_levels=2, klt_iterations=20,
         klt_epsilon_px=0.02, fb_max_px=0.8, stereo_levels=4, stereo_levels_guided=2, stereo_max_dy_px=1.5,
-        lr_max_px=0.7, min_disparity_px=1.0, max_disparity_px=200.0,
+        lr_max_px=0.7, min_disparity_px=1.0, max_disparity_px=200.0, keyframe_alignment=False,
+        alignment_iterations=5, alignment_min_zncc=0.7, alignment_max_shift_px=3.0,
     ),
     OdometryParams: dict(
         min_depth_m=0.2, pnp_threshold_px=3.0, pnp_iterations=300, refine_huber_px=1.5, refine_inlier_px=3.0,
         refine_iterations=8, essential_method='ransac', essential_threshold_px=0.75,
         essential_min_parallax_px=2.0, max_essential_pnp_deg=2.0, estimate_disparity_offset=False,
-        disparity_offset_prior_px=0.3, disparity_offset_frame_sigma_px=0.2,
+        disparity_offset_model='yaw', disparity_offset_prior_px=0.3, disparity_offset_frame_sigma_px=0.2,
         disparity_offset_min_sigma_px=0.05, disparity_offset_limit_px=2.0,
         disparity_offset_dead_zone_px=0.2, disparity_offset_min_forward=0.5, max_motion_sigma_m=0.01,
         max_motion_sigma_ratio=0.05, min_inliers_ok=50,
@@ -466,8 +467,10 @@ NON_DEFAULT = {
         rig_max_negative_disparity_share=0.1, rig_max_disparity_offset_px=1.5,
     ),
     BackendParams: dict(
-        window_keyframes=10, smoother='batch', extra_iterations=1, relinearize_threshold=0.05,
-        leaving_observations='drop', pixel_sigma_px=0.5, min_track_observations=4,
+        factors='smart', track_sigma_px=0.3, disparity_sigma_px=0.1, observation_huber_k=2.0,
+        max_track_scale_change=1.5, window_keyframes=10, smoother='batch', extra_iterations=1,
+        relinearize_threshold=0.05,
+        leaving_observations='drop', pixel_sigma_px=0.5, min_track_observations=3,
         linearization_mode='JACOBIAN_SVD', degeneracy_mode='HANDLE_INFINITY',
         landmark_distance_threshold_m=50.0, dynamic_outlier_threshold_px=10.0, retriangulation_threshold=0.01,
         rank_tolerance=0.5, between_noise='fixed', between_covariance_scale=2.0,
@@ -823,7 +826,7 @@ class LiveRun(NamedTuple):
     frames: list  # per process() call: (stamp_ns, wall ms, made a keyframe, pending after, backend_updates)
     last_processing_ms: list  # the node's own figure after each frame
     pid: int | None  # the backend's child process (None inline)
-    updates_in_this_process: int  # SmartStereoBackend.add_keyframe calls made by this process
+    updates_in_this_process: int  # LandmarkStereoBackend.add_keyframe calls made by this process
     values: dict  # the node's diagnostic key/values at the end
     conditions: dict  # condition -> (level, message) at the end
 
@@ -851,13 +854,13 @@ def drive_live(context, sets, overrides, monkeypatch, period_s=0.05, after_frame
     import mvg_ros.core.backend as core_backend
 
     calls = []
-    original = core_backend.SmartStereoBackend.add_keyframe
+    original = core_backend.LandmarkStereoBackend.add_keyframe  # the default backend
 
     def counted(self, kf):  # counts updates made in *this* process (a spawned child has the original)
         calls.append(kf.keyframe_id)
         return original(self, kf)
 
-    monkeypatch.setattr(core_backend.SmartStereoBackend, 'add_keyframe', counted)
+    monkeypatch.setattr(core_backend.LandmarkStereoBackend, 'add_keyframe', counted)
     node = StereoOdometryNode(context=context, namespace='/stereo', parameter_overrides=overrides)
     feeder = rclpy.create_node('feeder', context=context)
     sink = rclpy.create_node('sink', context=context)
