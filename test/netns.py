@@ -99,7 +99,15 @@ def popen_in_netns(cmd: Sequence[str], **kwargs) -> subprocess.Popen:
     """
     require_netns()
     kwargs.setdefault('env', child_env())
+    kwargs.setdefault('preexec_fn', _default_signals)
     return subprocess.Popen(netns_command(cmd), **kwargs)
+
+
+def _default_signals() -> None:
+    """In the child before exec: SIGINT back to its default action. A test run started in the
+    background of a non-interactive shell ignores SIGINT, children inherit that, and Python then
+    installs no KeyboardInterrupt handler: a SIGINT test would see the command run to its end."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def run_in_netns(cmd: Sequence[str], timeout: float = 60, **kwargs) -> subprocess.CompletedProcess:
