@@ -3,6 +3,8 @@
 import asyncio
 import json
 import socket
+import subprocess
+import sys
 import threading
 
 import numpy as np
@@ -200,7 +202,7 @@ def test_port_in_use_and_bad_input_are_one_line(tmp_path, capsys):
         ('8765', ('127.0.0.1', 8765)),
         ('0', ('127.0.0.1', 0)),
         ('localhost:9000', ('localhost', 9000)),
-        ('0.0.0.0:9001', ('0.0.0.0', 9001)),
+        ('127.0.0.2:9001', ('127.0.0.2', 9001)),
         ('[::1]:9002', ('::1', 9002)),
     ],
 )
@@ -212,6 +214,31 @@ def test_parse_address(text, expected):
 def test_parse_address_rejects(text):
     with pytest.raises(ParameterError, match='--foxglove'):
         parse_address(text)
+
+
+@pytest.mark.parametrize(('text', 'match'), [
+    ('0.0.0.0:9001', r'0.0.0.0 is not loopback .* --allow-remote'),
+    ('192.168.1.2:9001', r'192.168.1.2 is not loopback'),
+    ('999.1.1.1:9001', r"'999.1.1.1' is not an IP address"),
+    ('example.com:9001', r"'example.com' is not an IP address"),
+])
+def test_a_bind_that_is_not_loopback_needs_allow_remote(text, match):
+    with pytest.raises(ParameterError, match=match):
+        parse_address(text)
+    if 'not loopback' in match:
+        assert parse_address(text, allow_remote=True)[1] == 9001
+    else:  # not an address at all: refused either way
+        with pytest.raises(ParameterError, match='not an IP address'):
+            parse_address(text, allow_remote=True)
+
+
+@pytest.mark.parametrize('command', [['view', 'no_such_bag'], ['up', '--nodes', 'disparity']])
+def test_commands_refuse_a_wildcard_bind_in_one_line(command, tmp_path):
+    # refused before any socket or DDS participant exists
+    proc = subprocess.run([sys.executable, '-m', 'mvg_ros.cli', *command, '--foxglove', '0.0.0.0:0'],
+                          capture_output=True, text=True, timeout=60, check=False, cwd=tmp_path)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode != 0 and len(lines) == 1 and '--allow-remote' in lines[0], proc.stderr
 
 
 def test_non_loopback_bind_is_warned():

@@ -197,6 +197,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar='[HOST:]PORT',
         help='also serve the graph to Foxglove over a WebSocket (e.g. 8765 = 127.0.0.1:8765; mvg_ros/viz)',
     )
+    parser.add_argument(
+        '--allow-remote',
+        action='store_true',
+        help='let --foxglove listen on an address that is not loopback (the server has no authentication)',
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -220,7 +225,7 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, 'foxglove', None) is not None:
         from mvg_ros.viz.foxglove import parse_address
 
-        foxglove = parse_address(args.foxglove)
+        foxglove = parse_address(args.foxglove, allow_remote=args.allow_remote)
     default_to_loopback()
     keep_big_buffers()  # mvg_ros/ros/memory.py
     with stop_on_signals() as stop:

@@ -55,10 +55,14 @@ class ServerError(MvgError):
     """The Foxglove server cannot start (port in use, bad address) or a topic cannot be served."""
 
 
-def parse_address(text: str | int, default_host: str = DEFAULT_HOST) -> tuple[str, int]:
+def parse_address(
+    text: str | int, default_host: str = DEFAULT_HOST, allow_remote: bool = False, option: str = '--foxglove'
+) -> tuple[str, int]:
     """``'8765'`` -> ``('127.0.0.1', 8765)``; ``'HOST:PORT'``, ``'[::1]:PORT'``; port 0 = any free.
 
-    ParameterError naming the text if it is not of that form or the port is out of range.
+    HOST must be ``localhost`` or an IP address. One that is not loopback (``0.0.0.0`` = every
+    interface) is refused unless ``allow_remote``: the server has no authentication. ParameterError
+    naming ``option`` and the text otherwise, and when the port is out of range.
     """
     text = str(text).strip()
     host, sep, port_text = text.rpartition(':')
@@ -67,13 +71,26 @@ def parse_address(text: str | int, default_host: str = DEFAULT_HOST) -> tuple[st
     elif host.startswith('[') and host.endswith(']'):
         host = host[1:-1]
     elif not host or ':' in host:
-        raise ParameterError(f'--foxglove {text!r}: expected [HOST:]PORT (IPv6 as [ADDR]:PORT)')
+        raise ParameterError(f'{option} {text!r}: expected [HOST:]PORT (IPv6 as [ADDR]:PORT)')
     try:
         port = int(port_text)
     except ValueError:
-        raise ParameterError(f'--foxglove {text!r}: port {port_text!r} is not a number') from None
+        raise ParameterError(f'{option} {text!r}: port {port_text!r} is not a number') from None
     if not 0 <= port <= 65535:
-        raise ParameterError(f'--foxglove {text!r}: port {port} is outside 0..65535')
+        raise ParameterError(f'{option} {text!r}: port {port} is outside 0..65535')
+    if host != 'localhost':
+        try:
+            ipaddress.ip_address(host)
+        except ValueError:
+            raise ParameterError(
+                f'{option} {text!r}: {host!r} is not an IP address (give 127.0.0.1, ::1, or with '
+                '--allow-remote an address of this machine)'
+            ) from None
+    if not is_loopback(host) and not allow_remote:
+        raise ParameterError(
+            f'{option} {text!r}: {host} is not loopback and the server has no authentication; '
+            'give 127.0.0.1, or pass --allow-remote to serve other machines'
+        )
     return host, port
 
 

@@ -206,7 +206,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '--foxglove',
         default=str(DEFAULT_PORT),
         metavar='[HOST:]PORT',
-        help=f'WebSocket address (default {DEFAULT_HOST}:{DEFAULT_PORT}; a non-loopback host is warned)',
+        help=f'WebSocket address (default {DEFAULT_HOST}:{DEFAULT_PORT}; loopback unless --allow-remote)',
+    )
+    parser.add_argument(
+        '--allow-remote',
+        action='store_true',
+        help='let --foxglove listen on an address that is not loopback (the server has no authentication)',
     )
     parser.add_argument('--rate', type=float, default=1.0, help='playback rate factor (default 1.0)')
     parser.add_argument('--loop', action='store_true', help='start over at the end')
@@ -223,7 +228,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Serve the bags; 0 after Ctrl-C / SIGTERM or the end."""
-    host, port = parse_address(args.foxglove)
+    host, port = parse_address(args.foxglove, allow_remote=args.allow_remote)
     for bag in args.bags:  # a bad path is one line before any socket is opened
         bag_types([bag])
 
