@@ -1081,3 +1081,41 @@ def test_euroc_displacement_within_1_cm_of_the_ground_truth(tmp_path, capsys):
             )
             assert t['poses_matched'] == 95 and t['displacement_err_max_m'] <= 0.01
     print('\n'.join(figures))
+
+
+# ------------------------------------------------------------------------------ reset service, state topic
+def test_tracking_state_topic_is_latched_and_published_on_change(content_run):
+    # the content run stays OK throughout: one message, the first frame's state
+    assert [m.data for _, m in content_run.out['/stereo/tracking_state']] == ['OK']
+
+
+def test_reset_service_starts_again_at_the_origin(content, context):
+    from rclpy.executors import SingleThreadedExecutor
+    from std_srvs.srv import Trigger
+
+    sets = frame_sets(content[0], 6)
+    node = StereoOdometryNode(context=context, parameter_overrides=[Parameter('backend', value='none')])
+    client_node = rclpy.create_node('reset_client', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    executor.add_node(client_node)
+    try:
+        for s in sets[:4]:
+            assert node.process(tuple(s[t] for t in INPUTS))
+        moved = float(np.linalg.norm(node.vo.T_odom_base[:3, 3]))
+        client = client_node.create_client(Trigger, f'{node.get_fully_qualified_name()}/reset')
+        assert client.wait_for_service(timeout_sec=5.0)
+        future = client.call_async(Trigger.Request())
+        executor.spin_until_future_complete(future, timeout_sec=5.0)
+        response = future.result()
+        assert response is not None and response.success and 'origin' in response.message
+        assert node.diag.counters['reset_requests'] == 1
+        # the next pair is the new first frame: at the origin again, with no motion
+        assert node.process(tuple(sets[4][t] for t in INPUTS))
+        assert moved > 0.25 and np.allclose(node.vo.T_odom_base, np.eye(4), atol=1e-12)  # 0.3 m true
+        assert node.process(tuple(sets[5][t] for t in INPUTS))  # and tracking goes on from there
+        assert 0.05 < float(np.linalg.norm(node.vo.T_odom_base[:3, 3])) < 0.15  # one 0.1 m step
+    finally:
+        executor.shutdown()
+        client_node.destroy_node()
+        node.destroy_node()

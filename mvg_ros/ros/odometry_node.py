@@ -22,9 +22,15 @@ Publishes (in the node's namespace, ``/stereo`` under ``mvg-ros run``):
   keyframe's optimised pose composed with the frontend's motion since; covariance from the
   smoother's marginals plus the frontend's since) and ``path_optimized`` (nav_msgs/Path of the
   optimised keyframe poses in the window and before);
+- ``tracking_state`` (std_msgs/String, reliable and transient-local, depth 1: a late subscriber gets
+  the current one): ``OK``, ``FEW_FEATURES``, ``LOST`` or ``RECOVERING``, published when it changes;
 - ``/diagnostics``: state, features, tracked, inliers (PnP and essential), the E-vs-PnP angle,
   per-stage milliseconds, the disparity offset, the rig self-check and the backend's update
   time, landmark and factor counts and failures.
+
+Service ``~/reset`` (std_srvs/Trigger): the odometry starts again at the origin of ``odom`` with
+the next pair (tracks, motion model, paths and the backend forgotten; counted in
+``reset_requests``), as after a stamp that goes backwards.
 
 The backend runs inline (``backend_async: false``; deterministic: ``mvg-ros run`` replays give
 byte-identical ``odom_optimized``) or in a child process (``backend_async: true``, the
@@ -54,7 +60,10 @@ import cv2
 import numpy as np
 from geometry_msgs.msg import Pose, PoseArray, PoseStamped, PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry, Path
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
 
 from mvg_ros.core.backend import BackendParams, SmartStereoBackend, make_backend
 from mvg_ros.core.epipolar import RigCheck
@@ -347,6 +356,14 @@ class StereoOdometryNode(StereoNodeBase):
         self._opt_anchor: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         self._kf_frontend: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._last_stamp_ns: int | None = None  # of the last pair processed (repeated frames are skipped)
+        # the tracking state on its own topic, latched: published when it changes
+        latched = QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+        )
+        self.pub_state = self.create_publisher(String, 'tracking_state', latched)
+        self._published_state: str | None = None
+        self.reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
+        self.diag.counters['reset_requests'] = 0
         for key in (
             'keyframes',
             'resets',
@@ -398,12 +415,7 @@ class StereoOdometryNode(StereoNodeBase):
         if result.event:
             self.get_logger().warning(result.event, throttle_duration_sec=5.0)
             if 'reset to the origin' in result.event:
-                self._path.clear()
-                self._keyframe_poses.clear()
-                self._path_opt.clear()
-                self._opt_anchor = None
-                if self.backend is not None:
-                    self.backend.reset()
+                self._reset_outputs()
         stamp = convert.ns_to_stamp(frame.stamp_ns)
         self._publish_odometry(result, stamp)
         self._publish_essential(result, stamp, frame.frame_id)
@@ -417,8 +429,34 @@ class StereoOdometryNode(StereoNodeBase):
                     draw_features(frame.left_gray, result), 'bgr8', frame.stamp_ns, frame.frame_id
                 )
             )
+        self._publish_state(result)
         self._update_diagnostics(result)
         return True
+
+    def _reset_outputs(self) -> None:
+        """Paths, the optimised anchor and the backend start over (the frontend was reset to the origin)."""
+        self._path.clear()
+        self._keyframe_poses.clear()
+        self._path_opt.clear()
+        self._opt_anchor = None
+        if self.backend is not None:
+            self.backend.reset()
+
+    def _on_reset(self, request: Any, response: Any) -> Any:
+        """``~/reset`` (std_srvs/Trigger): the odometry starts again at the origin with the next pair."""
+        self.vo.reset()
+        self._reset_outputs()
+        self._last_stamp_ns = None
+        self.diag.count('reset_requests')
+        response.success = True
+        response.message = 'odometry reset: the next stereo pair starts again at the origin of odom'
+        self.get_logger().info(response.message)
+        return response
+
+    def _publish_state(self, result: FrameResult) -> None:
+        if result.state.value != self._published_state:
+            self.pub_state.publish(String(data=result.state.value))
+            self._published_state = result.state.value
 
     def _odometry_msg(self, T: np.ndarray, cov: np.ndarray, result: FrameResult, stamp: Any) -> Odometry:
         msg = Odometry()
