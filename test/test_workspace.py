@@ -37,7 +37,8 @@ def _check_launch(share: Path):
     """Every executable is a console script, every parameter file exists and is for that node."""
     scripts = _console_scripts()
     declared, nodes = describe(load(share / LAUNCH), {'mvg_ros': share})
-    assert {'namespace', 'use_sim_time', 'odometry'} <= set(declared)
+    assert {'namespace', 'use_sim_time', 'rectify', 'disparity', 'point_cloud', 'odometry', 'left_image',
+            'right_image', 'left_camera_info', 'right_camera_info', 'left_color_image'} <= set(declared)
     assert [n['executable'] for n in nodes] == list(NODES)
     for node in nodes:
         assert node['package'] == 'mvg_ros' and node['executable'] in scripts
@@ -49,7 +50,9 @@ def _check_launch(share: Path):
         assert (
             list(content) == [f'/**/{node["name"]}'] and 'ros__parameters' in content[f'/**/{node["name"]}']
         )
-        assert {'use_sim_time': 'false'} in node['parameters']
+        assert {'use_sim_time': 'false', 'rectify': 'false'} in node['parameters']
+        # by default the inputs keep their names (identity remaps)
+        assert all(a == b for a, b in node['remappings']), node['remappings']
     # the arguments change what starts
     _, nodes = describe(
         load(share / LAUNCH),
@@ -57,7 +60,7 @@ def _check_launch(share: Path):
         {'namespace': 'front', 'odometry': 'false', 'use_sim_time': 'true'},
     )
     assert [n['executable'] for n in nodes] == list(NODES[:2])
-    assert all(n['namespace'] == 'front' and {'use_sim_time': 'true'} in n['parameters'] for n in nodes)
+    assert all(n['namespace'] == 'front' and n['parameters'][1]['use_sim_time'] == 'true' for n in nodes)
     mine = share / 'my_disparity.yaml'
     _, nodes = describe(load(share / LAUNCH), {'mvg_ros': share}, {'disparity_params_file': str(mine)})
     assert nodes[0]['parameters'][0] == mine
@@ -66,6 +69,41 @@ def _check_launch(share: Path):
 
 def test_launch_file_in_the_source_tree():
     _check_launch(REPO)  # config/ and launch/ sit at the repo root as they do under share/mvg_ros
+
+
+ZED = {  # a ZED camera's rectified grey pair, as its wrapper publishes it
+    'left_image': '/zed/zed_node/left/image_rect_gray',
+    'right_image': '/zed/zed_node/right/image_rect_gray',
+    'left_camera_info': '/zed/zed_node/left/camera_info',
+    'right_camera_info': '/zed/zed_node/right/camera_info',
+}
+
+
+def test_launch_remaps_a_camera_driver_onto_every_node():
+    _, nodes = describe(load(REPO / LAUNCH), {'mvg_ros': REPO}, {**ZED, 'rectify': 'true'})
+    remaps = {n['executable']: dict(n['remappings']) for n in nodes}
+    for name in ('disparity_node', 'stereo_odometry_node'):
+        assert remaps[name] == {'left/image_rect': ZED['left_image'], 'right/image_rect': ZED['right_image'],
+                                'left/camera_info': ZED['left_camera_info'],
+                                'right/camera_info': ZED['right_camera_info']}
+    # the cloud's colours keep stereo_image_proc's name unless given; its calibration: the same camera_infos
+    assert remaps['point_cloud_node'] == {'left/image_rect_color': 'left/image_rect_color',
+                                          'left/camera_info': ZED['left_camera_info'],
+                                          'right/camera_info': ZED['right_camera_info']}
+    assert all(n['parameters'][1]['rectify'] == 'true' for n in nodes)
+    _, nodes = describe(load(REPO / LAUNCH), {'mvg_ros': REPO},
+                        {**ZED, 'left_color_image': '/zed/zed_node/left/image_rect_color'})
+    assert dict(nodes[1]['remappings'])['left/image_rect_color'] == '/zed/zed_node/left/image_rect_color'
+
+
+def test_odometry_launch_starts_the_odometry_node_alone():
+    odometry = Path('launch') / 'odometry.launch.py'
+    declared, nodes = describe(load(REPO / odometry), {'mvg_ros': REPO}, {**ZED, 'namespace': 'vo'})
+    assert [n['executable'] for n in nodes] == ['stereo_odometry_node']
+    assert nodes[0]['namespace'] == 'vo'
+    assert dict(nodes[0]['remappings'])['left/image_rect'] == ZED['left_image']
+    assert nodes[0]['parameters'][0] == REPO / 'config' / 'stereo_odometry_node.yaml'
+    assert 'odometry_params_file' in declared
 
 
 def test_launch_file_refuses_an_undeclared_argument_use(tmp_path):

@@ -8,12 +8,16 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
-def load(launch_file):
-    """generate_launch_description() of ``launch_file`` with the stand-in modules importable."""
+def load(launch_file, fresh=True):
+    """generate_launch_description() of ``launch_file`` with the stand-in modules importable.
+
+    ``fresh``: import the stand-in anew first (an included file is loaded with the modules in use).
+    """
     sys.path.insert(0, str(HERE))
     try:
-        for name in [m for m in sys.modules if m == 'launch' or m.startswith(('launch.', 'launch_ros'))]:
-            del sys.modules[name]
+        if fresh:
+            for name in [m for m in sys.modules if m == 'launch' or m.startswith(('launch.', 'launch_ros'))]:
+                del sys.modules[name]
         spec = importlib.util.spec_from_file_location('launch_file_under_test', launch_file)
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
@@ -27,7 +31,7 @@ def describe(description, share_dirs, launch_arguments=None):
 
     ``share_dirs``: package -> share directory (what FindPackageShare resolves to).
     """
-    from launch.actions import DeclareLaunchArgument
+    from launch.actions import DeclareLaunchArgument, IncludeLaunchDescription
     from launch.conditions import IfCondition
     from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
     from launch_ros.actions import Node
@@ -56,6 +60,13 @@ def describe(description, share_dirs, launch_arguments=None):
         if isinstance(entity, DeclareLaunchArgument):
             declared[entity.name] = entity
             values.setdefault(entity.name, resolve(entity.default_value))
+        elif isinstance(entity, IncludeLaunchDescription):
+            # the included file sees the command-line arguments, then those the include sets
+            path = resolve(entity.launch_description_source.launch_file_path)
+            given = {**values, **{k: resolve(v) for k, v in entity.launch_arguments}}
+            sub_declared, sub_nodes = describe(load(path, fresh=False), share_dirs, given)
+            declared.update(sub_declared)
+            nodes += sub_nodes
         elif isinstance(entity, Node):
             if isinstance(entity.condition, IfCondition):
                 if resolve(entity.condition.predicate_expression).lower() not in ('true', '1'):
@@ -73,6 +84,7 @@ def describe(description, share_dirs, launch_arguments=None):
                     'name': entity.name,
                     'namespace': resolve(entity.namespace),
                     'parameters': params,
+                    'remappings': [(resolve(a), resolve(b)) for a, b in entity.remappings],
                 }
             )
         else:

@@ -7,3 +7,9 @@ class DeclareLaunchArgument:
         self.default_value = default_value
         self.description = description
         self.choices = choices
+
+
+class IncludeLaunchDescription:
+    def __init__(self, launch_description_source, *, launch_arguments=None):
+        self.launch_description_source = launch_description_source
+        self.launch_arguments = list(launch_arguments or [])
