@@ -18,11 +18,11 @@ $(STAMP): requirements.txt setup.py package.xml
 	touch $(STAMP)
 
 lint: $(STAMP)
-	$(BIN)/ruff check mvg_ros test
+	$(BIN)/ruff check mvg_ros test launch
 	$(BIN)/mypy mvg_ros/core
 
 test: lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 demo: $(STAMP)
 	$(BIN)/python -m mvg_ros.demo
