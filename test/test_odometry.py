@@ -384,7 +384,7 @@ def test_ten_dropped_frames(fault_seq):
     est, gt = relative(cam_poses(odo, res)), relative(np.stack([frames[i].T_world_cam for i in idx]))
     assert steps_m(est)[9] == pytest.approx(steps_m(gt)[9], abs=0.012)  # 1.1 m: measured 6 mm off
     t_err, r_err = pose_error(est[-1], gt[-1])
-    assert t_err < 0.012 and r_err < 0.2  # measured 5.8 mm, 0.10 deg
+    assert t_err < 0.012 and r_err < 0.2  # measured 11.0 mm, 0.05 deg (5.8 mm before the keyframe alignment)
 
 
 def test_repeated_frame_resets(fault_seq):

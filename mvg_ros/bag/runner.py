@@ -837,7 +837,7 @@ def play_live(
 ) -> RunSummary:
     """Publish ``bag`` over DDS at ``rate`` x real time with ``/clock`` (no lockstep), and record.
 
-    Nodes named in ``nodes`` run in this process on a MultiThreadedExecutor (sim time) and their
+    Nodes named in ``nodes`` run in this process, each on an executor of its own (sim time), and their
     outputs are recorded; nodes in other processes are reached over DDS (loopback by default).
     Recorded: the in-process nodes' topics, the ``record`` topics, and if neither is given
     every topic that appears on the graph and is not in the bag. ``wait_s``: discovery time
@@ -859,7 +859,7 @@ def play_live(
     """
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
     from tqdm import tqdm
@@ -940,13 +940,13 @@ def play_live(
                 statuses = StatusListener(recorder_node, skip=own)
                 status_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
                 status_pub = feeder.create_publisher(DiagnosticArray, '/diagnostics', status_qos)
-                # The nodes on a MultiThreadedExecutor (as in `mvg-ros up`); player and recorder
-                # on their own single-threaded one, so they never compete with the nodes.
-                executors = [MultiThreadedExecutor(context=context), SingleThreadedExecutor(context=context)]
-                for node in graph_nodes[:-2]:
-                    executors[0].add_node(node)
-                for node in graph_nodes[-2:]:
-                    executors[1].add_node(node)
+                # Each node on a single-threaded executor of its own (as in `mvg-ros up`); player
+                # and recorder on one more, so they never compete with the nodes' callbacks.
+                executors = []
+                for group in [[node] for node in graph_nodes[:-2]] + [graph_nodes[-2:]]:
+                    executors.append(SingleThreadedExecutor(context=context))
+                    for node in group:
+                        executors[-1].add_node(node)
                 spinners = [
                     threading.Thread(target=spin_until, args=(ex, stop_spinning), daemon=True)
                     for ex in executors

@@ -285,7 +285,7 @@ def refine_stereo(
     estimate_offset: bool = False,
     offset_prior_information: npt.ArrayLike = 0.0,
     offset_model: str = 'constant',
-    step_tolerance: float = 1e-7,
+    step_tolerance: float = 1e-6,
 ) -> StereoMotion:
     """Robust two-way stereo refinement of ``T_ref_cur`` (see module doc).
 
@@ -326,6 +326,7 @@ def refine_stereo(
     def calibrated(offset: F64) -> Pinhole:
         return with_offset(cam, offset, offset_model) if k else cam
 
+    masks = np.concatenate([fwd.mask, bwd.mask])
     it = 0
     for it in range(1, iterations + 1):  # noqa: B007 - the count is reported
         res, J, valid = linearise(T, calibrated(offset))
@@ -334,8 +335,8 @@ def refine_stereo(
         Jw = J * w[:, None, None]
         H = Jw.reshape(-1, n_par).T @ J.reshape(-1, n_par)
         g = Jw.reshape(-1, n_par).T @ res.reshape(-1)
-        var = _residual_variance(res, valid, np.concatenate([fwd.mask, bwd.mask]), inlier_px, n_par)
         if k:  # H is in units of var: the prior (1/px^2) enters scaled by it
+            var = _residual_variance(res, valid, masks, inlier_px, n_par)
             H[6:, 6:] += prior * var
             g[6:] += prior @ offset * var
         try:
@@ -352,9 +353,9 @@ def refine_stereo(
     worst = np.where(valid, worst, np.where(np.concatenate([fwd.rows, bwd.rows]), np.inf, 0.0))
     inliers = (fwd.rows | bwd.rows) & (np.maximum(worst[:n], worst[n:]) <= inlier_px)
     both = np.concatenate([inliers, inliers])
-    n_inlier_res = int(np.concatenate([fwd.mask, bwd.mask])[both].sum())
+    n_inlier_res = int(masks[both].sum())
     ss = float((res[both] ** 2).sum())
-    var = _residual_variance(res, valid, np.concatenate([fwd.mask, bwd.mask]), inlier_px, n_par)
+    var = _residual_variance(res, valid, masks, inlier_px, n_par)
     try:
         cov_all = np.linalg.inv(H + 1e-9 * np.eye(n_par)) * var
     except np.linalg.LinAlgError:

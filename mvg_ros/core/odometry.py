@@ -302,6 +302,7 @@ class FrameResult:
 # to ROS covariance order (x y z roll pitch yaw) from GTSAM's (rx ry rz tx ty tz)
 _SWAP = np.block([[np.zeros((3, 3)), np.eye(3)], [np.eye(3), np.zeros((3, 3))]])
 _OFFSET_CHANGE_PX = 0.05  # an applied disparity offset that moved more than this re-runs the refinement
+_POLISH_ITERATIONS = 5  # Gauss-Newton iterations of a refinement that starts from a converged motion
 _OFFSET_ROUNDS = 3  # at most this many inlier selections per frame while the offset moves that much
 _FIELDS = ('ids', 'uv', 'uv_prev', 'obs', 'X', 'X_prev', 'kf_obs', 'kf_X', 'kf_uv', 'disparity_guess', 'A')
 
@@ -710,7 +711,7 @@ class StereoOdometry:
         rows = idx[self._refine(first.T_ref_cur, idx, 0).inliers]
         if len(rows) < 6:
             return None
-        final = self._refine(first.T_ref_cur, rows, p.refine_iterations)
+        final = self._refine(first.T_ref_cur, rows, _POLISH_ITERATIONS)  # from a converged start
         t = final.T_ref_cur[:3, 3]
         along_axis = abs(float(t[2])) / max(float(np.linalg.norm(t)), 1e-12)
         if p.estimate_disparity_offset and along_axis >= p.disparity_offset_min_forward:
@@ -720,7 +721,9 @@ class StereoOdometry:
             before = copy.deepcopy(self.offset)
             used = before.applied  # the applied offset the current rows and motion were made with
             for _ in range(_OFFSET_ROUNDS):
-                est = self._refine(final.T_ref_cur, rows[final.inliers], 3, estimating, offset=True)
+                est = self._refine(
+                    final.T_ref_cur, rows[final.inliers], _POLISH_ITERATIONS, estimating, offset=True
+                )
                 self.offset = copy.deepcopy(before)  # a frame is fused once: from its last round
                 self.offset.update(est.offset_px, est.offset_information)
                 self._apply_offset()
@@ -771,7 +774,7 @@ class StereoOdometry:
         rows = np.flatnonzero(tr.in_keyframe)
         if len(rows) < max(6, p.min_inliers_lost):
             return T_kf_cur, cov_kf_cur
-        m = self._refine(T_kf_cur, rows, p.refine_iterations)
+        m = self._refine(T_kf_cur, rows, _POLISH_ITERATIONS)
         if int(m.inliers.sum()) < p.min_inliers_lost:
             return T_kf_cur, cov_kf_cur
         return m.T_ref_cur, self._motion_covariance(m)

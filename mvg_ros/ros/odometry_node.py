@@ -205,13 +205,21 @@ def _pose_msg(T: np.ndarray) -> Pose:
     return msg
 
 
-def _backend_worker(
-    rig: StereoRig, params: BackendParams, conn: multiprocessing.connection.Connection
-) -> None:
-    """Child process of ``backend_async``: keyframes in, (result, window poses) out, until None."""
+def _backend_worker(params: BackendParams, conn: multiprocessing.connection.Connection) -> None:
+    """Child process of ``backend_async``: the rig, then keyframes in, (result, pose) out, until None."""
+    try:
+        rig = conn.recv()
+    except EOFError:  # the node is gone before its first keyframe
+        rig = None
+    if rig is None:
+        conn.close()
+        return
     backend = make_backend(rig, params)
     while True:
-        item = conn.recv()
+        try:
+            item = conn.recv()
+        except EOFError:  # the node is gone
+            break
         if item is None:
             break
         if item == 'reset':
@@ -223,10 +231,17 @@ def _backend_worker(
 
 
 class _Backend:
-    """The node's handle on the backend, inline or in a child process (see the module doc)."""
+    """The node's handle on the backend, inline or in a child process (see the module doc).
 
-    def __init__(self, rig: StereoRig, params: BackendParams, asynchronous: bool) -> None:
+    The child process is started with the node, so its start-up (a Python interpreter importing
+    GTSAM: about a second of a core) is over before frames flow; it gets the rig with the first
+    keyframe (:meth:`start`).
+    """
+
+    def __init__(self, params: BackendParams, asynchronous: bool) -> None:
         self.asynchronous = asynchronous
+        self.params = params
+        self.started = False
         self.inline: SmartStereoBackend | None = None
         self._conn: multiprocessing.connection.Connection | None = None
         self._proc: Any = None
@@ -235,12 +250,21 @@ class _Backend:
         if asynchronous:
             ctx = multiprocessing.get_context('spawn')  # never fork a process holding DDS threads
             parent, child = ctx.Pipe()
-            self._proc = ctx.Process(target=_backend_worker, args=(rig, params, child), daemon=True)
+            self._proc = ctx.Process(target=_backend_worker, args=(params, child), daemon=True)
             self._proc.start()
             child.close()
             self._conn = parent
-        else:
-            self.inline = make_backend(rig, params)
+
+    def start(self, rig: StereoRig) -> None:
+        """Give the backend its rig (the first keyframe's calibration)."""
+        self.started = True
+        if not self.asynchronous:
+            self.inline = make_backend(rig, self.params)
+        elif self._conn is not None:
+            try:
+                self._conn.send(rig)
+            except (OSError, EOFError) as exc:
+                self._lost(exc)
 
     @property
     def pid(self) -> int | None:
@@ -348,6 +372,7 @@ class StereoOdometryNode(StereoNodeBase):
         if p.backend == 'gtsam':
             self.pub_odom_opt = self.create_output(Odometry, 'odom_optimized')
             self.pub_path_opt = self.create_output(Path, 'path_optimized')
+            self.backend = _Backend(self.backend_params, p.backend_async)
         self._path: deque[PoseStamped] = deque(maxlen=p.path_max_poses)
         self._keyframe_poses: deque[Pose] = deque(maxlen=p.path_max_poses)
         self._path_opt: deque[PoseStamped] = deque(maxlen=p.path_max_poses)
@@ -511,8 +536,9 @@ class StereoOdometryNode(StereoNodeBase):
             self.pub_keyframes.publish(arr)
         if self.pub_odom_opt is None:
             return
-        if self.backend is None:
-            self.backend = _Backend(self.vo.rig(), self.backend_params, self.node_params.backend_async)
+        assert self.backend is not None  # made with the node when backend: gtsam
+        if not self.backend.started:
+            self.backend.start(self.vo.rig())
         self._kf_frontend[kf.keyframe_id] = (kf.T_odom_base, result.pose_covariance)
         for res in self.backend.submit(kf):
             self._on_backend_result(res)

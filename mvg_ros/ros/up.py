@@ -1,7 +1,12 @@
-"""`mvg-ros up`: start chosen nodes live in one process on a multi-threaded executor.
+"""`mvg-ros up`: start chosen nodes live in one process, each on an executor and thread of its own.
 
-This is what a component container does: every node shares one process and one rclpy context,
-callbacks run on a MultiThreadedExecutor, and SIGINT / SIGTERM shut everything down cleanly.
+This is what an isolated component container does: every node shares one process and one rclpy
+context, each node's callbacks run on a SingleThreadedExecutor spun in a thread of its own (with
+``--threads 1``: one executor for all, in the main thread), and SIGINT / SIGTERM shut everything
+down cleanly. One MultiThreadedExecutor for all nodes lost frames live: its main thread rebuilds the
+wait set in Python after every callback and wakes on every other entity, taking the GIL from the
+callback doing the work (measured: live KITTI at 1x, 29-47 of 51 odom with it, 51 with one
+executor per node).
 :func:`create_nodes` is also how the bag runner instantiates its nodes, so `mvg-ros up` and
 `mvg-ros run` start a node with exactly the same namespace, remappings and parameters.
 """
@@ -12,6 +17,7 @@ import argparse
 import json
 import re
 import sys
+import threading
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -185,7 +191,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--namespace', default=NAMESPACE, help='namespace of the nodes (default %(default)s)')
     parser.add_argument('--remap', action='append', default=[], metavar='FROM:=TO', help='topic remapping')
     parser.add_argument('--use-sim-time', action='store_true', help='nodes follow /clock')
-    parser.add_argument('--threads', type=int, default=None, help='executor threads (default: CPU count)')
+    parser.add_argument('--threads', type=int, default=None,
+                        help='1: every node on one executor in the main thread (default: a thread per node)')
     parser.add_argument(
         '--reliable',
         action='store_true',
@@ -207,7 +214,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Start the nodes and spin until SIGINT / SIGTERM; return 0 on a clean shutdown."""
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
     from mvg_ros.ros.dds import default_to_loopback
@@ -233,6 +240,7 @@ def run(args: argparse.Namespace) -> int:
         rclpy.init(args=[], context=context, signal_handler_options=SignalHandlerOptions.NO)
         nodes: list[Any] = []
         executor = None
+        node_executors: list[tuple[Any, str]] = []  # (a node's own executor, the node's name)
         server = bridge = None
         try:
             from mvg_ros.ros.flow import StatusListener
@@ -248,9 +256,15 @@ def run(args: argparse.Namespace) -> int:
 
             for text in graph_warnings(nodes[:-1], args.params, args.remap):  # entries no node uses
                 print(f'mvg-ros up: warning: {text}', file=sys.stderr, flush=True)
-            executor = MultiThreadedExecutor(num_threads=args.threads, context=context)
-            for node in nodes:
-                executor.add_node(node)
+            executor = SingleThreadedExecutor(context=context)  # monitor, bridge; with --threads 1 every node
+            executor.add_node(monitor)
+            for node in nodes[:-1]:
+                if args.threads == 1:
+                    executor.add_node(node)
+                else:
+                    own = SingleThreadedExecutor(context=context)
+                    own.add_node(node)
+                    node_executors.append((own, node.get_name()))
             if foxglove is not None:
                 from mvg_ros.viz.bridge import FoxgloveBridge
                 from mvg_ros.viz.foxglove import FoxgloveServer
@@ -261,10 +275,22 @@ def run(args: argparse.Namespace) -> int:
                 print(f'mvg-ros up: Foxglove WebSocket on {server.url}', file=sys.stderr, flush=True)
             listing = ', '.join(node.get_fully_qualified_name() for node in nodes[:-1])
             print(f'mvg-ros up: running {listing} (Ctrl-C to stop)', file=sys.stderr, flush=True)
+            threads = [
+                threading.Thread(target=spin_until, args=(own, stop), name=f'spin {name}', daemon=True)
+                for own, name in node_executors
+            ]
+            for thread in threads:
+                thread.start()
             spin_until(executor, stop)
+            stop.set()
+            for thread in threads:
+                thread.join(timeout=5.0)
             for line in flow_report(nodes[:-1], statuses):
                 print(f'mvg-ros up: {line}', file=sys.stderr, flush=True)
         finally:
+            stop.set()
+            for own, _ in node_executors:
+                own.shutdown(timeout_sec=2.0)
             if executor is not None:
                 executor.shutdown(timeout_sec=2.0)
             if bridge is not None:
