@@ -148,6 +148,8 @@
     odom_frame: odom
     # child_frame_id of odom: the body frame (REP-105); read-only (set at start-up only)
     base_frame: base_link
+    # publish odom -> base_frame on /tf at every frame and the rig (base_frame -> the left optical frame -> the right one, frame ids from the camera_info headers) on /tf_static (needs tf2_msgs: without it, a log line and the tf diagnostics value say so); read-only (set at start-up only)
+    publish_tf: true
     # left camera position in base_link, x (m); range [-100.0, 100.0]; read-only (set at start-up only)
     camera_x_m: 0.0
     # left camera position in base_link, y (m); range [-100.0, 100.0]; read-only (set at start-up only)

@@ -461,7 +461,8 @@ NON_DEFAULT = {
         degraded_covariance_factor=5.0, max_prediction_gap_s=0.5,
     ),
     OdometryNodeParams: dict(
-        odom_frame='odom_vo', base_frame='base_footprint', camera_x_m=0.1, camera_y_m=-0.06, camera_z_m=1.2,
+        odom_frame='odom_vo', base_frame='base_footprint', publish_tf=False, camera_x_m=0.1, camera_y_m=-0.06,
+        camera_z_m=1.2,
         camera_roll_deg=1.0, camera_pitch_deg=5.0, camera_yaw_deg=-2.0, path_max_poses=500, backend='none',
         backend_async=False, rig_window_frames=20, rig_max_vertical_offset_px=0.8, rig_max_rotation_deg=0.2,
         rig_max_negative_disparity_share=0.1, rig_max_disparity_offset_px=1.5,

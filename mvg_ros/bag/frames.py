@@ -1,6 +1,7 @@
 """Derived TF: ``/tf_static`` and ``/tf`` (tf2_msgs/TFMessage) from camera_info, odometry and ground truth.
 
-tf2 and tf2_msgs have no wheel here, so no node publishes TF. :class:`FrameDeriver` makes the
+tf2 and tf2_msgs have no wheel here, so no node can publish TF (the odometry node does where
+tf2_msgs is installed, with the same builder, :mod:`mvg_ros.ros.tf`). :class:`FrameDeriver` makes the
 transforms a viewer needs from messages that exist, as CDR bytes written with rosbags (the
 Jazzy type store has tf2_msgs/msg/TFMessage). These messages are *derived*: nothing on the robot
 published them. The recorder of `mvg-ros run` writes them into the output bag and the Foxglove
@@ -28,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from mvg_ros.ros.tf import Transform, rig_transforms, transform_stamped
 from mvg_ros.topics import GT_ODOM, ODOM_FRAME
 
 __all__ = [
@@ -57,13 +59,6 @@ def _store() -> Any:
     return TYPESTORE
 
 
-def _quat_xyzw(R: np.ndarray) -> tuple[float, float, float, float]:  # noqa: N803 - a rotation
-    from mvg_ros.core.metrics import quat_from_R
-
-    q = quat_from_R(R)
-    return float(q[0]), float(q[1]), float(q[2]), float(q[3])
-
-
 def _pose_matrix(pose: Any) -> np.ndarray | None:
     """4x4 of a geometry_msgs/Pose; None if it is not finite or its quaternion has no direction."""
     from mvg_ros.errors import MvgError
@@ -76,19 +71,8 @@ def _pose_matrix(pose: Any) -> np.ndarray | None:
 
 
 def _transform(stamp_ns: int, parent: str, child: str, T: np.ndarray) -> Any:
-    t = _store().types
-    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
-    x, y, z, w = _quat_xyzw(T[:3, :3])
-    return t['geometry_msgs/msg/TransformStamped'](
-        header=t['std_msgs/msg/Header'](
-            stamp=t['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec), frame_id=parent
-        ),
-        child_frame_id=child,
-        transform=t['geometry_msgs/msg/Transform'](
-            translation=t['geometry_msgs/msg/Vector3'](x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-            rotation=t['geometry_msgs/msg/Quaternion'](x=x, y=y, z=z, w=w),
-        ),
-    )
+    """A rosbags geometry_msgs/TransformStamped (the same builder as the live node's, mvg_ros.ros.tf)."""
+    return transform_stamped(_store().types, Transform(stamp_ns, parent, child, T))
 
 
 def tf_message(transforms: Sequence[Any]) -> bytes:
@@ -106,7 +90,8 @@ class FrameDeriver:
 
     ``T_base_cam``: the left optical frame in ``base_frame`` (4x4; default: at the origin, looking
     along x). ``odom_frame``/``base_frame`` name the estimate's frames (the odometry node's
-    ``odom_frame``/``base_frame`` parameters).
+    ``odom_frame``/``base_frame`` parameters). ``ground_truth_only``: derive only the ground truth's
+    frames (a node publishes ``/tf`` and ``/tf_static`` of the estimate itself).
     """
 
     def __init__(
@@ -115,6 +100,7 @@ class FrameDeriver:
         base_frame: str = 'base_link',
         odom_frame: str = ODOM_FRAME,
         gt_topic: str = GT_ODOM,
+        ground_truth_only: bool = False,
     ) -> None:
         self.T_base_cam = np.eye(4) if T_base_cam is None else np.asarray(T_base_cam, dtype=float)
         if T_base_cam is None:
@@ -122,6 +108,7 @@ class FrameDeriver:
         self.base_frame = base_frame
         self.odom_frame = odom_frame
         self.gt_topic = gt_topic
+        self.ground_truth_only = ground_truth_only  # a node publishes the estimate's TF itself
         self._infos: dict[str, Any] = {}
         self._static: dict[str, Any] = {}  # child frame -> TransformStamped
         self._gt_parent: str | None = None
@@ -138,10 +125,12 @@ class FrameDeriver:
         if not self.wants(topic, msgtype):
             return []
         msg = _store().deserialize_cdr(bytes(data), msgtype)
-        if msgtype == _CAMERA_INFO:
-            return self._camera_info(topic, msg, stamp_ns)
         if topic == self.gt_topic:
             return self._ground_truth(msg, stamp_ns)
+        if self.ground_truth_only:
+            return []
+        if msgtype == _CAMERA_INFO:
+            return self._camera_info(topic, msg, stamp_ns)
         T = _pose_matrix(msg.pose.pose)
         if T is None:
             return []
@@ -167,13 +156,8 @@ class FrameDeriver:
         left_frame, right_frame = left.header.frame_id, right.header.frame_id
         if not (left_frame and right_frame and math.isfinite(baseline)):
             return []
-        T_lr = np.eye(4)
-        T_lr[0, 3] = baseline
-        wanted = {
-            left_frame: _transform(stamp_ns, self.base_frame, left_frame, self.T_base_cam),
-            right_frame: _transform(stamp_ns, left_frame, right_frame, T_lr),
-        }
-        return self._add_static(wanted)
+        rig = rig_transforms(stamp_ns, self.base_frame, left_frame, right_frame, self.T_base_cam, baseline)
+        return self._add_static({tf.child: transform_stamped(_store().types, tf) for tf in rig})
 
     def _add_static(self, transforms: dict[str, Any]) -> list[tuple[str, bytes]]:
         changed = False

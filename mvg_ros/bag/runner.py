@@ -1137,10 +1137,11 @@ def _frame_deriver(nodes: Sequence[Any], tf: bool | None) -> Any:
         return None
     from mvg_ros.bag.frames import FrameDeriver
 
+    own = any(pub.topic_name == '/tf' for node in nodes for pub in node.publishers)  # tf2_msgs installed
     params = getattr(odometry[0], 'node_params', None) if odometry else None
     if params is None or not hasattr(params, 'T_base_cam'):
-        return FrameDeriver()
-    return FrameDeriver(params.T_base_cam(), params.base_frame, params.odom_frame)
+        return FrameDeriver(ground_truth_only=own)
+    return FrameDeriver(params.T_base_cam(), params.base_frame, params.odom_frame, ground_truth_only=own)
 
 
 def _count(items: Iterable[Any]) -> int:

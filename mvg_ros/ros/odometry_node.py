@@ -81,6 +81,13 @@ from mvg_ros.ros.disparity_node import STEREO_INPUTS
 from mvg_ros.ros.node_main import spin_node
 from mvg_ros.ros.params import declare_params, on_params_change
 from mvg_ros.ros.stereo_common import StereoIOParams, StereoNodeBase
+from mvg_ros.ros.tf import (
+    odometry_transform,
+    rclpy_types,
+    rig_transforms,
+    tf_message_class,
+    transform_stamped,
+)
 from mvg_ros.topics import ODOM_FRAME
 
 __all__ = ['StereoOdometryNode', 'OdometryNodeParams', 'NODE_NAME', 'PARAM_CLASSES', 'PARAM_PREFIXES', 'main']
@@ -99,6 +106,13 @@ class OdometryNodeParams:
         ODOM_FRAME, 'frame_id of odom, path, keyframes (the fixed frame, REP-105)', read_only=True
     )
     base_frame: str = spec('base_link', 'child_frame_id of odom: the body frame (REP-105)', read_only=True)
+    publish_tf: bool = spec(
+        True,
+        'publish odom -> base_frame on /tf at every frame and the rig (base_frame -> the left optical frame '
+        '-> the right one, frame ids from the camera_info headers) on /tf_static (needs tf2_msgs: '
+        'without it, a log line and the tf diagnostics value say so)',
+        read_only=True,
+    )
     camera_x_m: float = spec(
         0.0, 'left camera position in base_link, x (m)', low=-100.0, high=100.0, read_only=True
     )
@@ -388,6 +402,22 @@ class StereoOdometryNode(StereoNodeBase):
         self.pub_state = self.create_publisher(String, 'tracking_state', latched)
         self._published_state: str | None = None
         self.reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
+        self._tf = self._tf_static = None
+        self._rig_published: tuple[str, str, float] | None = None  # (left frame, right frame, baseline)
+        if p.publish_tf:
+            tf_message = tf_message_class()
+            if tf_message is None:
+                self.diag.set_value('tf', 'not published: tf2_msgs is not installed')
+                self.get_logger().info(
+                    'publish_tf: tf2_msgs is not installed, so /tf and /tf_static are not published '
+                    '(a ROS 2 install has it; mvg-ros run derives them into its recordings)'
+                )
+            else:
+                self._tf_types = rclpy_types()
+                self._tf_message = tf_message
+                self._tf = self.create_publisher(tf_message, '/tf', 100)
+                self._tf_static = self.create_publisher(tf_message, '/tf_static', latched)
+                self.diag.set_value('tf', 'published')
         self.diag.counters['reset_requests'] = 0
         for key in (
             'keyframes',
@@ -443,6 +473,8 @@ class StereoOdometryNode(StereoNodeBase):
                 self._reset_outputs()
         stamp = convert.ns_to_stamp(frame.stamp_ns)
         self._publish_odometry(result, stamp)
+        if self._tf is not None:
+            self._publish_tf(result, frame)
         self._publish_essential(result, stamp, frame.frame_id)
         if result.keyframe is not None:
             self._on_keyframe(result.keyframe, result)
@@ -499,6 +531,19 @@ class StereoOdometryNode(StereoNodeBase):
         )
         msg.twist.covariance = [float(v) for v in result.twist_covariance.ravel()]
         return msg
+
+    def _publish_tf(self, result: FrameResult, frame: Any) -> None:
+        """Publish odom -> base_link on /tf, and the rig on /tf_static when its frames or baseline change."""
+        assert self._tf is not None and self._tf_static is not None
+        p = self.node_params
+        rig = (frame.frame_id, frame.model.right.frame_id, frame.model.baseline_m)
+        if rig != self._rig_published:
+            static = rig_transforms(result.stamp_ns, p.base_frame, rig[0], rig[1], self.vo.T_base_cam, rig[2])
+            msgs = [transform_stamped(self._tf_types, t) for t in static]
+            self._tf_static.publish(self._tf_message(transforms=msgs))
+            self._rig_published = rig
+        tf = odometry_transform(result.stamp_ns, p.odom_frame, p.base_frame, result.T_odom_base)
+        self._tf.publish(self._tf_message(transforms=[transform_stamped(self._tf_types, tf)]))
 
     def _publish_odometry(self, result: FrameResult, stamp: Any) -> None:
         self.pub_odom.publish(self._odometry_msg(result.T_odom_base, result.pose_covariance, result, stamp))
