@@ -22,7 +22,8 @@ lint: $(STAMP)
 	$(BIN)/mypy mvg_ros/core
 
 test: lint
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m 'not whole_machine'
+	$(BIN)/python -m pytest -q -m whole_machine
 
 demo: $(STAMP)
 	$(BIN)/python -m mvg_ros.demo

@@ -5,7 +5,9 @@ KITTI-size street (1241x376, fx 718 px, baseline 0.54 m, 10 Hz), the QoS the def
 sensor-data inputs). Nothing may be lost: the player's report (from the node's own counts in
 /diagnostics) and the recorded odometry, one per frame. Before the fix (one MultiThreadedExecutor
 for all nodes, OpenBLAS's default two threads per process, the backend process started at the
-first keyframe) 26-29 of 51 KITTI frames got an odom here.
+first keyframe) 26-29 of 51 KITTI frames got an odom here. The node needs the machine: the frontend
+takes about 62 ms of the 100 ms frame period here, so `make test` runs this file alone (marker
+``whole_machine``), after the parallel rest.
 """
 
 import shlex
@@ -46,6 +48,7 @@ def live_round(bag, out, up_args):
     return proc.stdout
 
 
+@pytest.mark.whole_machine  # with another test process busy on one core the node is slower than the camera
 @pytest.mark.parametrize('up_args', ['', '', '--threads 1'], ids=['threads-per-node-1', 'threads-per-node-2',
                                                                    'threads-1'])
 def test_up_odometry_at_1x_on_kitti_size_frames_loses_nothing(kitti_size_bag, tmp_path, up_args):
