@@ -5,8 +5,8 @@ Two backends share the window, the between factors, the priors and the results
 explicit landmarks, one ``GenericStereoFactor3D`` per observation with the correlated
 ``(u_left, u_right, v)`` covariance of a tracked feature; see its docstring) and
 :class:`SmartStereoBackend`, described here. Over the sample bags, synthetic runs and the KITTI
-excerpt (11 bags, through the node) the landmark backend's ``odom_optimized`` averaged 0.85 x the
-frontend's ATE and 0.85 x its drift, the smart one 0.99 x and 1.00 x (the README's table).
+excerpt (11 bags, through the node) the landmark backend's ``odom_optimized`` averaged 0.86 x the
+frontend's ATE and 0.87 x its drift, the smart one 0.97 x and 1.00 x (the README's table).
 
 The smart backend's graph (keys ``X(i)`` of :mod:`gtsam.symbol_shorthand`, ``i`` the backend's own
 keyframe index,
