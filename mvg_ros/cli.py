@@ -20,7 +20,7 @@ from mvg_ros.errors import MvgError
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     'run': ('mvg_ros.bag.runner_cli', 'replay a bag through nodes in one process (sim time), record outputs'),
-    'up': ('mvg_ros.ros.up', 'start nodes live in one process on a multi-threaded executor'),
+    'up': ('mvg_ros.ros.up', 'start nodes live in one process, each on an executor and thread of its own'),
     'info': ('mvg_ros.bag.info', 'print topics, types, counts, rates and time span of a bag'),
     'repair': ('mvg_ros.bag.repair', 'recover the intact messages of an MCAP cut short (kill -9) or damaged'),
     'synth': ('mvg_ros.bag.synth_bag', 'render a synthetic stereo sequence with ground truth into a bag'),
@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'eval': ('mvg_ros.bag.eval_cli', 'trajectory and disparity metrics of a result bag against ground truth'),
     'export': ('mvg_ros.bag.export_cli', 'export a trajectory from a bag as TUM or KITTI text'),
     'inspect': ('mvg_ros.report.inspect', 'headless HTML report (PNGs, PLY, optional Rerun) of a bag'),
+    'calibrate': ('mvg_ros.report.calibrate_cli', 'stereo calibration from views of a planar target'),
     'eval-stereo': ('mvg_ros.stereo_eval_cli', 'disparity accuracy on Middlebury pairs for a preset'),
     'view': ('mvg_ros.viz.view', 'replay bags by log time to Foxglove over a WebSocket (raw CDR)'),
     'batch': ('mvg_ros.bag.batch_cli', 'run + eval many bags x parameter sets on Dask, regression gate'),
