@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -45,6 +44,8 @@ __all__ = [
     'detect',
     'pose_from_view',
     'pose_from_stereo',
+    'StereoTargetTracker',
+    'TrackedTarget',
 ]
 
 TARGETS = ('chessboard', 'charuco')
@@ -124,35 +125,72 @@ def _canonical(uv: npt.NDArray[np.float32], board: Board) -> npt.NDArray[np.floa
     return np.ascontiguousarray(grid.reshape(-1, 2))
 
 
-def detect(gray: npt.NDArray[np.uint8], board: Board) -> Detection | None:
-    """The board's corners in a grey image, or None when it is not found."""
+def _subpix_half(uv: npt.ArrayLike, board: Board) -> int:
+    """The half window of ``cornerSubPix`` for a full grid of corners ``uv`` (px): 0.4 of their spacing.
+
+    A window reaching over two squares biases the corner.
+    """
+    grid = np.asarray(uv).reshape(board.rows, board.cols, 2)
+    spacing = float(np.min(np.linalg.norm(np.diff(grid, axis=1), axis=2)))
+    return int(np.clip(0.4 * spacing, 2, 6))
+
+
+def _refine(gray: npt.NDArray[np.uint8], uv: npt.NDArray[np.float32], half: int) -> npt.NDArray[np.float32]:
+    refined = cv2.cornerSubPix(gray, uv.reshape(-1, 1, 2).copy(), (half, half), (-1, -1), _SUBPIX)
+    return np.asarray(refined, np.float32).reshape(-1, 2)
+
+
+def detect(
+    gray: npt.NDArray[np.uint8],
+    board: Board,
+    roi: tuple[int, int, int, int] | None = None,
+    thorough: bool = True,
+) -> Detection | None:
+    """The board's corners in a grey image, or None when it is not found.
+
+    ``roi`` ``(x0, y0, x1, y1)`` (px, clipped to the image) searches that part only; the corners
+    are in full-image pixels. An image (or roi) under 320 px on its longer side is searched at
+    twice its size (a distant board's squares of a few pixels are found there) and the corners
+    refined at the original size. ``thorough`` (calibration): the classic detector without its
+    quick rejection, then the sector-based one in its exhaustive mode (a miss costs 0.1-3 s on
+    VGA); otherwise (frame-rate use) the quick rejection, then the plain sector-based detector
+    (a miss costs 45-130 ms on a whole VGA image, a few ms in a roi).
+    """
+    x0, y0 = 0, 0
+    if roi is not None:
+        h, w = gray.shape[:2]
+        x0, y0 = max(int(roi[0]), 0), max(int(roi[1]), 0)
+        x1, y1 = min(int(roi[2]), w), min(int(roi[3]), h)
+        if x1 - x0 < 16 or y1 - y0 < 16:
+            return None
+        gray = gray[y0:y1, x0:x1]
+    offset = np.array([x0, y0], np.float32)
+    scale = 2 if max(gray.shape[:2]) < 320 else 1
+    search = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR) if scale > 1 else gray
     if board.target == 'chessboard':
         pattern = (board.cols, board.rows)
-        found, corners = cv2.findChessboardCorners(
-            gray, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-        )
+        flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+        if not thorough and roi is None:
+            flags |= cv2.CALIB_CB_FAST_CHECK
+        found, corners = cv2.findChessboardCorners(search, pattern, flags=flags)
         if found and corners is not None:
-            uv = np.asarray(corners, np.float32).reshape(-1, 2)
-            # refine within 0.4 of the nearest corner spacing (a window over two squares is biased)
-            grid = uv.reshape(board.rows, board.cols, 2)
-            spacing = float(np.min(np.linalg.norm(np.diff(grid, axis=1), axis=2)))
-            half = int(np.clip(0.4 * spacing, 2, 6))
-            refined = cv2.cornerSubPix(gray, uv.reshape(-1, 1, 2), (half, half), (-1, -1), _SUBPIX)
-            uv = np.asarray(refined, np.float32).reshape(-1, 2)
+            uv = ((np.asarray(corners, np.float32).reshape(-1, 2) + 0.5) / scale - 0.5).astype(np.float32)
+            uv = _refine(gray, uv, _subpix_half(uv, board))
         else:  # the sector-based detector copes with more blur and uneven light
-            flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE
-            found, corners = cv2.findChessboardCornersSB(gray, pattern, flags=flags)
+            flags = cv2.CALIB_CB_NORMALIZE_IMAGE | (cv2.CALIB_CB_EXHAUSTIVE if thorough else 0)
+            found, corners = cv2.findChessboardCornersSB(search, pattern, flags=flags)
             if not found or corners is None:
                 return None
-            uv = np.asarray(corners, np.float32).reshape(-1, 2)
-        return Detection(_canonical(uv, board), np.arange(board.size, dtype=np.intp))
+            uv = ((np.asarray(corners, np.float32).reshape(-1, 2) + 0.5) / scale - 0.5).astype(np.float32)
+        return Detection(_canonical(uv + offset, board), np.arange(board.size, dtype=np.intp))
     detector = cv2.aruco.CharucoDetector(board.charuco_board())
-    corners, ids, _, _ = detector.detectBoard(gray)
+    corners, ids, _, _ = detector.detectBoard(search)
     if ids is None or len(ids) < 4:
         return None
     found_ids: npt.NDArray[np.intp] = np.asarray(ids).reshape(-1).astype(np.intp)
     order = np.argsort(found_ids)
-    return Detection(np.asarray(corners, np.float32).reshape(-1, 2)[order], found_ids[order])
+    found_uv = (np.asarray(corners, np.float32).reshape(-1, 2)[order] + 0.5) / scale - 0.5 + offset
+    return Detection(found_uv.astype(np.float32), found_ids[order])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,10 +218,40 @@ def _target_frame(T_cam_board: F64, board: Board) -> F64:
     return T
 
 
-def _project(T: F64, X: F64, K: F64, D: F64 | None) -> F64:
-    rvec, _ = cv2.Rodrigues(T[:3, :3])
-    uv, _ = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, T[:3, 3], K, D)
-    return np.asarray(uv, np.float64).reshape(-1, 2)
+def _project(T: F64, X: F64, K: F64, shift_m: float = 0.0) -> F64:
+    """Pinhole pixels (N, 2) of points ``X`` (N, 3) at ``T``, seen from a camera ``shift_m`` along x."""
+    P = X @ T[:3, :3].T + T[:3, 3]
+    P[:, 0] -= shift_m
+    return np.column_stack([K[0, 0] * P[:, 0] / P[:, 2] + K[0, 2], K[1, 1] * P[:, 1] / P[:, 2] + K[1, 2]])
+
+
+def _residual_jacobian(T: F64, X: F64, K: F64, views: list[tuple[Detection, float]]) -> tuple[F64, F64]:
+    """Stacked reprojection residuals (px) of ``views`` and their Jacobian (2N, 6).
+
+    ``views``: (corners, camera shift along x in m); the Jacobian is for the perturbation
+    ``[v, w]`` of :func:`_perturbed`.
+    """
+    rs, js = [], []
+    for det, shift_m in views:
+        Q = X[det.ids] @ T[:3, :3].T  # rotated points; the pose's rotation perturbs these
+        P = Q + T[:3, 3]
+        P[:, 0] -= shift_m
+        x, y, z = P[:, 0], P[:, 1], P[:, 2]
+        fx, fy = K[0, 0], K[1, 1]
+        rs.append(np.column_stack([fx * x / z + K[0, 2], fy * y / z + K[1, 2]]) - det.uv.astype(np.float64))
+        du = np.column_stack([fx / z, np.zeros_like(z), -fx * x / z**2])  # d pixel / d point
+        dv = np.column_stack([np.zeros_like(z), fy / z, -fy * y / z**2])
+        # d point / d w = -[Q]x : (N, 3, 3)
+        skew = np.zeros((len(Q), 3, 3))
+        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -Q[:, 2], Q[:, 1], -Q[:, 0]
+        skew -= skew.transpose(0, 2, 1)
+        dw = -skew
+        J = np.empty((len(Q), 2, 6))
+        J[:, 0, :3], J[:, 1, :3] = du, dv
+        J[:, 0, 3:] = np.einsum('nk,nkj->nj', du, dw)
+        J[:, 1, 3:] = np.einsum('nk,nkj->nj', dv, dw)
+        js.append(J.reshape(-1, 6))
+    return np.asarray(np.concatenate(rs).reshape(-1), np.float64), np.concatenate(js)
 
 
 def _perturbed(T: F64, xi: F64) -> F64:
@@ -191,70 +259,76 @@ def _perturbed(T: F64, xi: F64) -> F64:
     return make_pose(exp_so3(xi[3:]) @ T[:3, :3], T[:3, 3] + xi[:3])
 
 
-def _jacobian(residual: Callable[[F64], F64], T: F64, eps: float = 1e-6) -> F64:
-    r0 = residual(T)
-    cols = []
-    for k in range(6):
-        xi = np.zeros(6)
-        xi[k] = eps
-        cols.append((residual(_perturbed(T, xi)) - r0) / eps)
-    return np.stack(cols, axis=1)
+def _in_target_frame(T_board: F64, board: Board) -> tuple[F64, F64]:
+    """``T_cam_target`` of an OpenCV board pose and the board's corners in the target frame (m)."""
+    T = _target_frame(T_board, board)
+    T_target_board = np.linalg.inv(T) @ T_board
+    X = board.object_points() @ T_target_board[:3, :3].T + T_target_board[:3, 3]
+    return T, X
 
 
-def _covariance(J: F64, r: F64) -> tuple[F64, float]:
+def _refine_pose(
+    T: F64, X: F64, K: F64, views: list[tuple[Detection, float]], iterations: int
+) -> tuple[F64, F64, F64]:
+    """Gauss-Newton on the reprojection: the pose, its residuals and Jacobian there."""
+    r, J = _residual_jacobian(T, X, K, views)
+    for _ in range(iterations):
+        try:
+            step = np.asarray(-np.linalg.solve(J.T @ J + 1e-9 * np.eye(6), J.T @ r), np.float64)
+        except np.linalg.LinAlgError:
+            break
+        T = _perturbed(T, step)
+        r, J = _residual_jacobian(T, X, K, views)
+        if float(np.abs(step).max()) < 1e-8:
+            break
+    return T, r, J
+
+
+def _result(T: F64, r: F64, J: F64, ambiguity: float) -> TargetPose:
+    """The pose with its covariance from the Jacobian and the residual variance."""
     dof = max(len(r) - 6, 1)
     var = max(float(r @ r) / dof, 1e-6)
     try:
         cov = np.linalg.inv(J.T @ J) * var
     except np.linalg.LinAlgError:
         cov = np.eye(6) * 1e6
-    return 0.5 * (cov + cov.T), math.sqrt(float(r @ r) / max(len(r) // 2, 1))
+    rms = math.sqrt(float(r @ r) / max(len(r) // 2, 1))
+    return TargetPose(T, 0.5 * (cov + cov.T), rms, ambiguity, ambiguity > _AMBIGUOUS, len(r) // 2)
+
+
+def _ippe(det: Detection, board: Board, K: F64) -> list[tuple[F64, float]]:
+    """IPPE's board poses (OpenCV's board frame) with their reprojection errors, best first."""
+    n, rvecs, tvecs, errors = cv2.solvePnPGeneric(
+        board.object_points()[det.ids], det.uv.astype(np.float64), K, None, flags=cv2.SOLVEPNP_IPPE
+    )
+    errs = np.asarray(errors, np.float64).reshape(-1) if n else np.zeros(0)
+    return [
+        (make_pose(cv2.Rodrigues(rvecs[k])[0], np.asarray(tvecs[k]).reshape(3)), float(errs[k]))
+        for k in range(int(n))
+    ]
 
 
 def pose_from_view(
-    det: Detection, board: Board, K: npt.ArrayLike, D: npt.ArrayLike | None = None
+    det: Detection, board: Board, K: npt.ArrayLike, D: npt.ArrayLike | None = None, iterations: int = 5
 ) -> TargetPose | None:
-    """The target's pose from one view (IPPE; see the module doc), or None with fewer than 4 corners."""
+    """The target's pose from one view (IPPE, then refined), or None with fewer than 4 corners.
+
+    With distortion ``D`` the corners are undistorted to the pinhole ``K`` first.
+    """
     if len(det) < 4:
         return None
     K = np.asarray(K, np.float64)
-    Dm = None if D is None else np.asarray(D, np.float64).reshape(-1)
-    X = board.object_points()[det.ids]
-    n, rvecs, tvecs, errors = cv2.solvePnPGeneric(
-        X, det.uv.astype(np.float64), K, Dm, flags=cv2.SOLVEPNP_IPPE
-    )
-    if not n:
+    if D is not None and np.any(np.asarray(D, np.float64)):
+        ideal = cv2.undistortPoints(det.uv.reshape(-1, 1, 2).astype(np.float64), K,
+                                    np.asarray(D, np.float64).reshape(-1), P=K)
+        det = Detection(np.asarray(ideal, np.float32).reshape(-1, 2), det.ids)
+    solutions = _ippe(det, board, K)
+    if not solutions:
         return None
-    errs = np.asarray(errors, np.float64).reshape(-1)
-    R, _ = cv2.Rodrigues(rvecs[0])
-    T_board = make_pose(R, np.asarray(tvecs[0]).reshape(3))
-    ambiguity = float(errs[0] / errs[1]) if len(errs) > 1 and errs[1] > 0 else 0.0
-    return _with_covariance(T_board, board, [(K, Dm, det)], ambiguity, ambiguity > _AMBIGUOUS)
-
-
-def _with_covariance(
-    T_board: F64,
-    board: Board,
-    views: list[tuple[F64, F64 | None, Detection]] | list[tuple[F64, F64 | None, Detection, float]],
-    ambiguity: float,
-    ambiguous: bool,
-) -> TargetPose:
-    T = _target_frame(T_board, board)
-    T_target_board = np.linalg.inv(T) @ T_board
-    X = board.object_points()
-
-    def residual(T_ct: F64) -> F64:
-        out = []
-        for K, D, d, *shift in views:
-            T_view = T_ct @ T_target_board
-            if shift and shift[0]:  # the right camera of a rectified pair: the left one moved by the baseline
-                T_view = make_pose(np.eye(3), [-shift[0], 0.0, 0.0]) @ T_view
-            out.append((_project(T_view, X[d.ids], K, D) - d.uv).reshape(-1))
-        return np.concatenate(out)
-
-    r = residual(T)
-    cov, rms = _covariance(_jacobian(residual, T), r)
-    return TargetPose(T, cov, rms, ambiguity, ambiguous, int(sum(len(v[2]) for v in views)))
+    errs = [e for _, e in solutions]
+    ambiguity = errs[0] / errs[1] if len(errs) > 1 and errs[1] > 0 else 0.0
+    T, X = _in_target_frame(solutions[0][0], board)
+    return _result(*_refine_pose(T, X, K, [(det, 0.0)], iterations), ambiguity)
 
 
 def pose_from_stereo(
@@ -268,41 +342,122 @@ def pose_from_stereo(
     """The target's pose from a rectified pair (left intrinsics ``K``, ``baseline_m``), or None.
 
     Starts from the better of IPPE's two left-view solutions *on both views* (so the flip is
-    settled) and refines on the corners of both images (Gauss-Newton on the reprojection).
+    settled; :attr:`TargetPose.ambiguity` is then the better's error over the other's on both)
+    and refines on the corners of both images (Gauss-Newton on the reprojection).
     """
     K = np.asarray(K, np.float64)
     if len(left) < 4 or len(right) < 4:
         return None
-    X = board.object_points()
-    n, rvecs, tvecs, _ = cv2.solvePnPGeneric(X[left.ids], left.uv.astype(np.float64), K, None,
-                                             flags=cv2.SOLVEPNP_IPPE)
-    if not n:
+    views = [(left, 0.0), (right, float(baseline_m))]
+    starts = []
+    for T_board, _ in _ippe(left, board, K):
+        T, X = _in_target_frame(T_board, board)
+        r, _ = _residual_jacobian(T, X, K, views)
+        starts.append((float(np.sqrt(np.mean(r**2))), T, X))
+    if not starts:
         return None
-    shift = make_pose(np.eye(3), [-float(baseline_m), 0.0, 0.0])
+    starts.sort(key=lambda c: c[0])
+    ambiguity = starts[0][0] / starts[1][0] if len(starts) > 1 and starts[1][0] > 0 else 0.0
+    _, T, X = starts[0]
+    return _result(*_refine_pose(T, X, K, views, iterations), ambiguity)
 
-    def residual(T: F64) -> F64:
-        rl = _project(T, X[left.ids], K, None) - left.uv
-        rr = _project(shift @ T, X[right.ids], K, None) - right.uv
-        return np.concatenate([rl.reshape(-1), rr.reshape(-1)])
 
-    candidates = [
-        make_pose(cv2.Rodrigues(rv)[0], np.asarray(tv).reshape(3))
-        for rv, tv in zip(rvecs, tvecs, strict=True)
-    ]
-    errors = sorted((float(np.sqrt(np.mean(residual(T) ** 2))), k) for k, T in enumerate(candidates))
-    T = candidates[errors[0][1]]
-    ambiguity = errors[0][0] / errors[1][0] if len(errors) > 1 and errors[1][0] > 0 else 0.0
-    for _ in range(iterations):
-        r = residual(T)
-        J = _jacobian(residual, T)
-        try:
-            step = np.asarray(-np.linalg.solve(J.T @ J + 1e-9 * np.eye(6), J.T @ r), np.float64)
-        except np.linalg.LinAlgError:
-            break
-        T = _perturbed(T, step)
-        if float(np.abs(step).max()) < 1e-9:
-            break
-    views: list[tuple[F64, F64 | None, Detection, float]] = [
-        (K, None, left, 0.0), (K, None, right, float(baseline_m))
-    ]
-    return _with_covariance(T, board, views, ambiguity, ambiguity > _AMBIGUOUS)
+@dataclasses.dataclass(frozen=True)
+class TrackedTarget:
+    """One pair's result: ``pose`` (None when not found), the corners of each view, ``search``.
+
+    ``search``: ``near_last`` (the left view searched near the last corners), ``whole`` (the whole
+    left image), ``none`` (no target); ``right_predicted``: corners of the right view found by
+    prediction from the left view, not by a search of it.
+    """
+
+    pose: TargetPose | None
+    left: Detection | None
+    right: Detection | None
+    search: str
+    right_predicted: bool
+
+
+@dataclasses.dataclass
+class StereoTargetTracker:
+    """Poses of a target in a rectified pair, frame after frame (left intrinsics ``K``, ``baseline_m``).
+
+    The left view is searched near the last frame's corners (their box grown by ``margin`` of its
+    size on each side), the whole image when that fails; the right view is not searched: its
+    corners are predicted from the left view's pose (each left corner moved by its disparity) and
+    refined by ``cornerSubPix``, corners that moved more than ``max_refine_px`` dropped (both of
+    IPPE's solutions are tried and the one whose corners moved least kept). Where fewer than half
+    the corners survive, the right view is searched around the prediction. The pose is
+    :func:`pose_from_stereo` of the two views. ``thorough`` adds the slow sector-based detector
+    to whole-image searches.
+    """
+
+    board: Board
+    K: F64
+    baseline_m: float
+    margin: float = 0.5
+    max_refine_px: float = 1.5
+    thorough: bool = False
+    _last: Detection | None = None
+
+    def reset(self) -> None:
+        """Forget the last corners (the next pair is searched whole)."""
+        self._last = None
+
+    def _roi(self, uv: npt.ArrayLike) -> tuple[int, int, int, int]:
+        uv = np.asarray(uv)
+        lo, hi = uv.min(axis=0), uv.max(axis=0)
+        grow = self.margin * (hi - lo) + 8.0
+        x0, y0 = lo - grow
+        x1, y1 = hi + grow
+        return int(x0), int(y0), int(x1) + 1, int(y1) + 1
+
+    def _predict_right(self, gray: npt.NDArray[np.uint8], left: Detection) -> Detection | None:
+        X = self.board.object_points()
+        K = np.asarray(self.K, np.float64)
+        best: tuple[float, npt.NDArray[np.float32], npt.NDArray[np.bool_]] | None = None
+        for T, _ in _ippe(left, self.board, K):
+            grid = _project(T, X, K, float(self.baseline_m)).astype(np.float32)
+            half = _subpix_half(grid, self.board)
+            predicted = grid[left.ids]
+            h, w = gray.shape[:2]
+            inside = np.all((predicted >= half + 1) & (predicted < np.array([w, h]) - half - 1), axis=1)
+            if inside.sum() < 4:
+                continue
+            refined = _refine(gray, predicted[inside], half)
+            moved = np.linalg.norm(refined - predicted[inside], axis=1)
+            keep = np.zeros(len(predicted), bool)
+            keep[np.flatnonzero(inside)[moved <= self.max_refine_px]] = True
+            uv = np.zeros_like(predicted)
+            uv[inside] = refined
+            score = float(np.median(moved))
+            if best is None or score < best[0]:
+                best = (score, uv, keep)
+        if best is None or best[2].sum() < max(4, len(left) // 2):
+            return None
+        return Detection(np.ascontiguousarray(best[1][best[2]]), left.ids[best[2]])
+
+    def update(self, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8]) -> TrackedTarget:
+        """The target in one rectified grey pair."""
+        search = 'near_last'
+        dl = None
+        if self._last is not None:
+            dl = detect(left, self.board, self._roi(self._last.uv), thorough=False)
+        if dl is None:
+            search = 'whole'
+            dl = detect(left, self.board, thorough=self.thorough)
+        if dl is None:
+            self._last = None
+            return TrackedTarget(None, None, None, 'none', False)
+        self._last = dl
+        dr = self._predict_right(right, dl)
+        predicted = dr is not None
+        if dr is None:
+            shifted = dl.uv - np.array([self.K[0, 0] * self.baseline_m / 0.5, 0.0])  # down to 0.5 m range
+            dr = detect(right, self.board, self._roi(np.vstack([dl.uv, shifted])), thorough=False)
+        if dr is None:
+            return TrackedTarget(pose_from_view(dl, self.board, self.K), dl, None, search, False)
+        if len(np.intersect1d(dl.ids, dr.ids)) < 4:
+            return TrackedTarget(pose_from_view(dl, self.board, self.K), dl, None, search, False)
+        pose = pose_from_stereo(dl, dr, self.board, self.K, self.baseline_m)
+        return TrackedTarget(pose, dl, dr, search, predicted)
