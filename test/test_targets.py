@@ -83,7 +83,7 @@ def test_ambiguity_flagged_for_a_distant_fronto_parallel_board_not_for_a_tilted_
 def test_charuco_partly_out_of_view_still_gives_a_pose() -> None:
     board = Board('charuco', 9, 6, 0.04, 0.03)
     render = BoardRenderer(board, K, np.zeros(5), *VGA)
-    T = board_pose(board, [0.24, 0.0, 0.55], [0.2, 0.3, 0.0])  # the right part of the board is out of the image
+    T = board_pose(board, [0.24, 0.0, 0.55], [0.2, 0.3, 0.0])  # the board's right part is out of view
     uv = render.corners(T)
     visible = (uv[:, 0] >= 0) & (uv[:, 0] < VGA[0])
     assert 0.3 < visible.mean() < 0.8  # the scene is what the test says
@@ -118,7 +118,7 @@ def test_landing_approach_through_the_tracker() -> None:
         normal_err.append(normal_error_deg(result.pose.T_cam_target, T))
     assert len(centre_err) >= 0.95 * n
     assert predicted >= 0.9 * len(centre_err)  # the right view's corners came from the left pose
-    assert np.mean(centre_err) < 0.003 and np.max(centre_err) < 0.01, (np.mean(centre_err), np.max(centre_err))
+    assert np.mean(centre_err) < 0.003 and np.max(centre_err) < 0.01, centre_err
     assert np.mean(normal_err) < 0.3, normal_err
 
 
@@ -134,7 +134,7 @@ def test_stereo_pose_settles_what_one_view_leaves_loose() -> None:
     assert mono is not None and stereo is not None
     assert stereo.corners == 2 * board.size
     assert np.linalg.norm(stereo.T_cam_target[:3, 3] - [0.05, 0.0, 0.9]) < 0.5e-3
-    assert stereo.covariance[2, 2] < 0.5 * mono.covariance[2, 2]  # depth: the baseline adds what one view lacks
+    assert stereo.covariance[2, 2] < 0.5 * mono.covariance[2, 2]  # depth: the baseline adds to one view
 
 
 def test_tracker_reports_no_target_and_recovers() -> None:
@@ -158,8 +158,10 @@ def test_tracker_reports_no_target_and_recovers() -> None:
         ({'target': 'chessboard', 'cols': 1, 'rows': 6, 'square_m': 0.03}, 'board 1x6'),
         ({'target': 'chessboard', 'cols': 9, 'rows': 6, 'square_m': -0.03}, 'square size -0.03'),
         ({'target': 'charuco', 'cols': 9, 'rows': 6, 'square_m': 0.03, 'marker_m': 0.03}, 'marker size 0.03'),
-        ({'target': 'charuco', 'cols': 9, 'rows': 6, 'square_m': 0.03, 'marker_m': 0.02, 'dictionary': 'DICT_X'},
-         "'DICT_X'"),
+        (
+            {'target': 'charuco', 'cols': 9, 'rows': 6, 'square_m': 0.03, 'marker_m': 0.02, 'dictionary': 'DICT_X'},
+            "'DICT_X'",
+        ),
     ],
 )
 def test_bad_boards_are_named(kwargs: dict, words: str) -> None:
