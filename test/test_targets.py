@@ -159,7 +159,8 @@ def test_tracker_reports_no_target_and_recovers() -> None:
         ({'target': 'chessboard', 'cols': 9, 'rows': 6, 'square_m': -0.03}, 'square size -0.03'),
         ({'target': 'charuco', 'cols': 9, 'rows': 6, 'square_m': 0.03, 'marker_m': 0.03}, 'marker size 0.03'),
         (
-            {'target': 'charuco', 'cols': 9, 'rows': 6, 'square_m': 0.03, 'marker_m': 0.02, 'dictionary': 'DICT_X'},
+            {'target': 'charuco', 'cols': 9, 'rows': 6, 'square_m': 0.03, 'marker_m': 0.02,
+             'dictionary': 'DICT_X'},
             "'DICT_X'",
         ),
     ],
