@@ -81,13 +81,7 @@ from mvg_ros.ros.disparity_node import STEREO_INPUTS
 from mvg_ros.ros.node_main import spin_node
 from mvg_ros.ros.params import declare_params, on_params_change
 from mvg_ros.ros.stereo_common import StereoIOParams, StereoNodeBase
-from mvg_ros.ros.tf import (
-    odometry_transform,
-    rclpy_types,
-    rig_transforms,
-    tf_message_class,
-    transform_stamped,
-)
+from mvg_ros.ros.tf import TfBroadcaster, odometry_transform, rig_transforms
 from mvg_ros.topics import ODOM_FRAME
 
 __all__ = ['StereoOdometryNode', 'OdometryNodeParams', 'NODE_NAME', 'PARAM_CLASSES', 'PARAM_PREFIXES', 'main']
@@ -402,22 +396,8 @@ class StereoOdometryNode(StereoNodeBase):
         self.pub_state = self.create_publisher(String, 'tracking_state', latched)
         self._published_state: str | None = None
         self.reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
-        self._tf = self._tf_static = None
+        self._tf = TfBroadcaster(self, self.diag) if p.publish_tf else None
         self._rig_published: tuple[str, str, float] | None = None  # (left frame, right frame, baseline)
-        if p.publish_tf:
-            tf_message = tf_message_class()
-            if tf_message is None:
-                self.diag.set_value('tf', 'not published: tf2_msgs is not installed')
-                self.get_logger().info(
-                    'publish_tf: tf2_msgs is not installed, so /tf and /tf_static are not published '
-                    '(a ROS 2 install has it; mvg-ros run derives them into its recordings)'
-                )
-            else:
-                self._tf_types = rclpy_types()
-                self._tf_message = tf_message
-                self._tf = self.create_publisher(tf_message, '/tf', 100)
-                self._tf_static = self.create_publisher(tf_message, '/tf_static', latched)
-                self.diag.set_value('tf', 'published')
         self.diag.counters['reset_requests'] = 0
         for key in (
             'keyframes',
@@ -473,7 +453,7 @@ class StereoOdometryNode(StereoNodeBase):
                 self._reset_outputs()
         stamp = convert.ns_to_stamp(frame.stamp_ns)
         self._publish_odometry(result, stamp)
-        if self._tf is not None:
+        if self._tf is not None and self._tf.active:
             self._publish_tf(result, frame)
         self._publish_essential(result, stamp, frame.frame_id)
         if result.keyframe is not None:
@@ -534,16 +514,15 @@ class StereoOdometryNode(StereoNodeBase):
 
     def _publish_tf(self, result: FrameResult, frame: Any) -> None:
         """Publish odom -> base_link on /tf, and the rig on /tf_static when its frames or baseline change."""
-        assert self._tf is not None and self._tf_static is not None
+        assert self._tf is not None
         p = self.node_params
         rig = (frame.frame_id, frame.model.right.frame_id, frame.model.baseline_m)
         if rig != self._rig_published:
-            static = rig_transforms(result.stamp_ns, p.base_frame, rig[0], rig[1], self.vo.T_base_cam, rig[2])
-            msgs = [transform_stamped(self._tf_types, t) for t in static]
-            self._tf_static.publish(self._tf_message(transforms=msgs))
+            self._tf.send_static(
+                rig_transforms(result.stamp_ns, p.base_frame, rig[0], rig[1], self.vo.T_base_cam, rig[2])
+            )
             self._rig_published = rig
-        tf = odometry_transform(result.stamp_ns, p.odom_frame, p.base_frame, result.T_odom_base)
-        self._tf.publish(self._tf_message(transforms=[transform_stamped(self._tf_types, tf)]))
+        self._tf.send([odometry_transform(result.stamp_ns, p.odom_frame, p.base_frame, result.T_odom_base)])
 
     def _publish_odometry(self, result: FrameResult, stamp: Any) -> None:
         self.pub_odom.publish(self._odometry_msg(result.T_odom_base, result.pose_covariance, result, stamp))

@@ -5,7 +5,7 @@ tf2_msgs is installed) and the recorder's derived TF (:mod:`mvg_ros.bag.frames`,
 written into bags): :func:`rig_transforms` and :func:`odometry_transform` say which transforms;
 :func:`transform_stamped` builds the message from a mapping of type names to classes (rclpy's via
 :func:`rclpy_types`, or a rosbags type store's ``types``), so both paths make the same fields from
-the same numbers. Imports no rclpy and no rosbags itself.
+the same numbers. :class:`TfBroadcaster` publishes them from a node (rclpy imported only there).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ __all__ = [
     'transform_stamped',
     'rclpy_types',
     'tf_message_class',
+    'TfBroadcaster',
 ]
 
 _TYPES = ('std_msgs/msg/Header', 'builtin_interfaces/msg/Time', 'geometry_msgs/msg/TransformStamped',
@@ -98,3 +99,48 @@ def tf_message_class() -> Any | None:
     except ImportError:
         return None
     return TFMessage
+
+
+class TfBroadcaster:
+    """``/tf`` and ``/tf_static`` publishers of a node, where tf2_msgs is installed.
+
+    Without tf2_msgs (no wheel of it here) nothing is published: the diagnostics value ``tf``
+    and one log line say so. ``/tf_static`` is latched (transient local), as tf2's static
+    broadcaster's.
+    """
+
+    def __init__(self, node: Any, diag: Any) -> None:
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+        self._message = tf_message_class()
+        if self._message is None:
+            diag.set_value('tf', 'not published: tf2_msgs is not installed')
+            node.get_logger().info(
+                'publish_tf: tf2_msgs is not installed, so /tf and /tf_static are not published '
+                '(a ROS 2 install has it; mvg-ros run derives them into its recordings)'
+            )
+            return
+        latched = QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+        )
+        self._types = rclpy_types()
+        self._tf = node.create_publisher(self._message, '/tf', 100)
+        self._tf_static = node.create_publisher(self._message, '/tf_static', latched)
+        diag.set_value('tf', 'published')
+
+    @property
+    def active(self) -> bool:
+        """True when the transforms are published (tf2_msgs is installed)."""
+        return self._message is not None
+
+    def send(self, transforms: list[Transform]) -> None:
+        """Publish ``transforms`` on ``/tf``."""
+        if self._message is not None:
+            msgs = [transform_stamped(self._types, t) for t in transforms]
+            self._tf.publish(self._message(transforms=msgs))
+
+    def send_static(self, transforms: list[Transform]) -> None:
+        """Publish ``transforms`` on ``/tf_static`` (latched: the last one reaches late subscribers)."""
+        if self._message is not None:
+            msgs = [transform_stamped(self._types, t) for t in transforms]
+            self._tf_static.publish(self._message(transforms=msgs))
