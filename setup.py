@@ -36,6 +36,7 @@ setup(
             'point_cloud_node = mvg_ros.ros.point_cloud_node:main',
             'stereo_node = mvg_ros.ros.stereo_node:main',
             'stereo_odometry_node = mvg_ros.ros.odometry_node:main',
+            'planar_target_node = mvg_ros.ros.planar_target_node:main',
         ],
     },
 )

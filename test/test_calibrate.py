@@ -1,8 +1,4 @@
-"""`mvg-ros calibrate` on rendered views of a known rig (core/synth_board): accuracy, outputs, bad input.
-
-The rig: VGA plumb-bob lenses, 0.12 m baseline, the right camera turned by (0.3, -0.5, 0.2) deg;
-a 9x6 chessboard of 0.03 m squares at 0.35-0.7 m, sensor noise (2 grey levels) and 0.6 px blur.
-"""
+"""`mvg-ros calibrate` on rendered views of a known rig (board_rig): accuracy, outputs, bad input."""
 
 from __future__ import annotations
 
@@ -12,23 +8,13 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from board_rig import BASELINE, BOARD, D_LEFT, D_RIGHT, K_LEFT, K_RIGHT, T_RIGHT_LEFT, H, W, calibration_views
 
 from mvg_ros.bag.io import BagWriter
 from mvg_ros.cli import main
-from mvg_ros.core.lie import exp_so3, make_pose
 from mvg_ros.core.synth_board import BoardRenderer
-from mvg_ros.core.targets import Board
 from mvg_ros.ros.convert import array_to_image
 
-W, H = 640, 480
-K_LEFT = np.array([[500.0, 0.0, 322.0], [0.0, 501.0, 238.0], [0.0, 0.0, 1.0]])
-D_LEFT = np.array([-0.25, 0.08, 0.0005, -0.0008, -0.01])
-K_RIGHT = np.array([[505.0, 0.0, 316.0], [0.0, 504.0, 242.0], [0.0, 0.0, 1.0]])
-D_RIGHT = np.array([-0.22, 0.06, -0.0004, 0.0006, 0.0])
-BASELINE = 0.12
-R_RIGHT = exp_so3(np.radians([0.3, -0.5, 0.2]))  # the right camera's orientation in the left frame
-T_RIGHT_LEFT = make_pose(R_RIGHT.T, -R_RIGHT.T @ np.array([BASELINE, 0.0, 0.0]))
-BOARD = Board('chessboard', 9, 6, 0.03)
 BOARD_ARGS = ('--board', '9x6', '--square', '0.03')
 SUMMARY = re.compile(
     r'views_used=(\d+) views_rejected=(\d+) rms_left_px=(\S+) rms_right_px=(\S+) rms_stereo_px=(\S+) '
@@ -36,23 +22,9 @@ SUMMARY = re.compile(
 )
 
 
-def render_rig(n: int, seed: int = 7) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[np.ndarray]]:
-    """``n`` (left, right) grey pairs of the board and its true poses in the left camera."""
-    left, right = BoardRenderer(BOARD, K_LEFT, D_LEFT, W, H), BoardRenderer(BOARD, K_RIGHT, D_RIGHT, W, H)
-    rng = np.random.default_rng(seed)
-    pairs, poses = [], []
-    for _ in range(n):
-        rot = exp_so3(rng.uniform(-0.5, 0.5, 3) * [1.0, 1.0, 0.4])
-        T = make_pose(rot, [rng.uniform(-0.18, 0.02), rng.uniform(-0.12, 0.0), rng.uniform(0.35, 0.7)])
-        a = left.render(T, rng, noise=2.0, blur_px=0.6)
-        pairs.append((a, right.render(T_RIGHT_LEFT @ T, rng, noise=2.0, blur_px=0.6)))
-        poses.append(T)
-    return pairs, poses
-
-
 @pytest.fixture(scope='module')
 def rig() -> tuple[list[tuple[np.ndarray, np.ndarray]], list[np.ndarray]]:
-    return render_rig(15)
+    return calibration_views(15)
 
 
 def write_folder(folder, pairs) -> None:
@@ -120,7 +92,7 @@ def test_a_bad_view_is_rejected_and_named(rig, tmp_path, capsys) -> None:
     pairs, _ = rig
     pairs = list(pairs[:10])
     # a view whose right image is of another moment: the board moved between the two exposures
-    other, _ = render_rig(1, seed=99)
+    other, _ = calibration_views(1, seed=99)
     pairs[4] = (pairs[4][0], other[0][1])
     write_folder(tmp_path / 'views', pairs)
     rc, stdout, _ = calibrate(capsys, str(tmp_path / 'views'), *BOARD_ARGS, '--out', str(tmp_path / 'cal'))

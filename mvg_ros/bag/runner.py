@@ -634,6 +634,7 @@ def run_bag(
     tail_s: float = 1.0,
     tf: bool | None = None,
     compress: bool = False,
+    camera_info: str | None = None,
 ) -> RunSummary:
     """Feed ``bag`` through ``nodes`` in lockstep with sim time; record their outputs in ``out_bag``.
 
@@ -646,7 +647,8 @@ def run_bag(
     the sim clock advances this many seconds more, so periodic outputs (the nodes' 1 Hz
     /diagnostics) report the whole bag; 0 stops at the last message. ``tf``: record the derived
     ``/tf_static`` and ``/tf`` (:mod:`mvg_ros.bag.frames`); None = when a node publishes an ``odom``
-    nav_msgs/Odometry. ``compress``: zstd-chunked MCAP.
+    nav_msgs/Odometry. ``compress``: zstd-chunked MCAP. ``camera_info``: ``LEFT.yaml,RIGHT.yaml``
+    replace the bag's camera_info (:mod:`mvg_ros.bag.camera_info_override`).
     The output bag is closed and readable after an error, SIGINT or SIGTERM (KeyboardInterrupt
     is re-raised after closing). Raises BagError / ParameterError on bad input.
     """
@@ -658,6 +660,7 @@ def run_bag(
     check_output_outside(out_bag, bag, what='--out')
     keep_big_buffers()  # clouds of 10-20 MB per frame: reuse freed buffers (mvg_ros/ros/memory.py)
     types_counts = bag_topics(bag)
+    replace = _camera_info_override(camera_info, types_counts)
     summary = RunSummary(str(bag), str(out_bag), names)
     start = time.monotonic()
     runner: GraphRunner | None = None
@@ -697,7 +700,7 @@ def run_bag(
                 last_ns = None
                 try:
                     for msg in read_messages(bag, topics=sorted(runner.fed)):
-                        runner.feed(msg.topic, msg.data, msg.stamp_ns)
+                        runner.feed(msg.topic, replace(msg.topic, msg.data), msg.stamp_ns)
                         summary.messages_in[msg.topic] = summary.messages_in.get(msg.topic, 0) + 1
                         bar.update()
                         last_ns = msg.stamp_ns
@@ -834,6 +837,7 @@ def play_live(
     compress: bool = False,
     reliable: bool = False,
     tf: bool | None = None,
+    camera_info: str | None = None,
 ) -> RunSummary:
     """Publish ``bag`` over DDS at ``rate`` x real time with ``/clock`` (no lockstep), and record.
 
@@ -854,7 +858,7 @@ def play_live(
     keep-all QoS end to end (the player's publishers and, as parameters, the in-process nodes'
     inputs and outputs; give nodes in other processes the same, e.g. ``mvg-ros up --reliable``).
     ``tf``: record the derived ``/tf_static`` and ``/tf`` as :func:`run_bag` does (None: when an
-    in-process node publishes ``odom``).
+    in-process node publishes ``odom``). ``camera_info``: as :func:`run_bag`'s.
     Output log times are the sim time at reception. Not deterministic (real DDS timing).
     """
     import rclpy
@@ -876,6 +880,7 @@ def play_live(
     check_output_outside(out_bag, bag, what='--out')
     keep_big_buffers()
     types_counts = bag_topics(bag)
+    replace = _camera_info_override(camera_info, types_counts)
     classes: dict[str, Any] = {}
     for topic, (msgtype, _) in sorted(types_counts.items()):
         if topic == CLOCK_TOPIC:
@@ -983,17 +988,18 @@ def play_live(
                 failed: dict[str, int] = {}
                 last_ns = 0
                 for msg in read_messages(bag, topics=sorted(classes)):
+                    data = replace(msg.topic, msg.data)
                     if wall0 is None:
                         wall0, bag0 = time.monotonic(), msg.stamp_ns
                     delay = wall0 + (msg.stamp_ns - bag0) / 1e9 / rate - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
-                    _check_cdr(msg.topic, msg.data, classes[msg.topic], msg.stamp_ns)
+                    _check_cdr(msg.topic, data, classes[msg.topic], msg.stamp_ns)
                     recorder.set_time(msg.stamp_ns)
-                    recorder.observe_input(msg.topic, msgtype_of(classes[msg.topic]), msg.data)
+                    recorder.observe_input(msg.topic, msgtype_of(classes[msg.topic]), data)
                     clock_pub.publish(Clock(clock=ns_to_stamp(msg.stamp_ns)))
                     try:
-                        pubs[msg.topic].publish(msg.data)
+                        pubs[msg.topic].publish(data)
                     except _rclpy_error() as exc:  # e.g. a keep-all queue still full after its blocking time
                         failed[msg.topic] = failed.get(msg.topic, 0) + 1
                         tqdm.write(f'mvg-ros run --live: {msg.topic}: publish failed: {exc}', file=sys.stderr)
@@ -1044,6 +1050,17 @@ def play_live(
         if summary.interrupted:  # with or without --no-progress: what was done so far
             print(summary.format(), file=sys.stderr)
     return summary
+
+
+def _camera_info_override(
+    camera_info: str | None, types_counts: Mapping[str, tuple[str, int]]
+) -> Callable[[str, bytes], bytes]:
+    """What replaces a played message's CDR: the ``--camera-info`` files' camera_info, or nothing."""
+    if not camera_info:
+        return lambda topic, data: data
+    from mvg_ros.bag.camera_info_override import CameraInfoOverride
+
+    return CameraInfoOverride(camera_info, {t: msgtype for t, (msgtype, _) in types_counts.items()})
 
 
 def _node_flow(node: Any, publish: bool = False) -> Any:

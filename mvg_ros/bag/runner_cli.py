@@ -43,6 +43,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help='record the derived /tf_static and /tf (default: when a node publishes odom; live: in-process)',
     )
+    parser.add_argument(
+        '--camera-info',
+        metavar='LEFT.yaml,RIGHT.yaml',
+        help="replace the bag's left and right camera_info with these calibration files "
+        '(camera_calibration_parsers YAML, e.g. from mvg-ros calibrate); headers kept',
+    )
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument(
         '--linger',
@@ -94,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
         exclude=args.exclude,
         compress=args.compress,
         tf=args.tf,
+        camera_info=args.camera_info,
     )
     if args.live:
         summary = play_live(

@@ -385,18 +385,23 @@ class StereoTargetTracker:
     The left view is searched near the last frame's corners (their box grown by ``margin`` of its
     size on each side), the whole image when that fails; the right view is not searched: its
     corners are predicted from the left view's pose (each left corner moved by its disparity) and
-    refined by ``cornerSubPix``, corners that moved more than ``max_refine_px`` dropped (both of
-    IPPE's solutions are tried and the one whose corners moved least kept). Where fewer than half
-    the corners survive, the right view is searched around the prediction. The pose is
-    :func:`pose_from_stereo` of the two views. ``thorough`` adds the slow sector-based detector
-    to whole-image searches.
+    refined by ``cornerSubPix``, corners that moved more than ``max_refine_px`` dropped (where the
+    left view leaves IPPE's two solutions alike, both are tried and the one whose corners moved
+    least kept; a wrong prediction can land on a neighbouring corner and move little). Where fewer
+    than half the corners survive, or the pair's reprojection RMS exceeds ``max_stereo_rms_px``,
+    the right view is searched instead. The pose is :func:`pose_from_stereo` of the two views
+    (the left view's alone when the right one has no target). ``thorough`` adds the slow sector-based detector
+    to whole-image searches. ``delta_cx``: left cx - right cx of the rectified pair (px; the right
+    camera shares the left's ``K`` otherwise).
     """
 
     board: Board
     K: F64
     baseline_m: float
+    delta_cx: float = 0.0
     margin: float = 0.5
     max_refine_px: float = 1.5
+    max_stereo_rms_px: float = 1.0
     thorough: bool = False
     _last: Detection | None = None
 
@@ -416,8 +421,12 @@ class StereoTargetTracker:
         X = self.board.object_points()
         K = np.asarray(self.K, np.float64)
         best: tuple[float, npt.NDArray[np.float32], npt.NDArray[np.bool_]] | None = None
-        for T, _ in _ippe(left, self.board, K):
+        solutions = _ippe(left, self.board, K)
+        for T, err in solutions:
+            if err > max(3.0 * solutions[0][1], solutions[0][1] + 0.3):  # a flip the left view rules out
+                continue
             grid = _project(T, X, K, float(self.baseline_m)).astype(np.float32)
+            grid[:, 0] -= self.delta_cx
             half = _subpix_half(grid, self.board)
             predicted = grid[left.ids]
             h, w = gray.shape[:2]
@@ -451,13 +460,21 @@ class StereoTargetTracker:
             return TrackedTarget(None, None, None, 'none', False)
         self._last = dl
         dr = self._predict_right(right, dl)
-        predicted = dr is not None
-        if dr is None:
-            shifted = dl.uv - np.array([self.K[0, 0] * self.baseline_m / 0.5, 0.0])  # down to 0.5 m range
-            dr = detect(right, self.board, self._roi(np.vstack([dl.uv, shifted])), thorough=False)
-        if dr is None:
+        if dr is not None:
+            pose = self._stereo_pose(dl, dr)
+            if pose is not None and pose.rms_px <= self.max_stereo_rms_px:
+                return TrackedTarget(pose, dl, dr, search, True)
+        # the right view searched between the left corners and where they would be at 0.5 m
+        shifted = dl.uv - np.array([self.K[0, 0] * self.baseline_m / 0.5 + self.delta_cx, 0.0])
+        dr = detect(right, self.board, self._roi(np.vstack([dl.uv, shifted])), thorough=False)
+        pose = self._stereo_pose(dl, dr) if dr is not None else None
+        if pose is None:
             return TrackedTarget(pose_from_view(dl, self.board, self.K), dl, None, search, False)
-        if len(np.intersect1d(dl.ids, dr.ids)) < 4:
-            return TrackedTarget(pose_from_view(dl, self.board, self.K), dl, None, search, False)
-        pose = pose_from_stereo(dl, dr, self.board, self.K, self.baseline_m)
-        return TrackedTarget(pose, dl, dr, search, predicted)
+        return TrackedTarget(pose, dl, dr, search, False)
+
+    def _stereo_pose(self, left: Detection, right: Detection) -> TargetPose | None:
+        """:func:`pose_from_stereo` with the right corners moved to the left camera's ``K``."""
+        if len(np.intersect1d(left.ids, right.ids)) < 4:
+            return None
+        shifted = (right.uv + np.array([self.delta_cx, 0.0], np.float32)).astype(np.float32)
+        return pose_from_stereo(left, Detection(shifted, right.ids), self.board, self.K, self.baseline_m)

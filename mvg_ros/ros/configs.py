@@ -9,12 +9,12 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from mvg_ros.ros import disparity_node, odometry_node, point_cloud_node, stereo_node
+from mvg_ros.ros import disparity_node, odometry_node, planar_target_node, point_cloud_node, stereo_node
 from mvg_ros.ros.params import params_yaml
 
 __all__ = ['NODE_MODULES', 'config_text', 'write_configs']
 
-NODE_MODULES = (disparity_node, point_cloud_node, stereo_node, odometry_node)
+NODE_MODULES = (disparity_node, point_cloud_node, stereo_node, odometry_node, planar_target_node)
 
 
 def config_text(node_name: str, classes: Sequence[type], prefixes: Sequence[str] = ()) -> str:

@@ -43,6 +43,7 @@ __all__ = [
     'to_rgb8',
     'camera_infos_to_model',
     'model_to_camera_infos',
+    'camera_info_from_yaml',
     'cloud_fields',
     'points_to_cloud',
     'cloud_to_points',
@@ -292,6 +293,54 @@ def model_to_camera_infos(model: StereoCameraModel, stamp_ns: int) -> tuple[Came
         )
 
     return info(model.left), info(model.right)
+
+
+def camera_info_from_yaml(doc: Any, source: str) -> CameraInfo:
+    """A CameraInfo (header empty) from a camera_calibration_parsers YAML document.
+
+    The fields ROS drivers load: ``image_width``, ``image_height``, ``distortion_model``,
+    ``camera_matrix`` (3x3), ``distortion_coefficients`` (1xN), ``rectification_matrix`` (3x3),
+    ``projection_matrix`` (3x4), each matrix as ``{rows, cols, data}``. CalibrationError naming
+    ``source`` and the field when one is missing, of the wrong size or not finite.
+    """
+    if not isinstance(doc, dict):
+        raise CalibrationError(f'{source}: not a camera calibration YAML (expected a mapping)')
+
+    def field(name: str) -> Any:
+        if name not in doc:
+            raise CalibrationError(f'{source}: field {name} is missing')
+        return doc[name]
+
+    def matrix(name: str, rows: int | None, cols: int | None) -> list[float]:
+        m = field(name)
+        try:
+            data = [float(v) for v in m['data']]
+            shape = (int(m['rows']), int(m['cols']))
+        except (TypeError, KeyError, ValueError) as exc:
+            raise CalibrationError(f'{source}: field {name}: expected rows, cols and data ({exc})') from exc
+        want = (rows if rows is not None else shape[0], cols if cols is not None else shape[1])
+        if shape != want or len(data) != shape[0] * shape[1]:
+            raise CalibrationError(
+                f'{source}: field {name} is {shape[0]}x{shape[1]} with {len(data)} values, expected '
+                f'{want[0]}x{want[1]}'
+            )
+        if not all(math.isfinite(v) for v in data):
+            raise CalibrationError(f'{source}: field {name} holds a value that is not finite')
+        return data
+
+    try:
+        width, height = int(field('image_width')), int(field('image_height'))
+    except (TypeError, ValueError) as exc:
+        raise CalibrationError(f'{source}: image_width / image_height: {exc}') from exc
+    return CameraInfo(
+        width=width,
+        height=height,
+        distortion_model=str(field('distortion_model')),
+        k=matrix('camera_matrix', 3, 3),
+        d=matrix('distortion_coefficients', 1, None),
+        r=matrix('rectification_matrix', 3, 3),
+        p=matrix('projection_matrix', 3, 4),
+    )
 
 
 # ------------------------------------------------------------------------------------ PointCloud2

@@ -21,6 +21,7 @@ NODES: dict[str, str] = {
     'point_cloud': 'mvg_ros.ros.point_cloud_node:PointCloudNode',
     'stereo': 'mvg_ros.ros.stereo_node:StereoNode',
     'odometry': 'mvg_ros.ros.odometry_node:StereoOdometryNode',
+    'planar_target': 'mvg_ros.ros.planar_target_node:PlanarTargetNode',
 }
 
 #: Console-script name (setup.py, = the node's default name) -> short name in NODES.
@@ -29,6 +30,7 @@ SCRIPTS: dict[str, str] = {
     'point_cloud_node': 'point_cloud',
     'stereo_node': 'stereo',
     'stereo_odometry_node': 'odometry',
+    'planar_target_node': 'planar_target',
 }
 
 
