@@ -8,11 +8,10 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from board_rig import BASELINE, BOARD, D_LEFT, D_RIGHT, K_LEFT, K_RIGHT, T_RIGHT_LEFT, H, W, calibration_views
+from board_rig import RIG, calibration_views, renderers
 
 from mvg_ros.bag.io import BagWriter
 from mvg_ros.cli import main
-from mvg_ros.core.synth_board import BoardRenderer
 from mvg_ros.ros.convert import array_to_image
 
 BOARD_ARGS = ('--board', '9x6', '--square', '0.03')
@@ -57,20 +56,21 @@ def test_calibration_of_a_known_rig_from_a_folder(rig, tmp_path, capsys) -> None
     used, rejected = int(summary.group(1)), int(summary.group(2))
     assert used + rejected == 15 and used >= 14
     left, right = (yaml.safe_load((out / f'{side}.yaml').read_text()) for side in ('left', 'right'))
-    assert (left['image_width'], left['image_height'], left['distortion_model']) == (W, H, 'plumb_bob')
-    for doc, K in ((left, K_LEFT), (right, K_RIGHT)):
+    size_and_model = (left['image_width'], left['image_height'], left['distortion_model'])
+    assert size_and_model == (RIG.width, RIG.height, 'plumb_bob')
+    for doc, K in ((left, RIG.K_left), (right, RIG.K_right)):
         Kc = matrix(doc, 'camera_matrix')
         assert np.all(np.abs(np.diag(Kc)[:2] / np.diag(K)[:2] - 1) < 0.003)  # focal lengths within 0.3 %
         assert np.all(np.abs(Kc[:2, 2] - K[:2, 2]) < 1.0)  # principal points within 1 px
     P1, P2 = matrix(left, 'projection_matrix'), matrix(right, 'projection_matrix')
     baseline = -P2[0, 3] / P2[0, 0]
-    assert abs(baseline / BASELINE - 1) < 0.003
+    assert abs(baseline / RIG.baseline_m - 1) < 0.003
     assert float(summary.group(6)) == pytest.approx(baseline, rel=1e-4)
     # the true corners, rectified with the written YAMLs, agree in row
     rows = []
+    left_cam, right_cam = renderers()
     for T in poses:
-        uv = [BoardRenderer(BOARD, K, D, W, H).corners(pose)
-              for K, D, pose in ((K_LEFT, D_LEFT, T), (K_RIGHT, D_RIGHT, T_RIGHT_LEFT @ T))]
+        uv = [left_cam.corners(T), right_cam.corners(RIG.T_right_left @ T)]
         rect = [
             cv2.undistortPoints(p.reshape(-1, 1, 2), matrix(doc, 'camera_matrix'),
                                 matrix(doc, 'distortion_coefficients'), R=matrix(doc, 'rectification_matrix'),
@@ -99,7 +99,8 @@ def test_a_bad_view_is_rejected_and_named(rig, tmp_path, capsys) -> None:
     assert rc == 0
     assert 'rejected left_04.png + right_04.png: stereo reprojection RMS' in stdout
     summary = SUMMARY.search(stdout.strip().splitlines()[-1])
-    assert summary is not None and summary.group(1, 2) == ('9', '1')
+    assert summary is not None and int(summary.group(1)) + int(summary.group(2)) == 10
+    assert stdout.count('calibrate: rejected') == int(summary.group(2))  # every rejected view is named
     assert float(summary.group(5)) < 0.1  # the stereo RMS without it
     assert 'stereo reprojection RMS' in (tmp_path / 'cal' / 'report' / 'index.html').read_text()
 
@@ -136,7 +137,7 @@ def test_calibration_from_a_bag(rig, tmp_path, capsys) -> None:
     assert summary is not None and int(summary.group(1)) + int(summary.group(2)) == 8
     right = yaml.safe_load((out / 'right.yaml').read_text())
     baseline = -matrix(right, 'projection_matrix')[0, 3] / matrix(right, 'projection_matrix')[0, 0]
-    assert abs(baseline / BASELINE - 1) < 0.005
+    assert abs(baseline / RIG.baseline_m - 1) < 0.005
 
 
 def one_line_error(capsys, *args: str) -> str:
@@ -150,7 +151,7 @@ def one_line_error(capsys, *args: str) -> str:
 def test_bad_inputs_give_one_readable_line(rig, tmp_path, capsys) -> None:
     pairs, _ = rig
     args = [*BOARD_ARGS, '--out', str(tmp_path / 'cal')]
-    blank = np.full((H, W), 120, np.uint8)
+    blank = np.full((RIG.height, RIG.width), 120, np.uint8)
     write_folder(tmp_path / 'blank', [(blank, blank)] * 3)
     line = one_line_error(capsys, str(tmp_path / 'blank'), *args)
     assert 'no chessboard of 9x6 inner corners found in any of the 3 pairs' in line

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import yaml
-from board_rig import BOARD, K_LEFT, K_RIGHT, H, W, calibration_views, render_pair
+from board_rig import BOARD, RIG, calibration_views, render_pair
 from sensor_msgs.msg import CameraInfo
 
 from mvg_ros.bag.io import BagWriter, deserialize, read_messages
@@ -22,7 +22,7 @@ from mvg_ros.cli import main
 from mvg_ros.core.camera import StereoCameraModel
 from mvg_ros.core.lie import exp_so3, make_pose
 from mvg_ros.core.metrics import T_from_quat
-from mvg_ros.core.synth_board import BoardRenderer
+from mvg_ros.core.synth_board import BoardRenderer, landing_approach
 from mvg_ros.core.targets import Board
 from mvg_ros.errors import BagError, CalibrationError, ParameterError
 from mvg_ros.ros.convert import array_to_image, make_header, model_to_camera_infos, stamp_to_ns
@@ -75,15 +75,10 @@ def test_landing_approach_through_the_node(tmp_path) -> None:
     render = BoardRenderer(board, K, np.zeros(5), 640, 480)
     rng = np.random.default_rng(3)
     n = 30
-    pairs, truth = [], []
-    for k in range(n):
-        s = k / (n - 1)
-        centre = [0.4 * (1 - s) * np.sin(5 * s), 0.25 * (1 - s) * np.cos(4 * s), 8.0 - 7.0 * s]
-        T = board_pose(board, centre, [0.12 * np.sin(3 * s), 0.1 * np.cos(2 * s), 0.3 * s])
-        pairs.append((render.render(T, rng, noise=3.0, blur_px=0.8, light=0.3),
-                      render.render(make_pose(np.eye(3), [-0.12, 0, 0]) @ T, rng, noise=3.0, blur_px=0.8,
-                                    light=0.3)))
-        truth.append((T, np.array(centre)))
+    truth = landing_approach(board, n)
+    shift = make_pose(np.eye(3), [-0.12, 0.0, 0.0])  # the right camera of the rectified pair
+    pairs = [(render.render(T, rng, noise=3.0, blur_px=0.8, light=0.3),
+              render.render(shift @ T, rng, noise=3.0, blur_px=0.8, light=0.3)) for T, _ in truth]
     stamps = write_pairs(tmp_path / 'landing', pairs, model_to_camera_infos(model, T0))
     summary = run_bag(tmp_path / 'landing', tmp_path / 'out', 'planar_target', progress=False)
     assert not summary.silent
@@ -107,8 +102,9 @@ def raw_info(K: np.ndarray, baseline_m: float, frame: str, right: bool) -> Camer
     P = np.hstack([np.array([[502.0, 0.0, 319.0], [0.0, 502.0, 240.0], [0.0, 0.0, 1.0]]), np.zeros((3, 1))])
     if right:
         P[0, 3] = -K[0, 0] * baseline_m
-    return CameraInfo(width=W, height=H, distortion_model='plumb_bob', d=[0.0] * 5, k=K.reshape(-1),
-                      r=np.eye(3).reshape(-1), p=P.reshape(-1), header=make_header(T0, frame))
+    return CameraInfo(width=RIG.width, height=RIG.height, distortion_model='plumb_bob', d=[0.0] * 5,
+                      k=K.reshape(-1), r=np.eye(3).reshape(-1), p=P.reshape(-1),
+                      header=make_header(T0, frame))
 
 
 @pytest.fixture(scope='module')
@@ -131,7 +127,8 @@ def test_camera_info_from_mvg_ros_calibrate_on_replay(calibrated, tmp_path) -> N
     truth = [board_pose(BOARD, [0.02 * k - 0.05, 0.01 * k - 0.02, 0.55 + 0.05 * k], [0.2, -0.1 * k, 0.05])
              for k in range(6)]
     pairs = [render_pair(T, rng) for T in truth]
-    stale = (raw_info(K_LEFT, 0.11, LEFT, False), raw_info(K_RIGHT, 0.11, RIGHT, True))  # an old calibration
+    # an old calibration: no distortion, no rectification, a baseline of 0.11 m
+    stale = (raw_info(RIG.K_left, 0.11, LEFT, False), raw_info(RIG.K_right, 0.11, RIGHT, True))
     stamps = write_pairs(tmp_path / 'raw', pairs, stale)
     params = {'rectify': True, 'square_size': 0.03}
     spec = f'{calibrated / "left.yaml"},{calibrated / "right.yaml"}'
@@ -155,7 +152,7 @@ def test_camera_info_from_mvg_ros_calibrate_on_replay(calibrated, tmp_path) -> N
 
 
 def test_camera_info_override_refuses_what_does_not_fit(calibrated, tmp_path) -> None:
-    stale = (raw_info(K_LEFT, 0.11, LEFT, False), raw_info(K_RIGHT, 0.11, RIGHT, True))
+    stale = (raw_info(RIG.K_left, 0.11, LEFT, False), raw_info(RIG.K_right, 0.11, RIGHT, True))
     write_pairs(tmp_path / 'raw', [render_pair(board_pose(BOARD, [0, 0, 0.6], [0.1, 0, 0]),
                                                np.random.default_rng(0))], stale)
     left, right = calibrated / 'left.yaml', calibrated / 'right.yaml'
@@ -192,7 +189,7 @@ def test_camera_info_override_refuses_what_does_not_fit(calibrated, tmp_path) ->
 
 def test_bad_target_parameters_are_refused(tmp_path) -> None:
     with BagWriter(tmp_path / 'empty') as writer:
-        writer.write('/stereo/left/camera_info', raw_info(K_LEFT, 0.12, LEFT, False), T0)
+        writer.write('/stereo/left/camera_info', raw_info(RIG.K_left, 0.12, LEFT, False), T0)
     for params, words in (({'target_type': 'circles'}, "target 'circles'"),
                           ({'target_type': 'charuco', 'marker_size': 0.2}, 'charuco marker size 0.2')):
         with pytest.raises(ParameterError, match=words):

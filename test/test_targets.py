@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mvg_ros.core.lie import exp_so3, make_pose
-from mvg_ros.core.synth_board import BoardRenderer
+from mvg_ros.core.synth_board import BoardRenderer, landing_approach
 from mvg_ros.core.targets import Board, StereoTargetTracker, detect, pose_from_stereo, pose_from_view
 from mvg_ros.errors import CalibrationError
 
@@ -104,10 +104,7 @@ def test_landing_approach_through_the_tracker() -> None:
     tracker = StereoTargetTracker(board, K, BASELINE)
     n = 24
     centre_err, normal_err, predicted = [], [], 0
-    for k in range(n):
-        s = k / (n - 1)
-        centre = [0.4 * (1 - s) * np.sin(5 * s), 0.25 * (1 - s) * np.cos(4 * s), 8.0 - 7.0 * s]
-        T = board_pose(board, centre, [0.12 * np.sin(3 * s), 0.1 * np.cos(2 * s), 0.3 * s])
+    for T, centre in landing_approach(board, n):
         left = render.render(T, rng, noise=3.0, blur_px=0.8, light=0.3)
         right = render.render(RIGHT_OF_LEFT @ T, rng, noise=3.0, blur_px=0.8, light=0.3)
         result = tracker.update(left, right)

@@ -172,9 +172,11 @@ def calibrate_stereo(
         cams.append(cam)
         kept.append(set(errors))
     both = sorted(kept[0] & kept[1])
-    for i in range(len(views)):
-        if i not in both and i not in rejected and views[i][0] is not None and views[i][1] is not None:
-            rejected[i] = 'the target was not found in both images'
+    for i, (left, right) in enumerate(views):
+        if i in both or i in rejected:
+            continue
+        missing = [side for side, d in (('left', left), ('right', right)) if d is None or len(d) < 6]
+        rejected[i] = f'no target found in the {" and ".join(missing)} image'
     result = _stereo(views, both, board, size, cams, model)
     bad = _outliers({i: max(e) for i, e in result[-1].items()})
     for i in bad:

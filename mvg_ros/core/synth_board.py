@@ -9,6 +9,9 @@ texture of ``texels_per_square`` per square (bilinear, the texture blurred to th
 pixel so a distant board does not alias). Optional: Gaussian ``blur_px``, a ``light`` gradient
 across the image (uneven lighting, +-share), sensor ``noise`` (grey levels). The true corners are
 the distorted projections of the board's corners (:meth:`BoardRenderer.corners`).
+
+:data:`CALIBRATION_RIG` (a :class:`StereoRig`) with :func:`calibration_poses`, and
+:func:`landing_approach`, are the scenes of the calibration and target-pose tests and benchmarks.
 """
 
 from __future__ import annotations
@@ -19,9 +22,10 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from mvg_ros.core.lie import exp_so3, make_pose
 from mvg_ros.core.targets import Board
 
-__all__ = ['BoardRenderer']
+__all__ = ['BoardRenderer', 'StereoRig', 'CALIBRATION_RIG', 'calibration_poses', 'landing_approach']
 
 F64 = npt.NDArray[np.float64]
 
@@ -108,3 +112,71 @@ class BoardRenderer:
             gen = rng or np.random.default_rng(0)
             img = img + np.asarray(gen.normal(0.0, noise, img.shape), np.float32)
         return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+@dataclasses.dataclass(frozen=True)
+class StereoRig:
+    """Two plumb-bob cameras; the right one at ``baseline_m`` along the left's x, turned by ``R_right``.
+
+    ``R_right``: the right camera's orientation in the left camera's frame.
+    """
+
+    K_left: F64
+    D_left: F64
+    K_right: F64
+    D_right: F64
+    R_right: F64
+    baseline_m: float
+    width: int
+    height: int
+
+    @property
+    def T_right_left(self) -> F64:
+        """Left-camera coordinates -> right-camera coordinates."""
+        return make_pose(self.R_right.T, -self.R_right.T @ np.array([self.baseline_m, 0.0, 0.0]))
+
+    def renderers(self, board: Board) -> tuple[BoardRenderer, BoardRenderer]:
+        """The left and right cameras."""
+        return (BoardRenderer(board, self.K_left, self.D_left, self.width, self.height),
+                BoardRenderer(board, self.K_right, self.D_right, self.width, self.height))
+
+
+#: VGA plumb-bob lenses, 0.12 m baseline, the right camera turned by (0.3, -0.5, 0.2) deg.
+CALIBRATION_RIG = StereoRig(
+    K_left=np.array([[500.0, 0.0, 322.0], [0.0, 501.0, 238.0], [0.0, 0.0, 1.0]]),
+    D_left=np.array([-0.25, 0.08, 0.0005, -0.0008, -0.01]),
+    K_right=np.array([[505.0, 0.0, 316.0], [0.0, 504.0, 242.0], [0.0, 0.0, 1.0]]),
+    D_right=np.array([-0.22, 0.06, -0.0004, 0.0006, 0.0]),
+    R_right=exp_so3(np.radians([0.3, -0.5, 0.2])),
+    baseline_m=0.12,
+    width=640,
+    height=480,
+)
+
+
+def calibration_poses(n: int, rng: np.random.Generator) -> list[F64]:
+    """``n`` varied board poses (T_left_board) at 0.35-0.7 m, turned up to 0.5 rad about x and y.
+
+    Made for a 9x6 board of 0.03 m squares seen by :data:`CALIBRATION_RIG`.
+    """
+    poses = []
+    for _ in range(n):
+        rot = exp_so3(rng.uniform(-0.5, 0.5, 3) * [1.0, 1.0, 0.4])
+        t = [rng.uniform(-0.18, 0.02), rng.uniform(-0.12, 0.0), rng.uniform(0.35, 0.7)]
+        poses.append(make_pose(rot, t))
+    return poses
+
+
+def landing_approach(board: Board, n: int) -> list[tuple[F64, F64]]:
+    """``n`` frames of a descent onto ``board`` from 8 m to 1 m: (T_cam_board, grid centre in the camera, m).
+
+    The camera looks down at the pad, drifting sideways (up to 0.4 m) and turning (up to 17 deg
+    about its axis, 7 deg of tilt) on the way.
+    """
+    frames = []
+    for k in range(n):
+        s = k / max(n - 1, 1)
+        centre = np.array([0.4 * (1 - s) * np.sin(5 * s), 0.25 * (1 - s) * np.cos(4 * s), 8.0 - 7.0 * s])
+        R = exp_so3(np.array([0.12 * np.sin(3 * s), 0.1 * np.cos(2 * s), 0.3 * s]))
+        frames.append((make_pose(R, centre - R @ board.centre), centre))
+    return frames
