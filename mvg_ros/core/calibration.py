@@ -172,10 +172,10 @@ def calibrate_stereo(
         cams.append(cam)
         kept.append(set(errors))
     both = sorted(kept[0] & kept[1])
-    for i, (left, right) in enumerate(views):
+    for i, view in enumerate(views):
         if i in both or i in rejected:
             continue
-        missing = [side for side, d in (('left', left), ('right', right)) if d is None or len(d) < 6]
+        missing = [side for side, d in zip(('left', 'right'), view, strict=True) if d is None or len(d) < 6]
         rejected[i] = f'no target found in the {" and ".join(missing)} image'
     result = _stereo(views, both, board, size, cams, model)
     bad = _outliers({i: max(e) for i, e in result[-1].items()})
