@@ -25,6 +25,8 @@ BENCHES = {
     'odometry': 'VO frontend per stage on KITTI-size and 640x480 frames, the odometry node against it, '
     'and (--graph) the whole replay graph against real time',
     'soak': 'stereo, odometry and GTSAM backend over a synthetic loop of N frames: memory, frames lost',
+    'targets': 'stereo calibration against plain OpenCV, and target pose on a landing approach (tracker, '
+    'whole-image search, planar_target_node) on rendered views with exact truth',
 }
 
 

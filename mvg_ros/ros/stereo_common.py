@@ -15,7 +15,7 @@
   and rectifies raw images (``rectify: true``) with maps cached per camera_info;
 - logs bad messages (throttled), counts them in diagnostics and skips them;
 - publishes sync diagnostics on ``/diagnostics`` (pairs matched / dropped / processed,
-  calibration state, last processing time, rate) and, when no pair has synced for
+  calibration state, last and mean processing time, rate) and, when no pair has synced for
   ``sync_warn_after_s`` (5 s) of the node's clock, a WARN with the synchroniser's explanation of
   the observed stamp offsets and the parameter to change.
 
@@ -186,6 +186,7 @@ class StereoNodeBase(Node):
         self._last_pair_ns = self._now_ns()
         self._rate_window: tuple[int, int] = (self._last_pair_ns, 0)
         self._last_set_ns: int | None = None  # stamp of the last set skip_repeated() let through
+        self._processing_ms_total = 0.0  # over the pairs processed: mean_processing_ms
         for key in ('pairs_processed', 'pairs_rejected_calibration', 'messages_bad', 'frames_repeated'):
             self.diag.counters[key] = 0
         self.diag.set_value('calibration', 'no camera_info yet')
@@ -264,8 +265,11 @@ class StereoNodeBase(Node):
             self.report_bad_input(str(exc))
             return
         if done:
-            self.diag.count('pairs_processed')
-            self.diag.set_value('last_processing_ms', f'{(time.perf_counter() - t0) * 1e3:.2f}')
+            ms = (time.perf_counter() - t0) * 1e3
+            n = self.diag.count('pairs_processed')
+            self._processing_ms_total += ms
+            self.diag.set_value('last_processing_ms', f'{ms:.2f}')
+            self.diag.set_value('mean_processing_ms', f'{self._processing_ms_total / n:.2f}')
             self.diag.clear_condition('input')  # a bad message is reported once, then counted
 
     def skip_repeated(self, stamp_ns: int) -> bool:
