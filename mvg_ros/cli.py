@@ -9,13 +9,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
-import math
 import signal
 import sys
-from typing import Any
 
 from mvg_ros.errors import MvgError
+from mvg_ros.jsonout import json_text  # noqa: F401  (its old home; mvg_ros.jsonout is the one to import)
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -34,21 +32,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'batch': ('mvg_ros.bag.batch_cli', 'run + eval many bags x parameter sets on Dask, regression gate'),
     'bench': ('mvg_ros.bench.cli', 'benchmarks: convert | synth | stereo (print ratios)'),
 }
-
-
-def json_text(value: Any) -> str:
-    """``value`` as strict JSON text (indent 2) for ``--json`` output: NaN and inf become null."""
-
-    def clean(v: Any) -> Any:
-        if isinstance(v, dict):
-            return {k: clean(x) for k, x in v.items()}
-        if isinstance(v, (list, tuple)):
-            return [clean(x) for x in v]
-        if isinstance(v, float) and not math.isfinite(v):
-            return None
-        return v
-
-    return json.dumps(clean(value), indent=2, allow_nan=False)
 
 
 def _usage() -> str:

@@ -18,12 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from mvg_ros.cli import json_text
 from mvg_ros.core.disparity_metrics import score_disparity
 from mvg_ros.core.disparity_range import gt_range_warning
 from mvg_ros.core.middlebury import MASKS, find_scenes, load_scene
 from mvg_ros.core.stereo import PRESETS, StereoMatcher, StereoParams
 from mvg_ros.errors import ParameterError
+from mvg_ros.jsonout import json_text
 
 __all__ = ['add_arguments', 'run', 'evaluate', 'parse_overrides']
 

@@ -328,7 +328,7 @@ def test_real_kitti_ground_truth_round_trip(tmp_path, capsys):
 def test_json_text_is_strict_json():
     import json
 
-    from mvg_ros.cli import json_text
+    from mvg_ros.jsonout import json_text
 
     text = json_text({'a': [float('nan'), 1.5], 'b': (float('inf'), 2), 'c': {'d': -float('inf')}})
     assert json.loads(text) == {'a': [None, 1.5], 'b': [None, 2], 'c': {'d': None}}

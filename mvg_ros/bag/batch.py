@@ -427,7 +427,7 @@ def evaluate_output(out_bag: Path, gt_bag: str) -> tuple[dict[str, Any], dict[st
 
 def _write_json(path: Path, value: Any) -> None:
     """Write strict JSON (NaN -> null) atomically: a reader sees the old file or the whole new one."""
-    from mvg_ros.cli import json_text
+    from mvg_ros.jsonout import json_text
 
     tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
     tmp.write_text(json_text(value) + '\n')
@@ -505,7 +505,7 @@ def run_task(task: Task) -> dict[str, Any]:
 
 
 def _json_roundtrip(value: Any) -> str:
-    from mvg_ros.cli import json_text
+    from mvg_ros.jsonout import json_text
 
     return json_text(value)
 

@@ -34,11 +34,11 @@ import numpy as np
 from tqdm import tqdm
 
 from mvg_ros.bag.io import BagMessage, bag_topics, deserialize, read_messages
-from mvg_ros.cli import json_text
 from mvg_ros.core import metrics as M
 from mvg_ros.core.camera import R_BODY_OPTICAL
 from mvg_ros.core.disparity_metrics import bad_pixel_pct, score_disparity
 from mvg_ros.errors import BagError, MvgError
+from mvg_ros.jsonout import json_text
 from mvg_ros.ros.convert import image_to_array, msg_to_disparity, stamp_to_ns, trajectory_poses
 from mvg_ros.topics import (
     DISPARITY,
