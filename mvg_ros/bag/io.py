@@ -41,6 +41,7 @@ from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, TypesysError, get_types_from_msg, get_typestore
 
 from mvg_ros.bag.fastwrite import PieceWriter, WriteBehind, canonical_pieces
+from mvg_ros.bag.mcap_magic import MAGIC, has_footer
 from mvg_ros.errors import BagError
 
 __all__ = [
@@ -379,8 +380,6 @@ def check_output_outside(out: str | Path, inp: str | Path, what: str = 'output')
 
 def _footerless(path: Path) -> BagError | None:
     """The error for an MCAP recording that was never finished (no metadata.yaml or no footer)."""
-    from mvg_ros.bag.repair import MAGIC, has_footer
-
     files = sorted(path.glob('*.mcap')) if path.is_dir() else [path] if path.suffix == '.mcap' else []
     for file in files:
         with file.open('rb') as f:

@@ -32,11 +32,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mvg_ros.bag.mcap_magic import MAGIC, has_footer
 from mvg_ros.errors import BagError
 
 __all__ = ['MAGIC', 'RepairReport', 'mcap_files', 'has_footer', 'repair_bag', 'add_arguments', 'run']
 
-MAGIC = b'\x89MCAP0\r\n'
 _HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _MESSAGE_INDEX, _DATA_END = 1, 2, 3, 4, 5, 6, 7, 15
 _KNOWN_OPS = set(range(0x01, 0x10))
 _COMPRESSIONS = ('', 'zstd', 'lz4')
@@ -107,17 +107,6 @@ def mcap_files(path: str | Path) -> list[Path]:
 
 def _starts_with_magic(path: Path) -> bool:
     with path.open('rb') as f:
-        return f.read(len(MAGIC)) == MAGIC
-
-
-def has_footer(path: str | Path) -> bool:
-    """True if the MCAP file ends with the closing magic (a writer that finished)."""
-    path = Path(path)
-    size = path.stat().st_size
-    if size < 2 * len(MAGIC):
-        return False
-    with path.open('rb') as f:
-        f.seek(size - len(MAGIC))
         return f.read(len(MAGIC)) == MAGIC
 
 
