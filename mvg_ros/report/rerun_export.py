@@ -13,15 +13,13 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from mvg_ros.errors import MvgError
 from mvg_ros.report import plots
-
-if TYPE_CHECKING:
-    from mvg_ros.report.inspect import Report
+from mvg_ros.report.content import TRACKING_STATES, Report
 
 __all__ = ['check_available', 'write_rrd']
 
@@ -49,8 +47,6 @@ def _markdown_table(head: list[str], rows: list[list[str]]) -> str:
 
 def write_rrd(report: Report, path: str | Path) -> None:
     """Write report into a Rerun recording file at path."""
-    from mvg_ros.report.inspect import TRACKING_STATES
-
     rr = check_available()
     t0 = report.t0_ns
     rec = rr.RecordingStream('mvg_ros_inspect')
