@@ -71,6 +71,39 @@ class ShallowEchoNode(Node):
         self.create_subscription(Header, 'burst', self.pub.publish, QoSProfile(depth=1))
 
 
+class SleepNode(Node):
+    """Sleeps ``delay_s`` (0.05 s) per ``left/image_rect``, then publishes a Header on ``<name>_done``.
+
+    Each callback's (start, end) perf_counter times go into ``SleepNode.intervals[name]``, so a test
+    can see whether two such nodes ran at once.
+    """
+
+    intervals: dict[str, list[tuple[float, float]]] = {}
+
+    def __init__(self, name, **kwargs):
+        super().__init__(name, **kwargs)
+        self.delay_s = self.declare_parameter('delay_s', 0.05).value
+        self.pub = self.create_publisher(Header, f'{name}_done', 10)
+        self.create_subscription(Image, 'left/image_rect', self.on_image, 10)
+        SleepNode.intervals[name] = []
+
+    def on_image(self, msg):
+        start = time.perf_counter()
+        time.sleep(self.delay_s)
+        self.pub.publish(Header(stamp=msg.header.stamp, frame_id=self.get_name()))
+        SleepNode.intervals[self.get_name()].append((start, time.perf_counter()))
+
+
+class SleepNodeA(SleepNode):
+    def __init__(self, **kwargs):
+        super().__init__('sleep_a', **kwargs)
+
+
+class SleepNodeB(SleepNode):
+    def __init__(self, **kwargs):
+        super().__init__('sleep_b', **kwargs)
+
+
 def main(args=None):
     return spin_node(InvertNode, args)
 

@@ -145,6 +145,30 @@ def test_two_runs_give_byte_identical_bags(tmp_path):
         )
 
 
+def test_concurrent_callbacks_record_what_the_sequential_run_records(tmp_path):
+    """A thread per node (default) against one callback at a time: the same bytes.
+
+    The graph has parallel consumers of one input (InvertNode, BurstNode, two SleepNodes) and a
+    chain (BurstNode -> ShallowEchoNode, a depth-1 subscriber of three messages per input).
+    """
+    import relay_nodes
+
+    bag = make_bag(tmp_path / 'in', n=12)
+    nodes = ('relay_nodes:InvertNode,relay_nodes:BurstNode,relay_nodes:ShallowEchoNode,'
+             'relay_nodes:SleepNodeA,relay_nodes:SleepNodeB')
+    overlaps = {}
+    for mode in ('sequential', 'concurrent'):
+        run_bag(bag, tmp_path / mode / 'out', nodes, progress=False, concurrent=mode == 'concurrent')
+        a, b = relay_nodes.SleepNode.intervals['sleep_a'], relay_nodes.SleepNode.intervals['sleep_b']
+        assert len(a) == len(b) == 12
+        overlaps[mode] = sum(1 for s1, e1 in a for s2, e2 in b if s1 < e2 and s2 < e1)
+    assert overlaps == {'sequential': 0, 'concurrent': 12}  # each image's two sleeps ran at once
+    out = {mode: (tmp_path / mode / 'out' / 'out.mcap').read_bytes() for mode in overlaps}
+    assert out['sequential'] == out['concurrent']
+    burst_seen = outputs(tmp_path / 'concurrent' / 'out')['/stereo/burst_seen']
+    assert len(burst_seen) == 36  # every burst message reached the depth-1 subscriber
+
+
 def test_summary_names_inputs_nothing_provides(bag, tmp_path):
     # a wrong remap target: the node's input is neither in the bag nor published by a node
     summary = run_bag(bag, tmp_path / 'out', NODE, remaps=['left/image_rect:=/nowhere'], progress=False)

@@ -31,6 +31,7 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -158,12 +159,24 @@ class _Inbound:
 
 
 class _CountingHandle:
-    """Stands in for an rclpy publisher handle; calls ``before`` / ``after`` around each publish."""
+    """Stands in for an rclpy publisher handle; calls ``before`` / ``after`` around each publish.
 
-    def __init__(self, inner: Any, before: Callable[[], None], after: Callable[[], None]) -> None:
+    ``defer(handle, data)`` is asked first with the message's CDR (a callback running in a
+    concurrent batch): when it returns True the publish is held, and made later with
+    :meth:`publish_raw` in the order the sequential run would have made it.
+    """
+
+    def __init__(
+        self,
+        inner: Any,
+        before: Callable[[], None],
+        after: Callable[[], None],
+        deferring: Callable[[], list[tuple[Any, bytes]] | None],
+    ) -> None:
         self._inner = inner
         self._before = before
         self._after = after
+        self._deferring = deferring
 
     def __enter__(self) -> Any:
         return self._inner.__enter__()
@@ -172,11 +185,21 @@ class _CountingHandle:
         return self._inner.__exit__(*exc)
 
     def publish(self, msg: Any) -> None:
+        held = self._deferring()
+        if held is not None:
+            from rclpy.serialization import serialize_message
+
+            held.append((self, serialize_message(msg)))  # as it is now: the node may refill msg
+            return
         self._before()
         self._inner.publish(msg)
         self._after()
 
     def publish_raw(self, data: bytes) -> None:
+        held = self._deferring()
+        if held is not None:
+            held.append((self, bytes(data)))
+            return
         self._before()
         self._inner.publish_raw(data)
         self._after()
@@ -186,7 +209,14 @@ class _CountingHandle:
 
 
 class LockstepGraph:
-    """Deterministic execution of a set of rclpy nodes sharing one context (see module doc)."""
+    """Deterministic execution of a set of rclpy nodes sharing one context (see module doc).
+
+    ``concurrent``: the callbacks the sequential order would run one after another, up to the
+    next ``/clock`` delivery, run at once on a thread per node when they belong to different
+    nodes (OpenCV, numpy and GTSAM release the GIL for their heavy work); what they publish is
+    held and published afterwards in the sequential order, so the run, the sequence numbers and
+    the recording are those of the sequential run. A node's own callbacks stay in order.
+    """
 
     def __init__(
         self,
@@ -194,6 +224,7 @@ class LockstepGraph:
         nodes: Sequence[Any],
         delivery_timeout_s: float = 2.0,
         warn: Callable[[str], None] | None = None,
+        concurrent: bool = True,
     ) -> None:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSCompatibility, qos_check_compatible
@@ -214,6 +245,10 @@ class LockstepGraph:
         self.executor = SingleThreadedExecutor(context=context)
         for node in self._nodes:
             self.executor.add_node(node)
+        self._held = threading.local()  # .publishes: the held publishes of a concurrent callback
+        self._pool: ThreadPoolExecutor | None = None
+        if concurrent and len(self._nodes) > 1:
+            self._pool = ThreadPoolExecutor(max_workers=len(self._nodes), thread_name_prefix='lockstep')
         self.refresh()
 
     def _routed(self, pub: Any, ib: _Inbound) -> bool:
@@ -278,7 +313,9 @@ class LockstepGraph:
         def after() -> None:
             self._take_available(routes)  # at once: a shallow keep-last queue cannot overflow
 
-        pub._Publisher__publisher = _CountingHandle(pub._Publisher__publisher, before, after)
+        pub._Publisher__publisher = _CountingHandle(
+            pub._Publisher__publisher, before, after, lambda: getattr(self._held, 'publishes', None)
+        )
 
     def wait_matched(self) -> None:
         """Wait (bounded) until every publisher sees every subscription routed to it."""
@@ -341,22 +378,62 @@ class LockstepGraph:
                 )
                 ib.expected.clear()
 
+    def _next_batch(self) -> list[_Inbound]:
+        """The callbacks to run now, in sequence order.
+
+        The lowest-sequence one; with ``concurrent`` also those after it, up to the first one of
+        a node already in the batch or of ``/clock``: publishes held to the end of the batch then
+        come in the sequential order.
+        """
+        heads = sorted((ib.inbox[0][0], k) for k, ib in enumerate(self._inbound) if ib.inbox)
+        if not heads:
+            return []
+        first = self._inbound[heads[0][1]]
+        if self._pool is None or first.topic == CLOCK_TOPIC:
+            return [first]
+        batch: list[_Inbound] = []
+        owners: set[str] = set()
+        for _, k in heads:
+            ib = self._inbound[k]
+            if ib.topic == CLOCK_TOPIC or ib.owner in owners:  # a clock step may make timers due;
+                break  # a node's second callback would publish before the next node's first
+            owners.add(ib.owner)
+            batch.append(ib)
+        return batch
+
+    def _run_held(self, ib: _Inbound, args: tuple[Any, ...]) -> list[tuple[Any, bytes]]:
+        """Run one callback on a worker thread, holding what it publishes."""
+        self._held.publishes = held = []
+        try:
+            ib.callback(*args)
+        finally:
+            self._held.publishes = None
+        return held
+
     def drain(self) -> None:
         """Run every queued callback in sequence order until the graph is idle."""
         while True:
             self.refresh()
             self._settle()
-            best: _Inbound | None = None
-            for ib in self._inbound:
-                if ib.inbox and (best is None or ib.inbox[0][0] < best.inbox[0][0]):
-                    best = ib
-            if best is None:
+            batch = self._next_batch()
+            if not batch:
                 return
-            _, args = best.inbox.popleft()
-            best.callback(*args)
+            calls = [(ib, ib.inbox.popleft()[1]) for ib in batch]
+            if len(calls) == 1:
+                ib, args = calls[0]
+                ib.callback(*args)
+                continue
+            assert self._pool is not None
+            futures = [self._pool.submit(self._run_held, ib, args) for ib, args in calls]
+            for future in futures:  # in sequence order: the publishes as the sequential run made them
+                for handle, data in future.result():
+                    handle.publish_raw(data)
+                self._take_available()
 
     def shutdown(self) -> None:
-        """Stop the executor (the nodes stay; their owner destroys them)."""
+        """Stop the executor and the worker threads (the nodes stay; their owner destroys them)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
         self.executor.shutdown(timeout_sec=1.0)
 
 
@@ -446,6 +523,7 @@ class GraphRunner:
         warn: Callable[[str], None] | None = None,
         exclude: Sequence[str] = (),
         tf: bool | None = False,
+        concurrent: bool = True,
     ) -> None:
         import rclpy
 
@@ -468,7 +546,7 @@ class GraphRunner:
             except BaseException:
                 self.close()
                 raise
-        self.graph = LockstepGraph(self.context, self._nodes, delivery_timeout_s, warn)
+        self.graph = LockstepGraph(self.context, self._nodes, delivery_timeout_s, warn, concurrent)
         self.graph.wait_matched()
 
     def _build(
@@ -635,6 +713,7 @@ def run_bag(
     tf: bool | None = None,
     compress: bool = False,
     camera_info: str | None = None,
+    concurrent: bool = True,
 ) -> RunSummary:
     """Feed ``bag`` through ``nodes`` in lockstep with sim time; record their outputs in ``out_bag``.
 
@@ -648,7 +727,9 @@ def run_bag(
     /diagnostics) report the whole bag; 0 stops at the last message. ``tf``: record the derived
     ``/tf_static`` and ``/tf`` (:mod:`mvg_ros.bag.frames`); None = when a node publishes an ``odom``
     nav_msgs/Odometry. ``compress``: zstd-chunked MCAP. ``camera_info``: ``LEFT.yaml,RIGHT.yaml``
-    replace the bag's camera_info (:mod:`mvg_ros.bag.camera_info_override`).
+    replace the bag's camera_info (:mod:`mvg_ros.bag.camera_info_override`). ``concurrent``: the
+    nodes' callbacks of one step run on a thread per node (:class:`LockstepGraph`); False runs
+    them one at a time (the same recording).
     The output bag is closed and readable after an error, SIGINT or SIGTERM (KeyboardInterrupt
     is re-raised after closing). Raises BagError / ParameterError on bad input.
     """
@@ -685,6 +766,7 @@ def run_bag(
                     warn=lambda text: tqdm.write(text, file=sys.stderr),
                     exclude=exclude,
                     tf=tf,
+                    concurrent=concurrent,
                 )
             except BaseException:
                 writer.abort()  # the graph never started (bad --params, node, remap): leave no empty bag

@@ -49,6 +49,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="replace the bag's left and right camera_info with these calibration files "
         '(camera_calibration_parsers YAML, e.g. from mvg-ros calibrate); headers kept',
     )
+    parser.add_argument(
+        '--sequential',
+        action='store_true',
+        help="lockstep: run the nodes' callbacks one at a time instead of a thread per node "
+        '(the same recording, slower)',
+    )
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument(
         '--linger',
@@ -122,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
             args.out,
             DEFAULT_NODES if args.nodes is None else args.nodes,
             tail_s=args.linger,
+            concurrent=not args.sequential,
             **common,
         )
     print(summary.format())

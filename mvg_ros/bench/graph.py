@@ -25,8 +25,9 @@ time is counted once, in the innermost stage):
   (:func:`mvg_ros.bag.fastwrite.canonical_pieces`: decode + encode of all but the big arrays);
 - ``recorder write``: MCAP writing on the writer thread (file writes; overlaps the rest), and
   ``recorder wait``: the graph waiting for that thread (a full queue, the final flush);
-- ``other``: the replay wall time minus the stages above on the graph's thread (executor spins,
-  lockstep bookkeeping, /clock, timers).
+- ``other``: the replay wall time minus the stages timed on the graph's thread: executor
+  spins, lockstep bookkeeping, /clock, timers, and waiting for the nodes' callbacks (those of
+  one step run on a worker thread each, their compute overlapping).
 
 ``realtime_factor`` = frames / replay wall time / 10 Hz, the replay timed from the first bag
 message fed to the bag closed (start-up, i.e. creating the nodes and discovery, printed apart as
@@ -148,29 +149,36 @@ def _passthrough_class() -> type:
 
 # ----------------------------------------------------------------------------- stage accounting
 class StageClock:
-    """Exclusive wall time per stage on one thread (a nested stage's time is taken from its parent)."""
+    """Exclusive wall time per stage, per thread (a nested stage's time is taken from its parent).
+
+    Stages add up over threads in ``ms``; those on the graph's own thread also in ``main_ms``
+    (the nodes' callbacks of one lockstep step run on worker threads, overlapping each other).
+    """
 
     def __init__(self) -> None:
         self.ms: dict[str, float] = defaultdict(float)
-        self._stack: list[list[Any]] = []  # [label, start, time of nested stages]
+        self.main_ms = 0.0
+        self._local = threading.local()  # .stack: [label, start, time of nested stages] per thread
+        self._lock = threading.Lock()
         self._thread = threading.get_ident()
 
     @contextlib.contextmanager
     def stage(self, label: str) -> Iterator[None]:
-        """Time the block as ``label`` (only on the thread that made the clock; elsewhere untimed)."""
-        if threading.get_ident() != self._thread:
-            yield
-            return
+        """Time the block as ``label`` on the calling thread."""
+        stack = self._local.__dict__.setdefault('stack', [])
         entry = [label, time.perf_counter(), 0.0]
-        self._stack.append(entry)
+        stack.append(entry)
         try:
             yield
         finally:
-            self._stack.pop()
+            stack.pop()
             total = (time.perf_counter() - entry[1]) * 1e3
-            self.ms[label] += total - entry[2]
-            if self._stack:
-                self._stack[-1][2] += total
+            with self._lock:
+                self.ms[label] += total - entry[2]
+                if threading.get_ident() == self._thread:
+                    self.main_ms += total - entry[2]
+            if stack:
+                stack[-1][2] += total
 
     def timed(self, label: str | Callable[..., str], fn: Callable[..., Any]) -> Callable[..., Any]:
         """``fn`` wrapped in :meth:`stage` (``label`` may be a function of the call's arguments)."""
@@ -315,8 +323,7 @@ def _run_graph(bag: Path, workdir: Path, nodes: str, preset: str | None) -> dict
     replay_s = probe.closed - probe.first_feed
     stages = {k: v / frames for k, v in probe.clock.ms.items()}
     stages['recorder write'] = probe.write_ms / frames
-    main = sum(v for k, v in stages.items() if k != 'recorder write')
-    stages['other'] = replay_s * 1e3 / frames - main
+    stages['other'] = (replay_s * 1e3 - probe.clock.main_ms) / frames
     return {
         'frames': frames,
         'replay_s': replay_s,
