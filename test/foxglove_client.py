@@ -1,4 +1,4 @@
-"""A minimal Foxglove WebSocket client for the tests (the `websockets` package, foxglove.sdk.v1)."""
+"""A minimal Foxglove WebSocket client for the tests (`websockets`; asks for foxglove.sdk.v1 unless told)."""
 
 from __future__ import annotations
 
@@ -97,9 +97,10 @@ class Client:
         return [(f.log_time_ns, f.payload) for f in self.frames if f.subscription_id in ids]
 
 
-async def connect(port: int, host: str = '127.0.0.1') -> Client:
+async def connect(port: int, host: str = '127.0.0.1', subprotocol: str = SUBPROTOCOL) -> Client:
+    """Connect asking for ``subprotocol`` (foxglove.sdk.v1, or foxglove.websocket.v1 as older clients do)."""
     ws = await websockets.connect(
-        f'ws://{host}:{port}', subprotocols=[SUBPROTOCOL], max_size=None, close_timeout=0.5
+        f'ws://{host}:{port}', subprotocols=[subprotocol], max_size=None, close_timeout=0.5
     )
     client = Client(ws)
     assert await client.wait_for(lambda: bool(client.server_info), 5.0), 'no serverInfo'

@@ -325,3 +325,62 @@ def test_view_serves_the_derived_tf_of_bags_without_tf(tmp_path):
     view.close()
     static = _transforms(client.payloads('/tf_static')[-1][1])
     assert set(static) == {('base_link', 'cam_l'), ('cam_l', 'cam_r'), ('odom', 'odom_gt')}
+
+
+def _string_cdr(text):
+    msg = TYPESTORE.types['std_msgs/msg/String'](data=text)
+    return bytes(TYPESTORE.serialize_cdr(msg, 'std_msgs/msg/String'))
+
+
+@pytest.mark.parametrize('subprotocol', ['foxglove.sdk.v1', 'foxglove.websocket.v1'])
+def test_clients_asking_for_either_subprotocol_are_served(subprotocol):
+    """foxglove.websocket.v1 is what older Lichtblick and PlotJuggler ask for (the protocol's old name)."""
+    payload = _string_cdr('hi')
+    with FoxgloveServer(port=0, time=True) as server:
+        server.advertise('/chatter', 'std_msgs/msg/String')
+
+        async def scenario():
+            client = await connect(server.port, subprotocol=subprotocol)
+            assert client.ws.subprotocol == subprotocol  # the handshake answers with the one asked for
+            assert client.server_info['capabilities'] == ['time']
+            assert await client.wait_for(lambda: '/chatter' in client.channels)
+            await client.subscribe(['/chatter'])
+            for _ in range(250):  # bounded: 5 s
+                if server.subscribed('/chatter'):
+                    break
+                await asyncio.sleep(0.02)
+            assert server.forward('/chatter', payload, 7)
+            server.broadcast_time(9)
+            assert await client.wait_for(lambda: client.payloads('/chatter') and client.time_ns)
+            await client.ws.close()
+            return client
+
+        client = asyncio.run(scenario())
+    assert client.payloads('/chatter') == [(7, payload)] and client.time_ns == [9]
+
+
+@pytest.mark.parametrize('asked', [['foxglove.websocket.v2'], None])
+def test_a_client_asking_for_another_subprotocol_is_told_which_are_served(asked):
+    import websockets
+
+    warnings = []
+    with FoxgloveServer(port=0, warn=warnings.append) as server:
+
+        async def scenario():
+            for _ in range(2):  # the same client retrying: refused each time, logged once
+                with pytest.raises(websockets.InvalidStatus) as refused:
+                    await websockets.connect(
+                        f'ws://127.0.0.1:{server.port}', subprotocols=asked, close_timeout=0.5
+                    )
+            good = await connect(server.port)  # the server goes on serving
+            await good.ws.close()
+            return refused.value.response
+
+        response = asyncio.run(scenario())
+    wanted = asked[0] if asked else 'none'
+    assert response.status_code == 400
+    reason = response.body.decode()
+    assert 'foxglove.sdk.v1' in reason and 'foxglove.websocket.v1' in reason and wanted in reason, reason
+    assert len(warnings) == 1, warnings
+    assert warnings[0].startswith('foxglove: refused a client from 127.0.0.1') and wanted in warnings[0]
+    assert 'foxglove.sdk.v1' in warnings[0] and 'foxglove.websocket.v1' in warnings[0]

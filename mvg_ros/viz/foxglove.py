@@ -12,6 +12,12 @@ The server binds 127.0.0.1 unless another host is given explicitly; a non-loopba
 logged as a warning (the server has no authentication). Each server has its own foxglove
 ``Context``, so several servers in one process never share channels.
 
+Clients may ask for the WebSocket subprotocol ``foxglove.sdk.v1`` (``v1.1``) or for its older name
+``foxglove.websocket.v1`` (older Lichtblick, PlotJuggler): the SDK's server accepts only the
+former, so it listens on a private loopback port behind :class:`mvg_ros.viz.front.SubprotocolFront`,
+which owns the public address, gives a legacy client the old name in the handshake and answers a
+client asking for neither with HTTP 400 saying which are served (and a log line).
+
 Latched topics (``/tf_static`` and any given to :meth:`advertise` with ``latched=True``) keep
 their last message; a client that subscribes later gets it from :meth:`poll`, which the
 owner calls regularly (``mvg-ros view`` between messages, the live bridge on a timer).
@@ -27,11 +33,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from mvg_ros.errors import MvgError, ParameterError
+from mvg_ros.viz.front import LEGACY_SUBPROTOCOL, SDK_SUBPROTOCOLS, SubprotocolFront
 
 __all__ = [
     'DEFAULT_HOST',
     'DEFAULT_PORT',
     'SUBPROTOCOL',
+    'SUBPROTOCOLS',
     'LATCHED_TOPICS',
     'ServerError',
     'parse_address',
@@ -43,8 +51,10 @@ __all__ = [
 
 DEFAULT_HOST = '127.0.0.1'
 DEFAULT_PORT = 8765
-#: the WebSocket subprotocol of foxglove-sdk's server (clients must ask for it)
-SUBPROTOCOL = 'foxglove.sdk.v1'
+#: the WebSocket subprotocol of foxglove-sdk's server
+SUBPROTOCOL = SDK_SUBPROTOCOLS[0]
+#: what clients may ask for: foxglove.sdk.v1 (v1.1) or its older name, foxglove.websocket.v1
+SUBPROTOCOLS = (*SDK_SUBPROTOCOLS, LEGACY_SUBPROTOCOL)
 #: topics whose last message is kept and sent to clients that subscribe later
 LATCHED_TOPICS = ('/tf_static',)
 
@@ -190,13 +200,15 @@ class FoxgloveServer:
                 f'foxglove: warning: listening on {host}:{port}, not loopback: any machine that reaches '
                 'this address can connect (the server has no authentication)'
             )
+        if not 0 <= int(port) <= 65535:
+            raise ServerError(f'foxglove: cannot listen on {host}:{port}: port outside 0..65535')
         self._context = foxglove.Context()
         capabilities = [foxglove.Capability.Time] if time else []
-        try:
+        try:  # the SDK's server on a private loopback port, behind the front (see mvg_ros.viz.front)
             self._server = foxglove.start_server(
                 name=name,
-                host=host,
-                port=port,
+                host='127.0.0.1',
+                port=0,
                 capabilities=capabilities,
                 server_listener=_Listener(self),
                 supported_encodings=['cdr'],
@@ -205,9 +217,14 @@ class FoxgloveServer:
             )
         except (RuntimeError, OSError, ValueError, OverflowError) as exc:
             detail = ' '.join(str(exc).split()).removeprefix('FoxgloveError: ')
-            raise ServerError(f'foxglove: cannot listen on {host}:{port}: {detail}') from exc
+            raise ServerError(f'foxglove: cannot start the server: {detail}') from exc
+        try:
+            self._front = SubprotocolFront(host, int(port), int(self._server.port), warn)
+        except OSError as exc:
+            self._server.stop()
+            raise ServerError(f'foxglove: cannot listen on {host}:{port}: {exc.strerror or exc}') from exc
         self.host = host
-        self.port = int(self._server.port)
+        self.port = self._front.port
         self._stopped = False
 
     # ------------------------------------------------------------------ channels
@@ -327,6 +344,7 @@ class FoxgloveServer:
             self._types.clear()
         for channel in channels:
             channel.close()
+        self._front.stop()
         self._server.stop()
 
     def __enter__(self) -> FoxgloveServer:
