@@ -65,10 +65,20 @@ class RepairReport:
         """Messages written to the output bag."""
         return sum(self.messages.values())
 
+    @property
+    def intact(self) -> bool:
+        """True if the source was a finished, undamaged recording: every message was copied as it was."""
+        lost = self.chunks_torn + self.chunks_damaged + self.messages_damaged + self.messages_unknown_channel
+        return self.footer and not lost and not self.skipped_bytes and not self.notes
+
     def format(self) -> str:
         """The summary printed by ``mvg-ros repair``."""
         state = 'intact (footer present)' if self.footer else 'no footer'
         lines = [
+            f'{self.source}: intact, nothing to repair: nothing was changed (it was not touched, and '
+            f'{self.out_bag} holds the same {self.total} messages)'
+        ] if self.intact else []
+        lines += [
             f'repair: {self.source} -> {self.out_bag} '
             f'({self.files} file(s), {self.bytes_total} bytes, {state})'
         ]
