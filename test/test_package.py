@@ -139,9 +139,9 @@ def init_env(monkeypatch):
 
 
 def _entry_points(tmp_path):
+    from mvg_ros import up_cli as up
     from mvg_ros.bag.runner import play_live, run_bag
     from mvg_ros.report.inspect import record_live
-    from mvg_ros.ros import up
     from mvg_ros.ros.node_main import spin_node
 
     bag = make_bag(tmp_path / 'in', n=2)

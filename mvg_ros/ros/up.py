@@ -1,4 +1,4 @@
-"""`mvg-ros up`: start chosen nodes live in one process, each on an executor and thread of its own.
+"""Start chosen nodes live in one process, each on an executor and thread of its own (`mvg-ros up`).
 
 This is what an isolated component container does: every node shares one process and one rclpy
 context, each node's callbacks run on a SingleThreadedExecutor spun in a thread of its own (with
@@ -9,6 +9,8 @@ callback doing the work (measured: live KITTI at 1x, 29-47 of 51 odom with it, 5
 executor per node).
 :func:`create_nodes` is also how the bag runner instantiates its nodes, so `mvg-ros up` and
 `mvg-ros run` start a node with exactly the same namespace, remappings and parameters.
+The command itself (options, ``--foxglove``) is :mod:`mvg_ros.up_cli`, a layer above: it gives
+:func:`serve` the Foxglove bridge as an ``attach`` hook, so this module never imports mvg_ros.viz.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import json
 import re
 import sys
 import threading
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,8 +34,9 @@ __all__ = [
     'node_cli_args',
     'create_nodes',
     'check_namespace',
-    'add_arguments',
-    'run',
+    'add_node_arguments',
+    'serve',
+    'Attach',
 ]
 
 DEFAULT_NODES = 'disparity,point_cloud'
@@ -184,8 +187,8 @@ def flow_report(nodes: Sequence[Any], statuses: Any) -> list[str]:
     return lines
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of `mvg-ros up`."""
+def add_node_arguments(parser: argparse.ArgumentParser) -> None:
+    """The node options of `mvg-ros up` (its command module, :mod:`mvg_ros.up_cli`, adds the rest)."""
     parser.add_argument('--nodes', default=DEFAULT_NODES, help=f'comma-separated (default {DEFAULT_NODES})')
     parser.add_argument('--params', metavar='FILE.yaml', help='ROS 2 parameter file for the nodes')
     parser.add_argument('--namespace', default=NAMESPACE, help='namespace of the nodes (default %(default)s)')
@@ -199,20 +202,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help='reliable keep-all QoS on the nodes\' inputs and outputs (with mvg-ros run --live --reliable: '
         'nothing is dropped in DDS)',
     )
-    parser.add_argument(
-        '--foxglove',
-        metavar='[HOST:]PORT',
-        help='also serve the graph to Foxglove over a WebSocket (e.g. 8765 = 127.0.0.1:8765; mvg_ros/viz)',
-    )
-    parser.add_argument(
-        '--allow-remote',
-        action='store_true',
-        help='let --foxglove listen on an address that is not loopback (the server has no authentication)',
-    )
 
 
-def run(args: argparse.Namespace) -> int:
-    """Start the nodes and spin until SIGINT / SIGTERM; return 0 on a clean shutdown."""
+#: ``attach(context, nodes) -> (node or None, close)``: something more to serve the running graph
+#: (the command layer's Foxglove bridge); its node spins on the main executor, close() runs at the stop
+Attach = Callable[[Any, Sequence[Any]], tuple[Any, Callable[[], None]]]
+
+
+def serve(
+    nodes: str | Iterable[str],
+    namespace: str = NAMESPACE,
+    params_file: str | Path | None = None,
+    remaps: Sequence[str] = (),
+    use_sim_time: bool = False,
+    threads: int | None = None,
+    reliable: bool = False,
+    attach: Attach | None = None,
+) -> int:
+    """Start the nodes and spin until SIGINT / SIGTERM; return 0 on a clean shutdown.
+
+    ``threads=1``: every node on one executor in the main thread (default: an executor and thread
+    per node); ``reliable``: :data:`RELIABLE_PARAMETERS`; ``attach``: see :data:`Attach`.
+    """
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
@@ -221,71 +232,63 @@ def run(args: argparse.Namespace) -> int:
     from mvg_ros.ros.memory import keep_big_buffers
     from mvg_ros.ros.registry import load_node_class
 
-    names = parse_node_list(args.nodes)
+    names = parse_node_list(nodes)
     for name in names:  # bad names / files fail before any DDS participant exists
         load_node_class(name)
-    node_cli_args(args.params, args.remap)
-    check_namespace(args.namespace)
-    if args.threads is not None and args.threads < 1:
-        raise ParameterError(f'--threads {args.threads}: must be >= 1')
-    foxglove = None
-    if getattr(args, 'foxglove', None) is not None:
-        from mvg_ros.viz.foxglove import parse_address
-
-        foxglove = parse_address(args.foxglove, allow_remote=args.allow_remote)
+    node_cli_args(params_file, remaps)
+    check_namespace(namespace)
+    if threads is not None and threads < 1:
+        raise ParameterError(f'--threads {threads}: must be >= 1')
     default_to_loopback()
     keep_big_buffers()  # mvg_ros/ros/memory.py
     with stop_on_signals() as stop:
         context = rclpy.Context()
         rclpy.init(args=[], context=context, signal_handler_options=SignalHandlerOptions.NO)
-        nodes: list[Any] = []
+        started: list[Any] = []
         executor = None
         node_executors: list[tuple[Any, str]] = []  # (a node's own executor, the node's name)
-        server = bridge = None
+        close_attached: Callable[[], None] | None = None
         try:
             from mvg_ros.ros.flow import StatusListener
 
-            qos_parameters = RELIABLE_PARAMETERS if getattr(args, 'reliable', False) else None
-            nodes = create_nodes(
-                names, context, args.namespace, args.params, args.remap, qos_parameters, args.use_sim_time
+            qos_parameters = RELIABLE_PARAMETERS if reliable else None
+            started = create_nodes(
+                names, context, namespace, params_file, remaps, qos_parameters, use_sim_time
             )
             monitor = rclpy.create_node('mvg_ros_up_monitor', context=context)
-            nodes.append(monitor)
+            started.append(monitor)
             statuses = StatusListener(monitor)
             from mvg_ros.ros.graph_check import graph_warnings
 
-            for text in graph_warnings(nodes[:-1], args.params, args.remap):  # entries no node uses
+            for text in graph_warnings(started[:-1], params_file, remaps):  # entries no node uses
                 print(f'mvg-ros up: warning: {text}', file=sys.stderr, flush=True)
-            executor = SingleThreadedExecutor(context=context)  # monitor, bridge; with --threads 1 every node
+            # the monitor and what is attached; with --threads 1 every node
+            executor = SingleThreadedExecutor(context=context)
             executor.add_node(monitor)
-            for node in nodes[:-1]:
-                if args.threads == 1:
+            for node in started[:-1]:
+                if threads == 1:
                     executor.add_node(node)
                 else:
                     own = SingleThreadedExecutor(context=context)
                     own.add_node(node)
                     node_executors.append((own, node.get_name()))
-            if foxglove is not None:
-                from mvg_ros.viz.bridge import FoxgloveBridge
-                from mvg_ros.viz.foxglove import FoxgloveServer
-
-                server = FoxgloveServer(*foxglove, name='mvg-ros up', time=args.use_sim_time)
-                bridge = FoxgloveBridge(context, server, nodes[:-1], use_sim_time=args.use_sim_time)
-                executor.add_node(bridge.node)
-                print(f'mvg-ros up: Foxglove WebSocket on {server.url}', file=sys.stderr, flush=True)
-            listing = ', '.join(node.get_fully_qualified_name() for node in nodes[:-1])
+            if attach is not None:
+                extra, close_attached = attach(context, started[:-1])
+                if extra is not None:
+                    executor.add_node(extra)
+            listing = ', '.join(node.get_fully_qualified_name() for node in started[:-1])
             print(f'mvg-ros up: running {listing} (Ctrl-C to stop)', file=sys.stderr, flush=True)
-            threads = [
+            spinners = [
                 threading.Thread(target=spin_until, args=(own, stop), name=f'spin {name}', daemon=True)
                 for own, name in node_executors
             ]
-            for thread in threads:
+            for thread in spinners:
                 thread.start()
             spin_until(executor, stop)
             stop.set()
-            for thread in threads:
+            for thread in spinners:
                 thread.join(timeout=5.0)
-            for line in flow_report(nodes[:-1], statuses):
+            for line in flow_report(started[:-1], statuses):
                 print(f'mvg-ros up: {line}', file=sys.stderr, flush=True)
         finally:
             stop.set()
@@ -293,11 +296,9 @@ def run(args: argparse.Namespace) -> int:
                 own.shutdown(timeout_sec=2.0)
             if executor is not None:
                 executor.shutdown(timeout_sec=2.0)
-            if bridge is not None:
-                bridge.destroy()
-            if server is not None:
-                server.stop()
-            for node in nodes:
+            if close_attached is not None:
+                close_attached()
+            for node in started:
                 node.destroy_node()
             context.try_shutdown()
     print('mvg-ros up: stopped', file=sys.stderr, flush=True)
