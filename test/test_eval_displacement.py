@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from test_eval import eval_json, stamps, write_odom
 
-from mvg_ros.bag.eval_cli import T_BASE_OPTICAL
+from mvg_ros.bag.evaluation import T_BASE_OPTICAL
 from mvg_ros.bag.io import BagWriter
 from mvg_ros.cli import main
 from mvg_ros.core import metrics as M

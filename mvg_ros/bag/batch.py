@@ -2,8 +2,8 @@
 
 Each task replays one bag through the nodes with :func:`mvg_ros.bag.runner.run_bag` (lockstep,
 one private rclpy context with DDS discovery OFF, its own ``ROS_DOMAIN_ID``) and evaluates the
-output against the bag's own ground truth with the functions of `mvg-ros eval`
-(:func:`mvg_ros.bag.eval_cli.evaluate`, :func:`~mvg_ros.bag.eval_cli.trajectory_report`). Its
+output against the bag's own ground truth with the library of `mvg-ros eval`
+(:func:`mvg_ros.bag.evaluation.evaluate`, :func:`~mvg_ros.bag.evaluation.trajectory_report`). Its
 outputs go to ``OUT/<bag>/<param-set>/``: ``out/`` (the output bag), ``eval.json`` (eval's full
 reports) and, written last, ``result.json`` (the result row and the task's fingerprint), so a
 task whose ``result.json`` exists with the same fingerprint is done and is not run again.
@@ -345,7 +345,7 @@ def metrics_from_reports(
 ) -> dict[str, Any]:
     """One flat dict of metrics under `mvg-ros eval`'s key names.
 
-    ``report``: :func:`mvg_ros.bag.eval_cli.evaluate`'s dict (trajectory of /stereo/odom or the
+    ``report``: :func:`mvg_ros.bag.evaluation.evaluate`'s dict (trajectory of /stereo/odom or the
     bag's only trajectory topic, essential, disparity); ``optimized``: the trajectory section of
     /stereo/odom_optimized, whose keys get the prefix ``optimized_`` (``optimized_ate_rmse_m``).
     """
@@ -394,33 +394,22 @@ def _one_line(exc: BaseException) -> str:
     return text if isinstance(exc, MvgError) and text else f'{type(exc).__name__}: {text}'
 
 
-def _eval_args(out_bag: Path, gt_bag: str, topic: str | None) -> Any:
-    import argparse
-
-    from mvg_ros.bag import eval_cli
-
-    parser = argparse.ArgumentParser()
-    eval_cli.add_arguments(parser)
-    argv = [str(out_bag), '--gt', gt_bag, '--no-progress'] + (['--topic', topic] if topic else [])
-    return parser.parse_args(argv)
-
-
 def evaluate_output(out_bag: Path, gt_bag: str) -> tuple[dict[str, Any], dict[str, Any]]:
     """(metrics, reports) of one output bag against its input bag's ground truth.
 
     Evaluated as `mvg-ros eval OUT --gt BAG --topic /stereo/odom` (without ``--topic`` when the
     odometry node did not run) and, when present, `... --topic /stereo/odom_optimized`.
     """
-    from mvg_ros.bag import eval_cli
+    from mvg_ros.bag.evaluation import EvalOptions, evaluate, trajectory_report
     from mvg_ros.bag.io import bag_topics
 
     topics = bag_topics(out_bag)
     main_topic = ODOM_TOPIC if ODOM_TOPIC in topics else None
-    report = eval_cli.evaluate(_eval_args(out_bag, gt_bag, main_topic), timing=False)
+    report = evaluate(out_bag, EvalOptions(gt=Path(gt_bag), topic=main_topic), timing=False)
     reports: dict[str, Any] = {'eval': report}
     optimized = None
     if main_topic is not None and ODOM_OPTIMIZED_TOPIC in topics:
-        optimized = eval_cli.trajectory_report(_eval_args(out_bag, gt_bag, None), ODOM_OPTIMIZED_TOPIC)
+        optimized = trajectory_report(out_bag, ODOM_OPTIMIZED_TOPIC, EvalOptions(gt=Path(gt_bag)))
         reports['optimized_trajectory'] = optimized
     return metrics_from_reports(report, optimized), reports
 

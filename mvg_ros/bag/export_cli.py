@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mvg_ros.bag.eval_cli import find_trajectory_topic, read_trajectory_topic
+from mvg_ros.bag.evaluation import find_trajectory_topic, read_trajectory_topic
 from mvg_ros.core.metrics import write_kitti, write_tum
 from mvg_ros.errors import MvgError
 

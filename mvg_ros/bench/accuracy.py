@@ -65,7 +65,7 @@ def _parse_params(items: list[str]) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     """Replay every bag, print its line and the mean ratios."""
-    from mvg_ros.bag.eval_cli import T_BASE_OPTICAL, read_trajectory_topic
+    from mvg_ros.bag.evaluation import T_BASE_OPTICAL, read_trajectory_topic
     from mvg_ros.bag.runner import run_bag
     from mvg_ros.core.metrics import associate
 

@@ -65,7 +65,7 @@ def _warm() -> float:
     t0 = time.perf_counter()
     import rclpy  # noqa: F401
 
-    import mvg_ros.bag.eval_cli  # noqa: F401
+    import mvg_ros.bag.evaluation  # noqa: F401
     import mvg_ros.bag.runner  # noqa: F401
     from mvg_ros.ros.registry import NODES, load_node_class
 

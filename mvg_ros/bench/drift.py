@@ -43,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _drive(args: argparse.Namespace, workdir: Path, yaw_deg: float) -> None:
-    from mvg_ros.bag.eval_cli import T_BASE_OPTICAL, read_trajectory_topic
+    from mvg_ros.bag.evaluation import T_BASE_OPTICAL, read_trajectory_topic
     from mvg_ros.bag.runner import run_bag
     from mvg_ros.bag.synth_bag import write_bag
     from mvg_ros.core.metrics import associate, kitti_drift, path_length_m
