@@ -523,3 +523,198 @@ def test_rerun_export_logs_state_and_features(full_bag: tuple[Path, dict], tmp_p
     assert [int(img[0, 0, 2]) // 20 for img in feats] == [0, 1, 3, 4, 6, 7]
     summary = next(v[1][0] for p, _, v in logged if p == 'report/summary')
     assert f'| {ODOM_STATUS} | RECOVERING | 2 | 0.20 |' in summary
+
+
+# ------------------------------------------------------------------ a drive through the odometry node
+ODOM_DRIVE_FRAMES = 30  # the corridor, straight, 0.1 m per frame: 2.9 m between first and last pose
+
+
+@pytest.fixture(scope='module')
+def odometry_drive(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(result bag of the odometry node, its synthetic input bag with the ground truth)."""
+    from mvg_ros.bag.runner import run_bag
+    from mvg_ros.bag.synth_bag import write_bag as write_synth_bag
+    from mvg_ros.core.synth import SynthConfig
+
+    root = tmp_path_factory.mktemp('drive')
+    config = SynthConfig(
+        scene='corridor', trajectory='straight', frames=ODOM_DRIVE_FRAMES, width=320, height=240, seed=1
+    )
+    write_synth_bag(root / 'in', config, progress=False)
+    summary = run_bag(root / 'in', root / 'out', ['odometry'], progress=False)
+    assert not summary.lost, summary.format()
+    return root / 'out', root / 'in'
+
+
+def spy_diagnostics(monkeypatch) -> dict[str, list[str]]:
+    """status name -> the keys plots.plot_diagnostics draws (every one it is given, in order)."""
+    from mvg_ros.report import plots
+
+    drawn: dict[str, list[str]] = {}
+    real = plots.plot_diagnostics
+
+    def spy(status_name, series, *args, **kwargs):
+        max_keys = kwargs.get('max_keys', 12)
+        drawn[status_name] = list(series)[:max_keys] if max_keys else list(series)
+        return real(status_name, series, *args, **kwargs)
+
+    monkeypatch.setattr(plots, 'plot_diagnostics', spy)
+    return drawn
+
+
+#: what the odometry node's diagnostics panels must show by default (these vary over a drive)
+ODOM_KEYS = {
+    'total_ms', 'track_ms', 'stereo_ms', 'motion_ms', 'essential_ms', 'keyframe_ms', 'backend_update_ms',
+    'inliers_pnp', 'inliers_essential', 'tracked', 'features', 'rig_rotation_deg', 'rig_vertical_offset_px',
+    'rig_yaw_from_offset_deg', 'disparity_offset_px',
+}  # fmt: skip
+
+
+def test_odometry_diagnostics_plot_the_keys_that_matter(odometry_drive, tmp_path, monkeypatch) -> None:
+    import csv
+
+    result, inputs = odometry_drive
+    drawn = spy_diagnostics(monkeypatch)
+    out = tmp_path / 'report'
+    assert main(['inspect', str(result), str(inputs), '--out', str(out), '--no-progress']) == 0
+    keys = drawn[ODOM_STATUS]
+    assert keys[0] == 'total_ms' and ODOM_KEYS <= set(keys), keys
+    series = build_report([result, inputs], progress=False).diagnostics[ODOM_STATUS].values
+    assert len(series) > 50  # the node's counters and per-topic flow numbers
+    for key in keys:  # nothing constant or all zero is drawn by default
+        values = np.asarray(series[key][1])
+        assert np.nanmax(values) > np.nanmin(values), key
+    zero = ('backend_failures', 'losses', 'dropped /stereo/left/image_rect', 'rig_negative_disparity_share')
+    for key in zero:
+        assert key in series and key not in keys, key  # all zero over the drive
+    # every key's series is in the CSV, and in the HTML table with what was done with it
+    images, links = check_links(out)
+    (csv_name,) = [n for n in links if n.endswith('.csv')]
+    rows = list(csv.reader((out / csv_name).open()))
+    assert rows[0][:3] == ['stamp_ns', 't_s', 'level'] and set(rows[0][3:]) == set(series)
+    total = rows[0].index('total_ms')
+    got = [float(r[total]) for r in rows[1:] if r[total]]
+    assert got == pytest.approx(series['total_ms'][1])
+    text = (out / 'index.html').read_text()
+    assert '<td>total_ms</td>' in text and '<td>backend_failures</td>' in text
+    assert re.search(r'<td>backend_failures</td>(<td>[^<]*</td>)*<td>not plotted: all zero</td>', text)
+    # --diagnostics all: every key; a list: those keys, in that order
+    for option, want in (('all', sorted(series)), ('tracked,total_ms', ['tracked', 'total_ms'])):
+        drawn.clear()
+        out = tmp_path / f'report_{option}'
+        argv = ['inspect', str(result), str(inputs), '--out', str(out), '--diagnostics', option]
+        assert main([*argv, '--no-progress']) == 0
+        assert drawn[ODOM_STATUS] == want, option
+
+
+def test_diagnostics_option_with_no_known_key_is_one_line(odometry_drive, tmp_path, capsys) -> None:
+    result, inputs = odometry_drive
+    argv = ['inspect', str(result), '--out', str(tmp_path / 'r'), '--diagnostics', 'nope_ms', '--no-progress']
+    err = run_error(argv, capsys)
+    assert '--diagnostics nope_ms: no such key' in err and 'total_ms' in err
+    assert not (tmp_path / 'r').exists()
+
+
+def colour_pixels(path: Path, colour: str) -> int:
+    """Pixels of a PNG within 12 grey levels of a matplotlib colour."""
+    from matplotlib.colors import to_rgb
+
+    rgb = cv2.imread(str(path))[..., ::-1].astype(int)
+    want = np.rint(np.asarray(to_rgb(colour)) * 255).astype(int)
+    return int((np.abs(rgb - want).max(axis=2) <= 12).sum())
+
+
+def test_odometry_report_error_over_distance_in_the_colours_of_the_trajectory(odometry_drive, tmp_path):
+    from mvg_ros.report.plots import series_colours
+
+    result, inputs = odometry_drive
+    report = build_report([result, inputs], progress=False)
+    stamps, distance_m, dxyz = report.error_xyz['/stereo/odom']
+    np.testing.assert_array_equal(stamps, report.errors['/stereo/odom'][0])
+    np.testing.assert_allclose(np.linalg.norm(dxyz, axis=1), report.errors['/stereo/odom'][1], atol=1e-12)
+    assert distance_m[0] == 0.0 and np.all(np.diff(distance_m) > 0)
+    assert distance_m[-1] == pytest.approx(0.1 * (ODOM_DRIVE_FRAMES - 1), abs=1e-6)  # along the ground truth
+    out = tmp_path / 'report'
+    assert main(['inspect', str(result), str(inputs), '--out', str(out), '--no-progress']) == 0
+    images, _ = check_links(out)
+    assert {'trajectory.png', 'error.png', 'error_distance.png'} <= set(images)
+    colours = series_colours(list(report.trajectories), report.gt_label)
+    assert colours['/ground_truth/odom'] == 'black' and len(set(colours.values())) == len(colours)
+    for topic in report.errors:  # each estimate in its own colour, the same in every figure
+        for name in ('trajectory.png', 'error.png', 'error_distance.png'):
+            assert colour_pixels(out / name, colours[topic]) > 150, (topic, name)
+
+
+def test_coinciding_estimates_stay_visible_over_the_ground_truth(tmp_path) -> None:
+    """/stereo/path is /stereo/odom's positions: drawn after it, it must not hide it."""
+    from mvg_ros.report import plots
+
+    t = np.linspace(0.0, 60.0, 601)
+    gt = np.stack([t, np.zeros_like(t), np.zeros_like(t)], axis=1)  # a 60 m straight drive
+    est = gt + np.stack([np.zeros_like(t), 0.002 * t, 0.001 * t], axis=1)  # 12 cm off after 60 m
+    labels = ['/ground_truth/odom', '/stereo/odom', '/stereo/path']
+    colours = plots.series_colours(labels, labels[0])
+    traj = {'/ground_truth/odom': (t, gt), '/stereo/odom': (t, est), '/stereo/path': (t, est.copy())}
+    plots.plot_trajectories(traj, tmp_path / 'trajectory.png', colours=colours)
+    for label in labels:
+        assert colour_pixels(tmp_path / 'trajectory.png', colours[label]) > 300, label
+    errors = {k: (t, xyz - gt) for k, (_, xyz) in traj.items() if k != labels[0]}  # distance = x
+    plots.plot_error_components(errors, tmp_path / 'error_distance.png', colours=colours)
+    for label in labels[1:]:
+        assert colour_pixels(tmp_path / 'error_distance.png', colours[label]) > 300, label
+
+
+def hud_pixels(bgr: np.ndarray, gray: np.ndarray, rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """(text, outline) masks of the HUD line drawn over the grey image in its top ``rows`` rows.
+
+    HUD pixels are the grey ones (b = g = r) that differ from the camera image (the tracks are
+    coloured); text is bright (>= 150), outline dark (<= 60) and at least 30 levels darker than the
+    image was (a dark image pixel that the outline's faint edge touched is neither).
+    """
+    top, ref = bgr[:rows].astype(int), gray[:rows].astype(int)
+    grey = (top[..., 0] == top[..., 1]) & (top[..., 1] == top[..., 2])
+    changed = grey & (top[..., 0] != ref)
+    return changed & (top[..., 0] >= 150), changed & (top[..., 0] <= 60) & (ref - top[..., 0] >= 30)
+
+
+def assert_text_within_outline(text: np.ndarray, outline: np.ndarray, outline_px: int, what: str) -> None:
+    """The outline hugs the text: every outline pixel lies within outline_px + 3 px of a text pixel.
+
+    Two cv2.putText passes (thickness 3, then 1) leave outline glyphs 6-18 px from any bright text
+    pixel (OpenCV 5 widens the thick glyphs); an outline grown from the text's own coverage stays
+    within outline_px + 2.6 px of a bright one (the faint anti-aliased edge it also grows from is
+    not counted as text).
+    """
+    assert text.sum() > 100 and outline.sum() > 100, what
+    far = cv2.distanceTransform((~text).astype(np.uint8), cv2.DIST_L2, 5)[outline].max()
+    assert far <= outline_px + 3, f'{what}: outline {far:.1f} px from the text'
+    tx, ox = np.nonzero(text.any(axis=0))[0], np.nonzero(outline.any(axis=0))[0]
+    assert abs(int(tx[0]) - int(ox[0])) <= outline_px + 2 and abs(int(ox[-1]) - int(tx[-1])) <= outline_px + 2
+
+
+def test_hud_outline_surrounds_its_text() -> None:
+    from mvg_ros.core.hud import put_text_outlined
+
+    rng = np.random.default_rng(3)
+    text = 'OK  features 393  tracked 0  inliers 0  E 0  KEYFRAME'
+    for width, scale in ((320, 0.4), (1241, 1241 / 1600)):
+        gray = rng.integers(60, 190, (60, width), dtype=np.uint8)
+        bgr = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
+        outline_px = max(1, round(2 * scale))
+        put_text_outlined(bgr, text, (8, int(20 * scale + 8)), scale, outline_px=outline_px)
+        assert_text_within_outline(*hud_pixels(bgr, gray, 60), outline_px, f'{width} px wide')
+
+
+def test_features_image_hud_text_lies_within_its_outline(odometry_drive) -> None:
+    from mvg_ros.ros.convert import image_to_array
+
+    result, inputs = odometry_drive
+    report = build_report([result, inputs], frames=[0], progress=False)
+    lefts = {
+        m.stamp_ns: image_to_array(deserialize(m.data, m.msgtype))
+        for m in read_messages(inputs, ['/stereo/left/image_rect'])
+    }
+    assert len(report.features) == 6
+    for f in report.features:
+        bgr = np.ascontiguousarray(f.rgb[..., ::-1])
+        assert_text_within_outline(*hud_pixels(bgr, lefts[f.stamp_ns], 24), 1, f'frame {f.index}')

@@ -43,6 +43,8 @@ class DiagSeries:
 
     values: dict[str, tuple[list[int], list[float]]] = field(default_factory=dict)
     levels: tuple[list[int], list[int]] = field(default_factory=lambda: ([], []))
+    #: the numeric key/values of each status message, in the order of ``levels`` (the CSV's rows)
+    samples: list[dict[str, float]] = field(default_factory=list)
 
 
 @dataclass
@@ -72,6 +74,9 @@ class Report:
     aligned: dict[str, np.ndarray] = field(default_factory=dict)  # estimate -> xyz in the GT frame (N,3)
     gt_label: str = ''
     errors: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    #: estimate -> (stamps ns, distance along the ground truth from the first matched pose m (N,),
+    #: aligned estimate - ground truth m (N,3) in the ground truth's frame): the same poses as errors
+    error_xyz: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)
     error_note: str = ''
     clouds: list[CloudFrame] = field(default_factory=list)
     diagnostics: dict[str, DiagSeries] = field(default_factory=dict)

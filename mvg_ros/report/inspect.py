@@ -123,6 +123,7 @@ def _scan(sources: dict[str, Path], total: int, progress: bool) -> _Scan:
                     series.levels[0].append(stamp_ns)
                     series.levels[1].append(status_level(status))
                     numeric, text = status_values(status)
+                    series.samples.append(numeric)
                     for key, value in numeric.items():
                         ts_v, vs = series.values.setdefault(key, ([], []))
                         ts_v.append(stamp_ns)
@@ -386,6 +387,7 @@ def _fill_trajectories(report: Report, scan: _Scan, max_dt_ns: int) -> None:
         return
     report.gt_label = gts[0]
     gt_t, gt_xyz = report.trajectories[gts[0]]
+    gt_dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt_xyz, axis=0), axis=1))])
     notes = []
     for topic, (t, pos) in report.trajectories.items():
         if topic == report.gt_label:
@@ -398,7 +400,9 @@ def _fill_trajectories(report: Report, scan: _Scan, max_dt_ns: int) -> None:
             continue
         R, tr, _ = umeyama(pos[i_est], gt_xyz[i_gt], with_scale=False)
         report.aligned[topic] = pos @ R.T + tr
-        report.errors[topic] = (t[i_est], np.linalg.norm(report.aligned[topic][i_est] - gt_xyz[i_gt], axis=1))
+        dxyz = report.aligned[topic][i_est] - gt_xyz[i_gt]
+        report.errors[topic] = (t[i_est], np.linalg.norm(dxyz, axis=1))
+        report.error_xyz[topic] = (t[i_est], gt_dist[i_gt] - gt_dist[i_gt[0]], dxyz)
     report.error_note = (
         f'stamps matched one-to-one to {report.gt_label} within {max_dt_ns * 1e-6:g} ms; '
         'positions aligned by SE(3) (Umeyama, no scale)'
@@ -471,6 +475,116 @@ def build_report(
 
 
 # ---------------------------------------------------------------------------------------------
+# Diagnostics: which keys get a panel
+
+#: ``--diagnostics default``: the keys worth a panel, in panel order: the odometry node's
+#: timings (total, then its stages in pipeline order, the backend's update), its counts and the
+#: rig self-check; the stereo nodes' processing time and rate. Then any other key matching
+#: DIAGNOSTIC_PATTERNS. A series that never varies (constant, all zero, no finite value) is left out.
+DIAGNOSTIC_KEYS = (
+    'total_ms', 'track_ms', 'stereo_ms', 'motion_ms', 'essential_ms', 'align_ms', 'keyframe_ms',
+    'backend_update_ms', 'last_processing_ms', 'mean_processing_ms', 'rate_hz',
+    'features', 'tracked', 'inliers_pnp', 'inliers_essential',
+    'rig_rotation_deg', 'rig_vertical_offset_px', 'rig_yaw_from_offset_deg', 'rig_negative_disparity_share',
+    'disparity_offset_px',
+)  # fmt: skip
+DIAGNOSTIC_PATTERNS = ('*_ms', '*_hz', 'inliers_*', 'rig_*', 'range_*')
+#: a status with none of those keys (another node's): its first (alphabetical) varying keys
+FALLBACK_KEYS = 12
+PLOTTED = 'plotted'
+
+
+def parse_diagnostics(text: str) -> str | tuple[str, ...]:
+    """``--diagnostics``: 'default', 'all' or a comma-separated list of keys (ParameterError if empty)."""
+    text = text.strip()
+    if text in ('default', 'all'):
+        return text
+    keys = tuple(k.strip() for k in text.split(',') if k.strip())
+    if not keys:
+        raise ParameterError(f'--diagnostics {text!r}: give default, all or KEY[,KEY...]')
+    return keys
+
+
+def _unvarying(values: Sequence[float]) -> str:
+    """Why a series is not worth a panel ('' if it varies)."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return 'no finite value'
+    if v.min() == v.max():
+        return 'all zero' if v.max() == 0.0 else f'constant ({v.max():g})'
+    return ''
+
+
+def diagnostic_keys(
+    values: dict[str, tuple[list[int], list[float]]], which: str | Sequence[str] = 'default'
+) -> tuple[list[str], dict[str, str]]:
+    """(keys to plot in panel order, key -> 'plotted' or 'not plotted: why') of one status.
+
+    ``which``: 'default' (see DIAGNOSTIC_KEYS), 'all' (every key, alphabetical) or keys (those of
+    them the status has, in the order given).
+    """
+    import fnmatch
+
+    if which == 'all':
+        keys = sorted(values)
+        return keys, dict.fromkeys(keys, PLOTTED)
+    if not isinstance(which, str):
+        keys = [k for k in dict.fromkeys(which) if k in values]
+        notes = dict.fromkeys(sorted(values), 'not plotted: not in --diagnostics')
+        return keys, {**notes, **dict.fromkeys(keys, PLOTTED)}
+    known = [k for k in DIAGNOSTIC_KEYS if k in values]
+    known += sorted(
+        k for k in values if k not in known and any(fnmatch.fnmatchcase(k, p) for p in DIAGNOSTIC_PATTERNS)
+    )
+    why = {k: _unvarying(values[k][1]) for k in values}
+    if known:
+        keys = [k for k in known if not why[k]]
+        other = 'not plotted: not a default key (--diagnostics all or KEY,... plots it)'
+    else:
+        keys = [k for k in sorted(values) if not why[k]][:FALLBACK_KEYS]
+        other = f'not plotted: beyond the first {FALLBACK_KEYS} that vary (--diagnostics all plots it)'
+    notes = {k: f'not plotted: {why[k]}' if why[k] else other for k in sorted(values)}
+    return keys, {**notes, **dict.fromkeys(keys, PLOTTED)}
+
+
+def check_diagnostics(report: Report, which: str | Sequence[str]) -> None:
+    """ParameterError (one line) if ``--diagnostics KEY,...`` names no key of any status; notes others."""
+    if isinstance(which, str):
+        return
+    known = sorted({k for d in report.diagnostics.values() for k in d.values})
+    absent = [k for k in which if k not in known]
+    if len(absent) == len(which):
+        listed = ', '.join(known) or f'none (no numeric value in any {DIAGNOSTICS} status)'
+        raise ParameterError(f'--diagnostics {",".join(which)}: no such key in the bag; its keys: {listed}')
+    if absent:
+        report.notes.append(f'--diagnostics: {", ".join(absent)} in no {DIAGNOSTICS} status of the bag')
+
+
+def _write_diagnostics_csv(path: Path, series: DiagSeries, t0_ns: int) -> None:
+    """One row per status message: stamp_ns, t_s, level, then every numeric key (blank where absent)."""
+    import csv
+
+    keys = sorted(series.values)
+    with open(path, 'w', newline='', encoding='utf-8') as f:
+        writer = csv.writer(f)
+        writer.writerow(['stamp_ns', 't_s', 'level', *keys])
+        for stamp_ns, level, sample in zip(*series.levels, series.samples, strict=True):
+            cells = [repr(sample[k]) if k in sample else '' for k in keys]
+            writer.writerow([stamp_ns, f'{(stamp_ns - t0_ns) * 1e-9:.9f}', level, *cells])
+
+
+def _diagnostics_table(series: DiagSeries, notes: dict[str, str]) -> str:
+    rows = []
+    for key in sorted(series.values):
+        v = np.asarray(series.values[key][1], dtype=np.float64)
+        finite = v[np.isfinite(v)]
+        lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (np.nan, np.nan)
+        rows.append([key, str(v.size), f'{lo:g}', f'{hi:g}', f'{v[-1]:g}', notes.get(key, '')])
+    return _table(['key', 'samples', 'min', 'max', 'last', 'panel'], rows)
+
+
+# ---------------------------------------------------------------------------------------------
 # HTML
 
 
@@ -510,12 +624,22 @@ _CSS = (
 )
 
 
-def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: bool = False) -> list[str]:
-    """Write index.html, the PNGs and the PLY files of report into out; return the file names."""
+def write_html(
+    report: Report,
+    out: Path,
+    ascii_ply: bool = False,
+    progress: bool = False,
+    diagnostics: str | Sequence[str] = 'default',
+) -> list[str]:
+    """Write index.html, the PNGs, PLY and CSV files of report into out; return the file names.
+
+    ``diagnostics``: the keys of each status that get a panel (see :func:`diagnostic_keys`); every
+    key's series is in the status's CSV and table either way.
+    """
     n_figures = (
         bool(report.strip)
         + bool(report.trajectories)
-        + bool(report.errors)
+        + 2 * bool(report.errors)
         + bool(report.states)
         + len({f.topic for f in report.features})
         + len(report.clouds)
@@ -598,10 +722,13 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
     else:
         parts.append(_missing(report.missing['frames']))
 
+    # one colour per topic in every figure: the ground truth black, the estimates in topic order
+    colours = plots.series_colours(list(report.trajectories), report.gt_label or None)
     parts.append('<h2 id="trajectory">Trajectory</h2>')
     if report.trajectories:
         traj = {_trajectory_label(report, t): ((ts - t0) * 1e-9, report.drawn(t)) for t, (ts, _) in
                 report.trajectories.items()}  # fmt: skip
+        label_colours = {_trajectory_label(report, t): c for t, c in colours.items()}
         if report.aligned:
             frame = report.trajectory_frames.get(report.gt_label) or 'frame_id unset'
             parts.append(
@@ -612,30 +739,45 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
             )
         else:
             frame = ', '.join(sorted({f for f in report.trajectory_frames.values() if f})) or 'frame_id unset'
-        size = plots.plot_trajectories(traj, out / 'trajectory.png', frame=frame)
+        size = plots.plot_trajectories(traj, out / 'trajectory.png', frame=frame, colours=label_colours)
         files.append('trajectory.png')
         bar.update(1)
         parts.append(_img('trajectory.png', size, 'trajectory from above and height over time'))
     else:
         parts.append(_missing(report.missing['trajectory']))
 
-    parts.append('<h2 id="error">Position error over time</h2>')
+    parts.append('<h2 id="error">Position error over time and distance</h2>')
     if report.errors:
         errs = {t: ((ts - t0) * 1e-9, e) for t, (ts, e) in report.errors.items()}
-        size = plots.plot_errors(errs, out / 'error.png', title=f'Position error against {report.gt_label}')
+        size = plots.plot_errors(
+            errs, out / 'error.png', title=f'Position error against {report.gt_label}', colours=colours
+        )
         files.append('error.png')
         bar.update(1)
         parts.append(f'<p>{html.escape(report.error_note)}.</p>')
-        parts.append(
-            _table(
-                ['estimate', 'matched poses', 'ATE RMSE [m]', 'max error [m]'],
-                [
-                    [t, str(e.size), _fmt(float(np.sqrt(np.mean(e**2))), 4), _fmt(float(e.max()), 4)]
-                    for t, (_, e) in report.errors.items()
-                ],
-            )
-        )
+        rows = []
+        for t, (_, e) in report.errors.items():
+            dist = report.error_xyz[t][1]
+            travelled = float(dist[-1]) if dist.size else float('nan')
+            share = 100.0 * float(e[-1]) / travelled if travelled > 0 else float('nan')
+            rmse = float(np.sqrt(np.mean(e**2)))
+            rows.append([t, str(e.size), _fmt(rmse, 4), _fmt(float(e.max()), 4), _fmt(float(e[-1]), 4),
+                         _fmt(travelled, 2), _fmt(share, 3)])  # fmt: skip
+        head = ['estimate', 'matched poses', 'ATE RMSE [m]', 'max error [m]', 'final error [m]',
+                'distance [m]', 'final error / distance [%]']  # fmt: skip
+        parts.append(_table(head, rows))
         parts.append(_img('error.png', size, 'position error over time'))
+        frame = report.trajectory_frames.get(report.gt_label) or ''
+        comps = {t: (dist, dxyz) for t, (_, dist, dxyz) in report.error_xyz.items()}
+        size = plots.plot_error_components(comps, out / 'error_distance.png', colours=colours, frame=frame)
+        files.append('error_distance.png')
+        bar.update(1)
+        parts.append(
+            '<p>The same error over the distance travelled along the ground truth, and its x, y and z '
+            f'components in the frame of {html.escape(report.gt_label)} (estimate minus ground truth, '
+            'each panel to its own scale).</p>'
+        )
+        parts.append(_img('error_distance.png', size, 'position error and its components over distance'))
     else:
         parts.append(_missing(report.missing['error']))
 
@@ -703,17 +845,28 @@ def write_html(report: Report, out: Path, ascii_ply: bool = False, progress: boo
 
     parts.append('<h2 id="diagnostics">Diagnostics over time</h2>')
     if 'diagnostics' not in report.missing:
+        which = 'every key' if diagnostics == 'all' else 'the keys that vary and matter'
+        if not isinstance(diagnostics, str):
+            which = 'the keys given with --diagnostics'
+        parts.append(
+            f'<p>Panels: {which} (<code>--diagnostics default|all|KEY,...</code>); every key of each '
+            'status is in its table and its CSV (one row per status message).</p>'
+        )
         for k, (name, d) in enumerate(sorted(report.diagnostics.items())):
-            series = {
-                key: ((np.asarray(ts) - t0) * 1e-9, np.asarray(vs))
-                for key, (ts, vs) in sorted(d.values.items())
-            }
+            keys, notes = diagnostic_keys(d.values, diagnostics)
+            series = {key: ((np.asarray(d.values[key][0]) - t0) * 1e-9, np.asarray(d.values[key][1]))
+                      for key in keys}  # fmt: skip
             levels = ((np.asarray(d.levels[0]) - t0) * 1e-9, np.asarray(d.levels[1]))
-            fname = f'diagnostics_{k}.png'
-            size = plots.plot_diagnostics(name, series, levels, out / fname)
-            files.append(fname)
+            fname, cname = f'diagnostics_{k}.png', f'diagnostics_{k}.csv'
+            size = plots.plot_diagnostics(name, series, levels, out / fname, max_keys=None)
+            _write_diagnostics_csv(out / cname, d, t0)
+            files += [fname, cname]
             bar.update(1)
             parts.append(f'<h3>{html.escape(name)}</h3>' + _img(fname, size, f'diagnostics {name}'))
+            parts.append(
+                f'<details><summary>{len(d.values)} numeric keys, {len(keys)} plotted '
+                f'(<a href="{cname}">{cname}</a>)</summary>{_diagnostics_table(d, notes)}</details>'
+            )
     else:
         parts.append(_missing(report.missing['diagnostics']))
     parts.append(
@@ -748,8 +901,9 @@ def write_report(
     rerun: str | Path | None = None,
     ascii_ply: bool = False,
     progress: bool = False,
+    diagnostics: str | Sequence[str] = 'default',
 ) -> list[str]:
-    """Write the report to out (and a Rerun recording); all or nothing."""
+    """Write the report to out (and a Rerun recording); all or nothing (diagnostics: see write_html)."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     check_out(out)
@@ -759,7 +913,7 @@ def write_report(
     tmp.chmod(0o777 & ~umask)
     rrd_tmp = None
     try:
-        files = write_html(report, tmp, ascii_ply=ascii_ply, progress=progress)
+        files = write_html(report, tmp, ascii_ply=ascii_ply, progress=progress, diagnostics=diagnostics)
         if rerun is not None:
             from mvg_ros.report.rerun_export import write_rrd
 
@@ -888,6 +1042,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=20.0,
         help='stamp tolerance matching estimate to ground-truth poses [ms] (default 20)',
     )
+    parser.add_argument(
+        '--diagnostics',
+        default='default',
+        metavar='default|all|KEY,...',
+        help='diagnostic keys that get a panel: default = the ones that vary among the timings '
+        '(total_ms, the stages), counts (features, tracked, inliers_*), rig_* self-check, '
+        'disparity_offset_px, last/mean_processing_ms, rate_hz; all = every key; or a list of keys. '
+        'Every key is in the status\'s table and CSV either way',
+    )
     parser.add_argument('--ascii-ply', action='store_true', help='write PLY as ASCII instead of binary')
     parser.add_argument('--no-progress', action='store_true', help='no progress bars')
 
@@ -902,6 +1065,7 @@ def run(args: argparse.Namespace) -> int:
         raise ParameterError(f'--duration {args.duration}: must be > 0 s')
     if not args.max_dt_ms >= 0:
         raise ParameterError(f'--max-dt-ms {args.max_dt_ms}: must be >= 0 ms')
+    diagnostics = parse_diagnostics(getattr(args, 'diagnostics', 'default'))
     if args.rerun:
         from mvg_ros.report.rerun_export import check_available
 
@@ -914,7 +1078,15 @@ def run(args: argparse.Namespace) -> int:
         if args.live:
             record_live(bags[0], args.duration, args.topics, progress=progress)
         report = build_report(bags, frames=args.frames, max_dt_ms=args.max_dt_ms, progress=progress)
-        files = write_report(report, args.out, rerun=args.rerun, ascii_ply=args.ascii_ply, progress=progress)
+        check_diagnostics(report, diagnostics)
+        files = write_report(
+            report,
+            args.out,
+            rerun=args.rerun,
+            ascii_ply=args.ascii_ply,
+            progress=progress,
+            diagnostics=diagnostics,
+        )
     shown = [s for s in SECTIONS if s not in report.missing]
     msgs = sum(r.count for r in report.topics.values())
     extra = f' + {args.rerun}' if args.rerun else ''

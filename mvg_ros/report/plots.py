@@ -11,6 +11,7 @@ import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib import colormaps
@@ -29,6 +30,10 @@ __all__ = [
     'plot_image_strip',
     'plot_trajectories',
     'plot_errors',
+    'plot_error_components',
+    'series_colours',
+    'SERIES_COLOURS',
+    'GT_COLOUR',
     'plot_cloud_views',
     'plot_diagnostics',
     'plot_states',
@@ -187,19 +192,86 @@ def _cmap(name: str) -> Colormap:
     return colormaps[name].with_extremes(bad='0.6')
 
 
+#: colours of the estimates, in the order of their labels (the ground truth is GT_COLOUR)
+SERIES_COLOURS = (
+    'tab:blue', 'tab:orange', 'tab:green', 'tab:red', 'tab:purple', 'tab:brown', 'tab:pink', 'tab:olive',
+    'tab:cyan',
+)  # fmt: skip
+GT_COLOUR = 'black'
+#: line styles of the estimates in order: a later (thinner) one dashed over an earlier (wider) one
+_STYLES = ('-', '--', '-.', ':')
+
+
+def series_colours(labels: Sequence[str], gt_label: str | None = None) -> dict[str, str]:
+    """Colour of each label: the ground truth black, the others SERIES_COLOURS in label order.
+
+    The report gives every figure the same mapping, so a series has one colour everywhere.
+    """
+    out: dict[str, str] = {}
+    others = [label for label in labels if label != gt_label]
+    for i, label in enumerate(others):
+        out[label] = SERIES_COLOURS[i % len(SERIES_COLOURS)]
+    if gt_label is not None and gt_label in labels:
+        out[gt_label] = GT_COLOUR
+    return {label: out[label] for label in labels}
+
+
+def _looks_gt(label: str) -> bool:
+    return 'ground' in label or 'gt' in label.lower().split('/')
+
+
+def _colours_for(labels: Sequence[str], colours: Mapping[str, str] | None) -> dict[str, str]:
+    if colours is not None and all(label in colours for label in labels):
+        return dict(colours)
+    return series_colours(labels, next((label for label in labels if _looks_gt(label)), None))
+
+
+def _line_styles(labels: Sequence[str], colours: Mapping[str, str]) -> dict[str, dict[str, Any]]:
+    """The plot keywords of each label, so estimates that coincide stay visible.
+
+    The ground truth is a thin black line on top; the estimates go under it, the first widest and
+    solid, each next one thinner, dashed and drawn over the previous (whose colour shows in the
+    gaps and along both edges).
+    """
+    estimates = [label for label in labels if colours.get(label) != GT_COLOUR]
+    n = len(estimates)
+    out: dict[str, dict[str, Any]] = {}
+    for i, label in enumerate(estimates):
+        width = 1.6 + 1.6 * (n - 1 - i) if n > 1 else 2.0
+        out[label] = {
+            'color': colours[label], 'linestyle': _STYLES[i % len(_STYLES)], 'linewidth': min(width, 7.0),
+            'zorder': 2 + i,
+        }  # fmt: skip
+    for label in labels:
+        if label not in out:
+            out[label] = {'color': GT_COLOUR, 'linestyle': '-', 'linewidth': 1.0, 'zorder': 3 + n}
+    return out
+
+
 def plot_trajectories(
-    trajectories: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str | Path, frame: str = 'odom'
+    trajectories: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    path: str | Path,
+    frame: str = 'odom',
+    colours: Mapping[str, str] | None = None,
 ) -> tuple[int, int]:
-    """Top view (x-y, equal axes) and height z over time; trajectories = label -> (t_s (N,), xyz_m (N,3))."""
+    """Top view (x-y, equal axes) and height z over time; trajectories = label -> (t_s (N,), xyz_m (N,3)).
+
+    ``colours``: label -> colour (default :func:`series_colours`, a label with 'ground' or a 'gt'
+    part as the ground truth). Estimates that coincide (``path`` and ``odom`` of one node) stay
+    visible: see :func:`_line_styles`. Errors too small for equal axes: :func:`plot_error_components`.
+    """
     if not trajectories:
         raise MvgError('trajectory plot: no trajectories')
+    labels = list(trajectories)
+    colours = _colours_for(labels, colours)
+    styles = _line_styles(labels, colours)
     fig = Figure(figsize=(12.0, 5.0))
     ax_top, ax_z = fig.subplots(1, 2, gridspec_kw={'width_ratios': [1.1, 1.0]})
     for label, (t_s, xyz) in trajectories.items():
-        style = '--' if 'ground' in label or 'gt' in label.lower().split('/') else '-'
-        (line,) = ax_top.plot(xyz[:, 0], xyz[:, 1], style, label=label, linewidth=1.5)
-        ax_top.plot(xyz[:1, 0], xyz[:1, 1], 'o', color=line.get_color(), markersize=5)
-        ax_z.plot(t_s, xyz[:, 2], style, color=line.get_color(), label=label, linewidth=1.5)
+        style = styles[label]
+        ax_top.plot(xyz[:, 0], xyz[:, 1], label=label, **style)
+        ax_top.plot(xyz[:1, 0], xyz[:1, 1], 'o', color=style['color'], markersize=5, zorder=20)
+        ax_z.plot(t_s, xyz[:, 2], label=label, **style)
     ax_top.set_aspect('equal', adjustable='datalim')
     ax_top.set_xlabel(f'x [m] ({frame})')
     ax_top.set_ylabel(f'y [m] ({frame})')
@@ -219,21 +291,72 @@ def plot_errors(
     errors: Mapping[str, tuple[np.ndarray, np.ndarray]],
     path: str | Path,
     title: str = 'Position error after SE(3) alignment',
+    colours: Mapping[str, str] | None = None,
 ) -> tuple[int, int]:
-    """Position error over time; errors = label -> (t_s (N,), error_m (N,))."""
+    """Position error over time; errors = label -> (t_s (N,), error_m (N,)); colours as plot_trajectories."""
     if not errors:
         raise MvgError('error plot: no error series')
+    colours = _colours_for(list(errors), colours)
+    styles = _line_styles(list(errors), colours)
     fig = Figure(figsize=(10.0, 4.0))
     ax = fig.add_subplot(1, 1, 1)
     for label, (t_s, err_m) in errors.items():
         rmse = float(np.sqrt(np.mean(np.square(err_m)))) if err_m.size else float('nan')
-        ax.plot(t_s, err_m, '-', linewidth=1.5, label=f'{label} (RMSE {rmse:.3g} m)')
+        ax.plot(t_s, err_m, label=f'{label} (RMSE {rmse:.3g} m)', **styles[label])
     ax.set_xlabel('time since first stamp [s]')
     ax.set_ylabel('position error [m]')
     ax.set_ylim(bottom=0.0)
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc='best')
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_error_components(
+    errors: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    path: str | Path,
+    colours: Mapping[str, str] | None = None,
+    frame: str = '',
+    title: str = 'Position error over the distance travelled',
+) -> tuple[int, int]:
+    """The error and its x, y, z components over distance; errors = label -> (distance_m (N,), dxyz_m (N,3)).
+
+    ``dxyz`` = estimate - ground truth in the ground truth's frame, ``distance`` along the ground
+    truth. Each panel has its own scale, so a few centimetres after a 60 m drive read as clearly
+    as they would after 1 m (the top view's equal axes cannot show them). Colours as
+    :func:`plot_trajectories` (coinciding series stay visible the same way); the legend gives the
+    final error and its share of the distance.
+    """
+    if not errors:
+        raise MvgError('error plot: no error series')
+    colours = _colours_for(list(errors), colours)
+    styles = _line_styles(list(errors), colours)
+    fig = Figure(figsize=(12.0, 6.5))
+    axes = fig.subplots(2, 2, sharex=True).ravel()
+    fr = f' ({frame})' if frame else ''
+    names = ('|error| [m]', f'x error [m]{fr}', f'y error [m]{fr}', f'z error [m]{fr}')
+    for label, (dist_m, dxyz) in errors.items():
+        dxyz = np.asarray(dxyz, dtype=np.float64).reshape(-1, 3)
+        norm = np.linalg.norm(dxyz, axis=1)
+        final = ''
+        if norm.size and dist_m.size and dist_m[-1] > 0:
+            final = f' (final {norm[-1]:.3g} m = {100.0 * norm[-1] / dist_m[-1]:.2g} % of {dist_m[-1]:.3g} m)'
+        for k, (ax, values) in enumerate(zip(axes, (norm, dxyz[:, 0], dxyz[:, 1], dxyz[:, 2]), strict=True)):
+            text = label + final if k == 0 else label
+            ax.plot(dist_m, values, label=text, **styles[label])
+    for ax, name in zip(axes, names, strict=True):
+        ax.set_ylabel(name, fontsize=9)
+        ax.grid(True, alpha=0.3)
+        ax.tick_params(labelsize=8)
+        if name.startswith('|'):
+            ax.set_ylim(bottom=0.0)
+        else:
+            ax.axhline(0.0, color='0.5', linewidth=0.8, zorder=0)
+    for ax in axes[2:]:
+        ax.set_xlabel('distance travelled along the ground truth [m]', fontsize=9)
+    axes[0].legend(fontsize=8, loc='best')
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
 
@@ -336,11 +459,12 @@ def plot_diagnostics(
     series: Mapping[str, tuple[np.ndarray, np.ndarray]],
     levels: tuple[np.ndarray, np.ndarray] | None,
     path: str | Path,
-    max_keys: int = 12,
+    max_keys: int | None = 12,
 ) -> tuple[int, int]:
     """Numeric key/values of one diagnostic status over time, one small panel per key, plus its level.
 
-    series = key -> (t_s, values); levels = (t_s, level byte: 0 OK, 1 WARN, 2 ERROR, 3 STALE).
+    series = key -> (t_s, values), drawn in its order (the first ``max_keys``; None: all); levels =
+    (t_s, level byte: 0 OK, 1 WARN, 2 ERROR, 3 STALE).
     """
     keys = list(series)[:max_keys]
     panels = len(keys) + (1 if levels is not None else 0)
@@ -376,7 +500,7 @@ def plot_diagnostics(
         ax.grid(True, alpha=0.3)
     for ax in axes[panels:]:
         ax.set_visible(False)
-    extra = f' (first {max_keys} of {len(series)} keys)' if len(series) > max_keys else ''
+    extra = f' (first {len(keys)} of {len(series)} keys)' if len(series) > len(keys) else ''
     fig.suptitle(f'Diagnostics: {status_name}{extra}', fontsize=10)
     fig.tight_layout()
     return _save(fig, path)

@@ -68,6 +68,7 @@ from std_srvs.srv import Trigger
 from mvg_ros.core.backend import BackendParams, SmartStereoBackend, make_backend
 from mvg_ros.core.epipolar import RigCheck
 from mvg_ros.core.features import FeatureParams
+from mvg_ros.core.hud import put_text_outlined
 from mvg_ros.core.lie import exp_so3, inv_pose, make_pose
 from mvg_ros.core.metrics import quat_from_R
 from mvg_ros.core.motion import Pinhole
@@ -725,11 +726,8 @@ def draw_features(gray: np.ndarray, result: FrameResult) -> np.ndarray:
         + ('  KEYFRAME' if result.keyframe is not None else '')
     )
     scale = max(0.4, img.shape[1] / 1600)
-    cv2.putText(
-        img, text, (8, int(20 * scale + 8)), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA
-    )
-    cv2.putText(img, text, (8, int(20 * scale + 8)), cv2.FONT_HERSHEY_SIMPLEX, scale, _WHITE, 1, cv2.LINE_AA)
-    return img
+    outline_px = max(1, round(2 * scale))
+    return put_text_outlined(img, text, (8, int(20 * scale + 8)), scale, _WHITE, outline_px=outline_px)
 
 
 def main(args: list[str] | None = None) -> None:
