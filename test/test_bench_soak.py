@@ -1,7 +1,7 @@
 """`mvg-ros bench soak` at a tiny size: the memory lines and the closing line, in their format.
 
-The soak itself (10,000 frames) is a bench command, not a test: see the README's reliability
-section for the figures. Here a 10-frame loop is replayed 2.5 times (stamps shifted per lap) so
+The soak itself (10,000 frames) is a bench command, not a test: see docs/reliability.md for the
+figures. Here a 10-frame loop is replayed 2.5 times (stamps shifted per lap) so
 the restamping and the loop are exercised, and every frame must come out.
 """
 

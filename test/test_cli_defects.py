@@ -36,3 +36,123 @@ def test_repair_of_a_healthy_bag_says_it_is_intact(bag, tmp_path, capsys):
     out = capsys.readouterr().out
     first = out.splitlines()[0]
     assert f'{bag}: intact' in first and 'nothing to repair' in first and 'nothing was changed' in first, out
+
+
+# ------------------------------------------------------- 2. an existing output names --overwrite
+def one_line_error(capsys, argv, status=1):
+    """Run the CLI; assert it ends with exactly one stderr line and no traceback; return it."""
+    assert cli_main(list(map(str, argv))) == status, argv
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and 'Traceback' not in err, (argv, err)
+    return err
+
+
+@pytest.mark.parametrize('command', ['repair', 'run', 'synth'])
+def test_existing_output_names_overwrite(bag, tmp_path, capsys, command):
+    existing = small_bag(tmp_path / 'existing', n=1)
+    argv = {
+        'repair': ['repair', bag, existing, '--no-progress'],
+        'run': ['run', bag, '--out', existing, '--nodes', 'relay_nodes:InvertNode', '--no-progress'],
+        'synth': ['synth', existing, '--frames', '2', '--no-progress'],
+    }[command]
+    err = one_line_error(capsys, argv)
+    assert f'{existing}: exists already; ' in err and '--overwrite to replace it' in err, err
+
+
+def test_output_that_overwrite_cannot_replace_says_so(bag, tmp_path, capsys):
+    (tmp_path / 'file').write_text('not a bag')
+    err = one_line_error(capsys, ['repair', bag, tmp_path / 'file', '--overwrite', '--no-progress'])
+    assert 'exists and is not a rosbag2 directory' in err and '--overwrite replaces only' in err, err
+    assert (tmp_path / 'file').read_text() == 'not a bag'
+
+
+# ------------------------------------------------- 3. node parameter errors: one clean line
+BAD_PARAMETERS = [  # (name, YAML value, what the line says after "parameter NAME: ")
+    ('disparity_range', '"abc"', "'abc' is a string; expected an integer in [32, 4096] step 16"),
+    ('disparity_range', '100000', '100000 is out of range; expected an integer in [32, 4096] step 16'),
+    ('disparity_range', '40', '40 is off the step; expected an integer in [32, 4096] step 16'),
+    ('P1', '200', '200 is an integer; expected a float (write 200.0)'),
+    ('lr_check', '1', '1 is an integer; expected true or false'),
+]
+
+
+def clean_line(err, name):
+    """The one error line names the parameter once and holds no C source location."""
+    assert err.count(name) == 1, err
+    assert '.c:' not in err and '.cpp:' not in err and 'Trying to set' not in err, err
+
+
+@pytest.mark.parametrize(
+    ('name', 'value', 'says'),
+    BAD_PARAMETERS,
+    ids=['string', 'range', 'step', 'int-for-float', 'int-for-bool'],
+)
+def test_run_with_a_bad_parameter_is_one_clean_line(bag, tmp_path, capsys, name, value, says):
+    params = tmp_path / 'bad.yaml'
+    params.write_text(f'/**:\n  ros__parameters:\n    {name}: {value}\n')
+    argv = ['run', bag, '--out', tmp_path / 'o', '--nodes', 'disparity', '--params', params, '--no-progress']
+    err = one_line_error(capsys, argv)
+    clean_line(err, name)
+    assert f'node disparity_node: parameter {name}: {says}' in err, err
+
+
+def test_run_with_a_mixed_list_names_the_line_not_the_c_source(bag, tmp_path, capsys):
+    params = tmp_path / 'bad.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    disparity_range: [1, "a"]\n')
+    argv = ['run', bag, '--out', tmp_path / 'o', '--nodes', 'disparity', '--params', params, '--no-progress']
+    err = one_line_error(capsys, argv)
+    clean_line(err, 'disparity_range')
+    line = f'{params} line 3 (disparity_range: [1, "a"]): mixed types: a list of values of one type only'
+    assert line in err, err
+    assert 'expected an integer in [32, 4096] step 16' in err and 'cannot start with' not in err, err
+
+
+@pytest.mark.parametrize(
+    ('override', 'says'),
+    [
+        ('disparity_range:=abc', "disparity_range: 'abc' is a string; expected an integer in [32, 4096]"),
+        ('disparity_range:=[1,a]', '-p disparity_range:=[1,a]: mixed types: a list of values of one type'),
+        ('disparity_range:=[]', 'disparity_range: no value (an empty list?); expected an integer'),
+    ],
+    ids=['string', 'mixed-list', 'empty-list'],
+)
+def test_node_script_with_a_bad_override_is_one_clean_line(override, says):
+    import subprocess
+
+    proc = subprocess.run(
+        ['disparity_node', '--ros-args', '-p', override], capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 1, proc
+    assert proc.stderr.count('\n') == 1, proc.stderr
+    clean_line(proc.stderr, 'disparity_range')
+    assert says in proc.stderr, proc.stderr
+
+
+# --------------------------------------------------------- 4. help names an absolute config path
+def test_node_help_names_the_installed_config_file(tmp_path, monkeypatch):
+    """Installed (no source checkout around the module): the share dir the ament index gives, absolute."""
+    from mvg_ros.ros import node_main
+    from mvg_ros.ros.disparity_node import DisparityNode
+
+    prefix = tmp_path / 'install' / 'mvg_ros'
+    (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages').mkdir(parents=True)
+    (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'mvg_ros').write_text('')
+    (prefix / 'share' / 'mvg_ros' / 'config').mkdir(parents=True)
+    (prefix / 'share' / 'mvg_ros' / 'config' / 'disparity_node.yaml').write_text('{}\n')
+    site = prefix / 'lib' / 'python3' / 'site-packages' / 'mvg_ros' / 'ros'
+    monkeypatch.setattr(node_main, '__file__', str(site / 'node_main.py'))
+    monkeypatch.setenv('AMENT_PREFIX_PATH', str(prefix))
+    text = node_main.node_help(DisparityNode, 'disparity_node')
+    assert f'description: {prefix / "share" / "mvg_ros" / "config" / "disparity_node.yaml"}\n' in text, text
+
+
+def test_node_help_names_an_absolute_config_file_from_anywhere(tmp_path, monkeypatch):
+    import re
+    from pathlib import Path
+
+    from mvg_ros.ros.node_main import node_help
+    from mvg_ros.ros.stereo_node import StereoNode
+
+    monkeypatch.chdir(tmp_path)
+    (where,) = re.findall(r'description: (\S+)', node_help(StereoNode, 'stereo_node'))
+    assert Path(where).is_absolute() and Path(where).is_file(), where

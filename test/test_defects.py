@@ -240,7 +240,7 @@ def test_unused_params_and_remaps_are_named(synth_bag, tmp_path, capsys):
 
 
 def test_readme_example_yaml_with_stereo_node_says_it_is_not_applied(synth_bag, tmp_path, capsys):
-    """README: `/**/disparity_node: preset: accuracy` with --nodes stereo silently ran compatible."""
+    """docs/tools.md: `/**/disparity_node: preset: accuracy` with --nodes stereo is named as not applied."""
     params = tmp_path / 'acc.yaml'
     params.write_text('/**/disparity_node:\n  ros__parameters:\n    preset: accuracy\n')
     argv = [

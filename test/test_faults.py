@@ -27,8 +27,8 @@ change, stamps going backwards, missing right images, a camera_info change) are 
 
 The last tests play faults over real DDS (``mvg-ros run --live``), where queues overflow for real:
 every loss is counted per edge and the counts balance to the message; with reliable QoS end to end
-(two processes in a private network namespace) nothing is lost. The README's reliability section
-has the table of every case, its outcome and its test.
+(two processes in a private network namespace) nothing is lost. docs/reliability.md has the table
+of every case, its outcome and its test.
 """
 
 from __future__ import annotations

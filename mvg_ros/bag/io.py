@@ -201,9 +201,12 @@ class BagWriter:
         """Create the output (called by ``__enter__``)."""
         if self.path.exists():
             if not self.overwrite:
-                raise BagError(f'{self.path}: exists already; not overwriting')
+                raise BagError(f'{self.path}: exists already; give --overwrite to replace it')
             if not _replaceable_bag(self.path):
-                raise BagError(f'{self.path}: exists and is not a rosbag2 directory; not overwriting')
+                raise BagError(
+                    f'{self.path}: exists and is not a rosbag2 directory; not overwriting (--overwrite '
+                    'replaces only a rosbag2 directory: remove it or choose another output)'
+                )
         target = self.path
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)

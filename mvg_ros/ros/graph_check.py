@@ -10,11 +10,12 @@ in one line naming it, so `mvg-ros run` / `up` can show it (a misspelt ``dispari
 
 from __future__ import annotations
 
-import difflib
 import re
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+from mvg_ros.suggest import did_you_mean
 
 __all__ = ['params_entries', 'key_matches', 'graph_warnings']
 
@@ -75,8 +76,7 @@ def _params_warnings(path: str | Path, nodes: Sequence[Any]) -> list[str]:
         for param in params:
             if param in declared:
                 continue
-            close = difflib.get_close_matches(param, sorted(declared), n=1)
-            hint = f'; did you mean {close[0]!r}?' if close else ''
+            hint = did_you_mean(param, declared)
             who = ', '.join(n.get_fully_qualified_name() for n in matched)
             warnings.append(
                 f'--params {path}: parameter {param!r} under {key!r} is declared by no matched node '

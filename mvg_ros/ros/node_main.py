@@ -17,6 +17,7 @@ import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -26,8 +27,9 @@ from rclpy.signals import SignalHandlerOptions
 from mvg_ros.errors import MvgError
 from mvg_ros.ros.dds import default_to_loopback
 from mvg_ros.ros.memory import keep_big_buffers
+from mvg_ros.ros.params import rcl_error_text, without_c_source
 
-__all__ = ['spin_node', 'spin_until', 'stop_on_signals', 'node_help']
+__all__ = ['spin_node', 'spin_until', 'stop_on_signals', 'node_help', 'config_path']
 
 
 @contextmanager
@@ -61,13 +63,30 @@ def spin_until(executor: Any, stop: threading.Event, period_s: float = 0.1) -> N
         pass
 
 
+def config_path(name: str) -> Path:
+    """Absolute path of the package's config file ``name`` (``disparity_node.yaml``) as found at run time.
+
+    Running from a source checkout (``package.xml`` two levels above this package): its
+    ``config/``; else the package's share directory (the ament index, then ``sys.prefix/share``,
+    where ``pip install`` puts it). A file found nowhere gives the ``sys.prefix`` path.
+    """
+    checkout = Path(__file__).resolve().parents[2]
+    candidates = [checkout / 'config' / name] if (checkout / 'package.xml').is_file() else []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        candidates.append(Path(get_package_share_directory('mvg_ros')) / 'config' / name)
+    except (ImportError, LookupError, OSError, ValueError):  # not in the ament index (or no index)
+        pass
+    installed = Path(sys.prefix) / 'share' / 'mvg_ros' / 'config' / name
+    return next((p.absolute() for p in candidates if p.is_file()), installed.absolute())
+
+
 def node_help(node_cls: Any, script: str) -> str:
     """The ``--help`` text of a node's console script (printed without starting anything)."""
-    from pathlib import Path
-
     doc = (node_cls.__doc__ or '').strip().split('\n\n')[0]
-    config = Path(__file__).resolve().parents[2] / 'config' / f'{script}.yaml'
-    where = str(config) if config.is_file() else f'share/mvg_ros/config/{script}.yaml'
+    config = config_path(f'{script}.yaml')
+    where = str(config) if config.is_file() else f'{config} (not installed)'
     return (
         f'usage: {script} [--ros-args [-r __ns:=/stereo] [-r FROM:=TO ...] [-p NAME:=VALUE ...] '
         f'[--params-file FILE.yaml]]\n\n'
@@ -76,6 +95,22 @@ def node_help(node_cls: Any, script: str) -> str:
         f'Parameters, each with its default, range and description: {where}\n'
         f'In one process with other nodes: mvg-ros up --nodes ...; over a bag: mvg-ros run BAG --nodes ...'
     )
+
+
+@contextmanager
+def _quiet_rcl_logger(argv: list[str]) -> Iterator[None]:
+    """Within the block the ``rcl`` logger logs only FATAL (unless ``--log-level rcl:=...`` is given)."""
+    from rclpy.logging import LoggingSeverity, get_logger_level, set_logger_level
+
+    if any(a.startswith('rcl:=') for a in argv):
+        yield
+        return
+    set_logger_level('rcl', LoggingSeverity.FATAL)
+    try:
+        yield
+    finally:
+        if get_logger_level('rcl') == LoggingSeverity.FATAL:
+            set_logger_level('rcl', LoggingSeverity.UNSET)
 
 
 def spin_node(node_cls: Any, args: list[str] | None = None, **node_kwargs: Any) -> int:
@@ -89,8 +124,6 @@ def spin_node(node_cls: Any, args: list[str] | None = None, **node_kwargs: Any) 
     argv = sys.argv if args is None else args
     user_args = argv[1 : argv.index('--ros-args')] if '--ros-args' in argv else argv[1:]
     if '-h' in user_args or '--help' in user_args:  # help only: no rclpy, no DDS participant
-        from pathlib import Path
-
         print(node_help(node_cls, Path(argv[0]).name if argv else node_cls.__name__))
         return 0
     default_to_loopback()
@@ -98,9 +131,11 @@ def spin_node(node_cls: Any, args: list[str] | None = None, **node_kwargs: Any) 
     name = getattr(node_cls, '__name__', str(node_cls))
     with stop_on_signals() as stop:
         try:
-            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+            with _quiet_rcl_logger(argv):  # its "Failed to parse global arguments" would be a second line
+                rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         except _rclpy.RCLError as exc:  # bad --ros-args, e.g. a --params-file that cannot be read
-            print(f'{name}: error: {exc}', file=sys.stderr)
+            text = rcl_error_text(exc, node_cls) or without_c_source(str(exc))
+            print(f'{name}: error: {text}', file=sys.stderr)
             raise SystemExit(1) from exc
         node = None
         executor = SingleThreadedExecutor()

@@ -14,6 +14,7 @@ integer value for a double parameter. :func:`params_yaml` writes them that way.
 from __future__ import annotations
 
 import dataclasses
+import re
 import sys
 import typing
 from collections.abc import Callable
@@ -28,7 +29,16 @@ from rclpy.parameter import Parameter
 from mvg_ros.core.params import ParamSpec, specs_of
 from mvg_ros.errors import ParameterError
 
-__all__ = ['declare_params', 'on_params_change', 'params_yaml', 'descriptor_of']
+__all__ = [
+    'declare_params',
+    'on_params_change',
+    'params_yaml',
+    'descriptor_of',
+    'expected_text',
+    'node_param_specs',
+    'rcl_error_text',
+    'without_c_source',
+]
 
 P = TypeVar('P')
 
@@ -84,6 +94,110 @@ def _field_value(value: Any, default: Any) -> Any:
     return value
 
 
+def expected_text(kind: Any, ps: ParamSpec) -> str:
+    """What a parameter accepts: ``an integer in [32, 4096] step 16``, ``a float >= 0.0``, ``a string``."""
+    if kind is bool:
+        return 'true or false'
+    if kind is str:
+        return 'a string'
+    what = 'an integer' if kind is int else 'a float'
+    low = None if ps.low is None else _yaml_scalar(kind(ps.low))
+    high = None if ps.high is None else _yaml_scalar(kind(ps.high))
+    if low is not None and high is not None:
+        what += f' in [{low}, {high}]'
+    elif low is not None:
+        what += f' >= {low}'
+    elif high is not None:
+        what += f' <= {high}'
+    if ps.step:
+        what += f' step {_yaml_scalar(kind(ps.step))}'
+    return what
+
+
+_KIND_NAMES = {bool: 'a boolean', int: 'an integer', float: 'a float', str: 'a string'}
+
+
+def _rejected_text(value: Any, kind: Any, ps: ParamSpec) -> str:
+    """Why rclpy refused ``value`` for a parameter of ``kind`` and spec ``ps``, and what it accepts."""
+    expected = expected_text(kind, ps)
+    if value is None:  # an empty list (rcl gives no value)
+        return f'no value (an empty list?); expected {expected}'
+    shown = repr(value) if isinstance(value, str) else _yaml_scalar(value)
+    given = type(value)
+    if given is not kind:
+        if kind is float and given is int:  # the usual slip: 200 for 200.0
+            expected = expected.replace('a float', f'a float (write {float(value)!r})', 1)
+        return f'{shown} is {_KIND_NAMES.get(given, "a list")}; expected {expected}'
+    outside = (ps.low is not None and value < ps.low) or (ps.high is not None and value > ps.high)
+    return f'{shown} is {"out of range" if outside else "off the step"}; expected {expected}'
+
+
+def node_param_specs(node_cls: Any) -> dict[str, tuple[Any, ParamSpec]]:
+    """Parameter name -> (type, ParamSpec) of a node class (its module's PARAM_CLASSES, PARAM_PREFIXES)."""
+    module = sys.modules.get(getattr(node_cls, '__module__', ''), None)
+    classes = getattr(module, 'PARAM_CLASSES', ())
+    prefixes = getattr(module, 'PARAM_PREFIXES', ())
+    out: dict[str, tuple[Any, ParamSpec]] = {}
+    for i, cls in enumerate(classes):
+        types = _field_types(cls)
+        prefix = prefixes[i] if i < len(prefixes) else ''
+        out.update({_name(prefix, f): (types[f], ps) for f, (_, ps) in specs_of(cls).items()})
+    return out
+
+
+_C_SOURCE = re.compile(r',? at \S+\.(?:c|cc|cpp|cxx|h|hpp):\d+')  # rcutils' error-location suffixes
+_RCL_REASONS = (  # rcl's words -> ours
+    (re.compile(r"Sequence should be of same type\. Value type '(\w+)' do not belong"),
+     r"mixed types: a list of values of one type only ('\1' does not belong)"),
+    (re.compile(r'Error opening YAML file'), 'cannot open the file'),
+    (re.compile(r'Error parsing a event'), 'not valid YAML'),
+    (re.compile(r'Unknown YAML event'), 'not a value rcl reads (quote it, or write a list as [a, b])'),
+)
+
+
+def without_c_source(text: str) -> str:
+    """``text`` without rcutils' ``, at /path/file.c:123`` error locations."""
+    return _C_SOURCE.sub('', text).strip()
+
+
+def _rcl_reason(text: str) -> str:
+    text = re.sub(r' (?:at line_num|near line) \d+', '', text).strip()
+    for pattern, ours in _RCL_REASONS:
+        if pattern.search(text):
+            return pattern.sub(ours, text)
+    return text
+
+
+def rcl_error_text(exc: BaseException, node_cls: Any = None) -> str | None:
+    """One line for rcl's refusal of a node's ``-p`` or ``--params-file`` argument, or None if it is another.
+
+    rcl's text (``Couldn't parse params file: '--params-file F'. Error: ... at line_num 3, at
+    /project/src/parse.c:435, ...``) becomes ``F line 3 (the line): the reason; expected ...``: no C
+    source location, the parameter named once, with what ``node_cls`` accepts for it when known.
+    """
+    text = without_c_source(str(exc))
+    specs = node_param_specs(node_cls) if node_cls is not None else {}
+    if m := re.search(r"Couldn't parse parameter override rule: '-p (.*?)'\. Error: (.*)", text, re.S):
+        rule, reason = m.group(1), m.group(2)
+        name, where = rule.split(':=', 1)[0], f'-p {rule}'
+    elif m := re.search(r"Couldn't parse params file: '--params-file (.*?)'\. Error: (.*)", text, re.S):
+        path, reason = m.group(1), m.group(2)
+        line_no = re.search(r'(?:at line_num|near line) (\d+)', reason)
+        where, name = path, ''
+        if line_no:
+            try:
+                line = open(path, encoding='utf-8').read().splitlines()[int(line_no.group(1)) - 1].strip()
+            except (OSError, IndexError, UnicodeDecodeError):
+                line = ''
+            where += f' line {line_no.group(1)}' + (f' ({line})' if line else '')
+            name = line.split(':', 1)[0].strip().lstrip('-').strip()
+    else:
+        return None
+    found = specs.get(name) or next((v for k, v in specs.items() if name and k.endswith(f'.{name}')), None)
+    expected = f'; expected {expected_text(*found)}' if found else ''
+    return f'{where}: {" ".join(_rcl_reason(reason).split())}{expected}'
+
+
 def _build(cls: type[P], values: dict[str, Any], what: str) -> P:
     try:
         return cls(**values)
@@ -109,7 +223,12 @@ def declare_params(node: Node, cls: type[P], prefix: str = '') -> P:
                 name, _ros_value(default, types[field]), descriptor_of(name, types[field], ps)
             )
         except ParameterException as exc:  # wrong type, out of range, off the step grid
-            raise ParameterError(f'node {node.get_name()}: parameter {name}: {exc}') from exc
+            override = getattr(node, '_parameter_overrides', {}).get(name)  # what rclpy refused
+            why = _rejected_text(override.value, types[field], ps) if override is not None else str(exc)
+            raise ParameterError(f'node {node.get_name()}: parameter {name}: {why}') from exc
+        if param.value is None:  # `-p name:=[]` or `name: []`: rcl gives no value, rclpy takes it
+            why = _rejected_text(None, types[field], ps)
+            raise ParameterError(f'node {node.get_name()}: parameter {name}: {why}')
         values[field] = _field_value(param.value, default)
     return _build(cls, values, f'node {node.get_name()}')
 

@@ -135,6 +135,7 @@ def create_nodes(
     from rclpy.exceptions import NameValidationException, ParameterException
     from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
+    from mvg_ros.ros.params import rcl_error_text, without_c_source
     from mvg_ros.ros.registry import load_node_class
 
     names = list(names)
@@ -147,7 +148,10 @@ def create_nodes(
             try:
                 nodes.append(cls(context=context, namespace=namespace, cli_args=cli_args))
             except (_rclpy.RCLError, TypeError, ParameterException, NameValidationException) as exc:
-                raise ParameterError(f'node {name!r}: cannot start with {" ".join(cli_args)}: {exc}') from exc
+                if (text := rcl_error_text(exc, cls)) is not None:  # a -p / --params value rcl refused
+                    raise ParameterError(f'node {name!r}: {text}') from exc
+                why = without_c_source(str(exc))
+                raise ParameterError(f'node {name!r}: cannot start with {" ".join(cli_args)}: {why}') from exc
     except BaseException:
         for node in nodes:
             node.destroy_node()
