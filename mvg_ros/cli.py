@@ -29,7 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'calibrate': ('mvg_ros.report.calibrate_cli', 'stereo calibration from views of a planar target'),
     'eval-stereo': ('mvg_ros.stereo_eval_cli', 'disparity accuracy on Middlebury pairs for a preset'),
     'view': ('mvg_ros.viz.view', 'replay bags by log time to Foxglove over a WebSocket (raw CDR)'),
-    'batch': ('mvg_ros.bag.batch_cli', 'run + eval many bags x parameter sets on Dask, regression gate'),
+    'batch': ('mvg_ros.batch_cli', 'run + eval many bags x parameter sets on Dask, regression gate'),
     'bench': ('mvg_ros.bench.cli', 'benchmarks: convert | synth | stereo (print ratios)'),
 }
 

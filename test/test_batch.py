@@ -231,7 +231,8 @@ def test_gate_rules():
     failed = compare(base, [{'bag': 'a', 'param_set': 'p', 'status': 'error', 'error': 'boom'}], t)
     assert [r.metric for r in failed.regressions] == ['status'] and 'boom' in failed.regressions[0].format()
     new = compare(base, [{'bag': 'b', 'param_set': 'p', 'status': 'ok', 'error': ''}], t)
-    assert new.passed and len(new.notes) == 2  # b is new, a is gone
+    assert not new.passed and new.compared == 0  # b is new, a is gone: nothing compared is no pass
+    assert len(new.notes) == 3 and 'nothing compared' in new.notes[-1]
 
 
 def test_tolerance_file(tmp_path):

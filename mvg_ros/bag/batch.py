@@ -502,6 +502,56 @@ def _json_roundtrip(value: Any) -> str:
 # --------------------------------------------------------------------------------------- cluster
 
 
+#: seconds to reach a --scheduler and read its greeting, and Client's connect timeout
+SCHEDULER_TIMEOUT_S = 10.0
+
+
+def probe_dask_scheduler(address: str, timeout_s: float) -> None:
+    """MvgError (one line) unless a Dask scheduler answers at ``tcp://host:port`` within ``timeout_s``.
+
+    A Dask comm greets a new connection at once with its handshake: an 8-byte little-endian
+    length, then msgpack frames naming ``compression``. Anything else (an SSH banner, an HTTP
+    error, silence) would make ``distributed.Client`` wait without end or read a garbage length
+    (a MemoryError of exabytes), so it is refused here. Other schemes (tls://) are left to Client.
+    """
+    import socket
+    import struct
+
+    scheme, _, location = address.rpartition('://')
+    if scheme not in ('', 'tcp'):
+        return
+    host, _, port = location.rpartition(':')
+    host = host.strip('[]')
+    if not port.isdigit():
+        raise ParameterError(
+            f'--scheduler {address}: give tcp://HOST:PORT (the Dask scheduler, port 8786 by default)'
+        )
+    deadline = time.monotonic() + timeout_s
+    what = f'--scheduler {address}'
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s) as sock:
+            data = b''
+            while len(data) < 8 or len(data) < 8 + min(struct.unpack('<Q', data[:8])[0], 4096):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                sock.settimeout(left)
+                chunk = sock.recv(4096)
+                if not chunk:
+                    break
+                data += chunk
+    except TimeoutError:
+        pass
+    except OSError as exc:
+        raise MvgError(f'{what}: cannot connect: {_one_line(exc)}') from exc
+    if len(data) >= 8 and struct.unpack('<Q', data[:8])[0] < 65536 and b'compression' in data:
+        return
+    seen = f'it sent {data[:24]!r}' if data else f'it sent nothing within {timeout_s:g} s'
+    raise MvgError(
+        f'{what}: not a Dask scheduler ({seen}); start one with `dask scheduler` or leave --scheduler out'
+    )
+
+
 @contextmanager
 def open_client(workers: int, scheduler: str | None = None, dashboard: str | None = None) -> Iterator[Any]:
     """A distributed Client of ``scheduler`` (``tcp://host:8786``) or of a new LocalCluster.
@@ -515,9 +565,10 @@ def open_client(workers: int, scheduler: str | None = None, dashboard: str | Non
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
+        probe_dask_scheduler(scheduler, SCHEDULER_TIMEOUT_S)
         try:
-            client = Client(scheduler, timeout='10s')
-        except OSError as exc:
+            client = Client(scheduler, timeout=f'{SCHEDULER_TIMEOUT_S}s')
+        except (OSError, ValueError, MemoryError, TimeoutError) as exc:
             raise MvgError(f'--scheduler {scheduler}: cannot connect: {_one_line(exc)}') from exc
         try:
             yield client
@@ -678,13 +729,12 @@ def _csv_value(value: Any) -> str:
 
 
 def write_results(out_dir: Path, rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any]) -> list[Path]:
-    """results.csv, results.json and index.html in ``out_dir``; returns their paths.
+    """results.csv and results.json in ``out_dir``; returns their paths.
 
     CSV: one row per task, columns bag, param_set, status, error, wall_s, then every metric (empty
     when a task has no such metric, ``nan`` when it was NaN). JSON: ``{"columns", "rows", ...meta}``.
+    The command also writes index.html (:func:`mvg_ros.report.batch_html.write_batch_index`).
     """
-    from mvg_ros.report.batch_html import write_index
-
     out_dir.mkdir(parents=True, exist_ok=True)
     metrics = metric_columns(rows)
     columns = list(BASE_COLUMNS) + metrics
@@ -698,9 +748,7 @@ def write_results(out_dir: Path, rows: Sequence[Mapping[str, Any]], meta: Mappin
     os.replace(tmp, csv_path)
     json_path = out_dir / 'results.json'
     _write_json(json_path, {**meta, 'columns': columns, 'rows': [dict(r) for r in rows]})
-    html_path = out_dir / 'index.html'
-    write_index(html_path, columns, rows, metrics, title=f'mvg-ros batch: {out_dir}', meta=meta)
-    return [csv_path, json_path, html_path]
+    return [csv_path, json_path]
 
 
 def read_results(path: Path) -> list[dict[str, Any]]:

@@ -28,12 +28,14 @@ from typing import Any
 
 from mvg_ros.bag.batch import BASE_COLUMNS, OPTIMIZED_PREFIX
 from mvg_ros.errors import ParameterError
+from mvg_ros.suggest import did_you_mean
 
 __all__ = [
     'Tolerance',
     'Regression',
     'GateResult',
     'load_tolerances',
+    'check_metric_names',
     'compare',
     'HIGHER_IS_BETTER',
     'TARGETS',
@@ -148,6 +150,29 @@ def load_tolerances(path: str | Path) -> dict[str, Tolerance]:
     return out
 
 
+def check_metric_names(
+    tolerances: Mapping[str, Tolerance], baseline: Sequence[Mapping[str, Any]], path: str | Path
+) -> None:
+    """ParameterError (one line) for the first metric of the tolerance file the baseline has not.
+
+    The accepted names are the baseline's metric columns (and ``'*'``); a misspelt name would
+    compare nothing and let every regression of the metric meant pass.
+    """
+    accepted = sorted({k for row in baseline for k in row if k not in BASE_COLUMNS})
+    for metric in tolerances:
+        if metric == WILDCARD or metric in accepted:
+            continue
+        if not accepted:
+            raise ParameterError(
+                f'--tolerance {path}: metric {metric!r}: the baseline has no metrics at all '
+                '(did every task of it fail?)'
+            )
+        raise ParameterError(
+            f'--tolerance {path}: unknown metric {metric!r}{did_you_mean(metric, accepted)} '
+            f'(accepted: the baseline\'s metrics {", ".join(accepted)}, or \'*\')'
+        )
+
+
 @dataclass(frozen=True)
 class Regression:
     """One (bag, parameter set, metric) that got worse than its tolerance allows."""
@@ -179,8 +204,8 @@ class GateResult:
 
     @property
     def passed(self) -> bool:
-        """No regression."""
-        return not self.regressions
+        """No regression, and at least one metric compared (a gate that compared nothing proves nothing)."""
+        return not self.regressions and self.compared > 0
 
 
 def _fmt(v: Any) -> str:
@@ -255,4 +280,9 @@ def compare(
     for key in base:
         if key not in cur_keys:
             notes.append(f'bag={key[0]} param_set={key[1]}: in the baseline, not in this run')
+    if compared == 0:
+        notes.append(
+            f'nothing compared: no metric of the tolerance file ({", ".join(map(str, tolerances))}) has a '
+            f'baseline value in a row of both runs ({rows_compared} rows in both), so the gate fails'
+        )
     return GateResult(regressions, compared, rows_compared, notes)

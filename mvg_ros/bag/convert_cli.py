@@ -49,7 +49,7 @@ from mvg_ros.topics import (
     RIGHT_IMAGE_RECT_COLOR,
 )
 
-__all__ = ['add_arguments', 'run', 'TOPICS']
+__all__ = ['add_arguments', 'run', 'TOPICS', 'convert_kitti', 'convert_euroc', 'convert_middlebury']
 
 TOPICS = {
     'left_rect': LEFT_IMAGE_RECT,
@@ -218,7 +218,16 @@ def _events(seq: StereoSequence, clip: bool) -> list[tuple[int, int, int]]:
     return ev
 
 
-def _convert_sequence(args: argparse.Namespace, seq: StereoSequence, clip: bool) -> BagWriter:
+def _convert_sequence(
+    seq: StereoSequence,
+    src: Path,
+    out: Path,
+    clip: bool,
+    colour: bool = False,
+    rectify: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> BagWriter:
     from mvg_ros.ros.convert import pose_to_odometry
 
     raw = not seq.rectified
@@ -227,11 +236,10 @@ def _convert_sequence(args: argparse.Namespace, seq: StereoSequence, clip: bool)
     )
     topics = (*image_topics, TOPICS['left_info'], TOPICS['right_info'])
     events = _events(seq, clip)
-    colour = getattr(args, 'colour', False)
-    rect_topics = (TOPICS['left_rect'], TOPICS['right_rect']) if getattr(args, 'rectify', False) else None
+    rect_topics = (TOPICS['left_rect'], TOPICS['right_rect']) if rectify else None
     if colour and seq.colour_paths is None:
-        raise DatasetError(f'{args.src}: --colour given but no image_2/ and image_3/ with P2/P3 in calib.txt')
-    writer = BagWriter(args.out, keep_partial=False, overwrite=args.overwrite)
+        raise DatasetError(f'{src}: --colour given but no image_2/ and image_3/ with P2/P3 in calib.txt')
+    writer = BagWriter(out, keep_partial=False, overwrite=overwrite)
     with (
         writer,
         tqdm(
@@ -239,7 +247,7 @@ def _convert_sequence(args: argparse.Namespace, seq: StereoSequence, clip: bool)
             unit='frame',
             desc=f'convert {seq.name}',
             file=sys.stderr,
-            disable=args.no_progress,
+            disable=not progress,
         ) as bar,
     ):
         for stamp_ns, kind, i in events:
@@ -273,25 +281,33 @@ def _convert_sequence(args: argparse.Namespace, seq: StereoSequence, clip: bool)
     return writer
 
 
-def _convert_middlebury(args: argparse.Namespace) -> tuple[BagWriter, int]:
+def _convert_middlebury(
+    src: Path,
+    out: Path,
+    fx: float | None,
+    baseline_m: float,
+    start_ns: int,
+    overwrite: bool,
+    progress: bool,
+) -> tuple[BagWriter, int]:
     from mvg_ros.core.middlebury import find_scenes, load_scene
     from mvg_ros.ros.convert import array_to_image, disparity_to_msg, model_to_camera_infos
 
-    scenes = find_scenes(args.src)
-    if not args.baseline_m > 0:
-        raise DatasetError(f'--baseline-m {args.baseline_m} must be > 0')
-    if args.fx is not None and not args.fx > 0:
-        raise DatasetError(f'--fx {args.fx} must be > 0')
-    writer = BagWriter(args.out, keep_partial=False, overwrite=args.overwrite)
+    scenes = find_scenes(src)
+    if not baseline_m > 0:
+        raise DatasetError(f'--baseline-m {baseline_m} must be > 0')
+    if fx is not None and not fx > 0:
+        raise DatasetError(f'--fx {fx} must be > 0')
+    writer = BagWriter(out, keep_partial=False, overwrite=overwrite)
     with writer:
         for k, scene_dir in enumerate(
-            tqdm(scenes, unit='scene', desc='convert middlebury', file=sys.stderr, disable=args.no_progress)
+            tqdm(scenes, unit='scene', desc='convert middlebury', file=sys.stderr, disable=not progress)
         ):
             sc = load_scene(scene_dir)
             h, w = sc.left_gray.shape
-            fx = float(args.fx) if args.fx is not None else float(w)
-            model = StereoCameraModel.from_rectified(w, h, fx, (w - 1) / 2.0, (h - 1) / 2.0, args.baseline_m)
-            stamp = int(args.start_ns) + k * 1_000_000_000
+            f = float(fx) if fx is not None else float(w)
+            model = StereoCameraModel.from_rectified(w, h, f, (w - 1) / 2.0, (h - 1) / 2.0, baseline_m)
+            stamp = int(start_ns) + k * 1_000_000_000
             lf, rf = model.left.frame_id, model.right.frame_id
             writer.write(TOPICS['left_rect'], array_to_image(sc.left_gray, 'mono8', stamp, lf), stamp)
             writer.write(TOPICS['right_rect'], array_to_image(sc.right_gray, 'mono8', stamp, rf), stamp)
@@ -332,21 +348,70 @@ def _summary(
     )
 
 
+def convert_kitti(
+    src: Path,
+    out: Path,
+    poses: Path | None = None,
+    colour: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> tuple[BagWriter, StereoSequence]:
+    """`mvg-ros convert kitti SRC OUT`: a KITTI odometry sequence into a bag; (closed writer, sequence)."""
+    seq = load_kitti(src, poses)
+    writer = _convert_sequence(
+        seq, Path(src), Path(out), False, colour=colour, overwrite=overwrite, progress=progress
+    )
+    return writer, seq
+
+
+def convert_euroc(
+    src: Path,
+    out: Path,
+    alpha: float = 0.0,
+    rectify: bool = False,
+    all_samples: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> tuple[BagWriter, StereoSequence]:
+    """`mvg-ros convert euroc SRC OUT`: an EuRoC mav0/ folder into a bag; (closed writer, sequence)."""
+    if not (0.0 <= alpha <= 1.0 or alpha == -1.0):  # cv2.stereoRectify's accepted values
+        raise DatasetError(f'--alpha {alpha}: must be in 0..1 (or -1, OpenCV default scaling)')
+    seq = load_euroc(src, alpha)
+    clip = not all_samples
+    writer = _convert_sequence(
+        seq, Path(src), Path(out), clip, rectify=rectify, overwrite=overwrite, progress=progress
+    )
+    return writer, seq
+
+
+def convert_middlebury(
+    src: Path,
+    out: Path,
+    fx: float | None = None,
+    baseline_m: float = 0.1,
+    start_ns: int = 1_000_000_000,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> tuple[BagWriter, int]:
+    """`mvg-ros convert middlebury SRC OUT`: Middlebury v2 scene(s) into a bag; (closed writer, scenes)."""
+    return _convert_middlebury(Path(src), Path(out), fx, baseline_m, start_ns, overwrite, progress)
+
+
 def run(args: argparse.Namespace) -> int:
     """Convert the dataset folder into a bag; DatasetError / BagError leave no output behind."""
     t0 = time.monotonic()
+    progress = not args.no_progress
     if args.dataset == 'middlebury':
-        writer, n = _convert_middlebury(args)
+        writer, n = convert_middlebury(
+            args.src, args.out, args.fx, args.baseline_m, args.start_ns, args.overwrite, progress
+        )
         _summary('middlebury', writer, n, 'scene', t0, ())
         return 0
     if args.dataset == 'kitti':
-        seq = load_kitti(args.src, args.poses)
-        clip = False
+        writer, seq = convert_kitti(args.src, args.out, args.poses, args.colour, args.overwrite, progress)
     else:
-        if not (0.0 <= args.alpha <= 1.0 or args.alpha == -1.0):  # cv2.stereoRectify's accepted values
-            raise DatasetError(f'--alpha {args.alpha}: must be in 0..1 (or -1, OpenCV default scaling)')
-        seq = load_euroc(args.src, args.alpha)
-        clip = not args.all_samples
-    writer = _convert_sequence(args, seq, clip)
+        writer, seq = convert_euroc(
+            args.src, args.out, args.alpha, args.rectify, args.all_samples, args.overwrite, progress
+        )
     _summary(args.dataset, writer, len(seq), 'frame', t0, seq.notes)
     return 0

@@ -496,12 +496,10 @@ def _graph_bag(
     """A bag to replay: the KITTI sequence converted, or a synthetic KITTI-like one."""
     bag = workdir / 'input'
     if kitti is not None:
-        from mvg_ros.bag import convert_cli
+        from mvg_ros.bag.convert_cli import convert_kitti
 
-        parser = argparse.ArgumentParser()
-        convert_cli.add_arguments(parser)
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-            convert_cli.run(parser.parse_args(['kitti', str(kitti), str(bag), '--no-progress']))
+            convert_kitti(kitti, bag, progress=False)
         return bag, f'KITTI {kitti.name} (mvg-ros convert kitti)'
     from mvg_ros.bag.synth_bag import write_bag
     from mvg_ros.core.synth import SynthConfig

@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ['write_index', 'metric_chart']
+__all__ = ['write_index', 'write_batch_index', 'metric_chart']
 
 #: bar colours of the parameter sets (matplotlib's tab10)
 PALETTE = (
@@ -188,3 +188,14 @@ def write_index(
     tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
     tmp.write_text('\n'.join(out))
     os.replace(tmp, path)
+
+
+def write_batch_index(out_dir: Path, rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any]) -> Path:
+    """``out_dir/index.html`` of a batch's result rows (the columns of results.csv); returns its path."""
+    from mvg_ros.bag.batch import BASE_COLUMNS, metric_columns
+
+    metrics = metric_columns(rows)
+    path = Path(out_dir) / 'index.html'
+    columns = list(BASE_COLUMNS) + metrics
+    write_index(path, columns, rows, metrics, title=f'mvg-ros batch: {out_dir}', meta=meta)
+    return path

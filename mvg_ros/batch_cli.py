@@ -1,5 +1,8 @@
 """`mvg-ros batch BAG_OR_DIR... --out DIR`: run and evaluate many bags (x parameter sets) on Dask.
 
+A command module (top layer): the work is :mod:`mvg_ros.bag.batch` and
+:mod:`mvg_ros.bag.batch_gate`, the HTML index :mod:`mvg_ros.report.batch_html`.
+
 One Dask task per (bag, parameter set): `mvg-ros run` then `mvg-ros eval` against the bag's own
 ground truth (see :mod:`mvg_ros.bag.batch`), outputs under ``DIR/<bag>/<param-set>/``; then
 ``DIR/results.csv``, ``DIR/results.json`` and ``DIR/index.html``. With ``--baseline OLD_DIR
@@ -78,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the batch, write the results, apply the gate; print a summary."""
     from mvg_ros.bag import batch
     from mvg_ros.bag.runner import sigterm_as_interrupt
+    from mvg_ros.report.batch_html import write_batch_index
     from mvg_ros.ros.up import parse_node_list
 
     if (args.baseline is None) != (args.tolerance is None):
@@ -86,9 +90,10 @@ def run(args: argparse.Namespace) -> int:
         raise ParameterError('--workers and --dashboard apply to the local cluster, not with --scheduler')
     gate_input = None
     if args.baseline is not None:  # read both before any work, so a typo fails fast
-        from mvg_ros.bag.batch_gate import load_tolerances
+        from mvg_ros.bag.batch_gate import check_metric_names, load_tolerances
 
         gate_input = (batch.read_results(args.baseline), load_tolerances(args.tolerance))
+        check_metric_names(gate_input[1], gate_input[0], args.tolerance)
     nodes = parse_node_list(args.nodes)
     sets = batch.param_sets(batch.load_grid(args.grid) if args.grid else None)
     bags = batch.find_bags(args.bags)
@@ -119,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
             on_error=_print_row_error,
         )
     meta = batch.task_summary(tasks)
-    paths = batch.write_results(out, result.rows, meta)
+    paths = [*batch.write_results(out, result.rows, meta), write_batch_index(out, result.rows, meta)]
     for row in result.errors:
         print(f'error: bag={row["bag"]} param_set={row["param_set"]}: {row["error"]}')
     ok = len(result.rows) - len(result.errors)
