@@ -119,6 +119,40 @@ def test_ci_runs_exactly_the_readme_test_command():
     assert readme_commands == ['make demo', 'make test']
 
 
+def test_readme_links_every_docs_page_and_every_link_resolves():
+    readme = (REPO / 'README.md').read_text()
+    assert len(readme.splitlines()) <= 300
+    pages = sorted(p.name for p in (REPO / 'docs').glob('*.md'))
+    assert pages and all(f'](docs/{name})' in readme for name in pages), pages
+    for path in [REPO / 'README.md', *sorted((REPO / 'docs').glob('*.md'))]:
+        for target in re.findall(r'\]\(([^)#\s]+\.md)(?:#[^)]*)?\)', path.read_text()):
+            assert (path.parent / target).is_file(), f'{path.name}: broken link {target}'
+
+
+def test_docs_document_every_node_parameter():
+    """Every parameter of config/*.yaml (nested ones by their last name) is named in docs/*.md."""
+    import yaml
+
+    docs = ''.join(p.read_text() for p in (REPO / 'docs').glob('*.md'))
+
+    def names(tree, prefix=''):
+        for key, value in tree.items():
+            if isinstance(value, dict):
+                yield from names(value, f'{prefix}{key}.')
+            else:
+                yield f'{prefix}{key}'
+
+    missing = []
+    for config in sorted((REPO / 'config').glob('*.yaml')):
+        ((_, body),) = yaml.safe_load(config.read_text()).items()
+        missing += [
+            f'{config.name}: {name}'
+            for name in names(body['ros__parameters'])
+            if f'`{name}`' not in docs and f'`{name.rsplit(".", 1)[-1]}`' not in docs
+        ]
+    assert missing == [], missing
+
+
 # ------------------------------------------------------------------------------ DDS on loopback
 class _Stop(BaseException):
     """Raised by the patched rclpy.init: no DDS participant is ever created in these tests."""
