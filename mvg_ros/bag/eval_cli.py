@@ -45,7 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         'file (default: the result bag itself)',
     )
     parser.add_argument(
-        '--topic', default=None, help='estimated trajectory topic (Odometry, Path or PoseStamped)'
+        '--topic',
+        default=None,
+        help='estimated trajectory topic (Odometry, Path or PoseStamped; default: the only one outside '
+        "/ground_truth/, or the odometry node's odom, and then its odom_optimized too)",
     )
     parser.add_argument(
         '--gt-topic', default=GT_ODOM, help=f'ground-truth trajectory topic (default {GT_ODOM})'
@@ -118,6 +121,46 @@ def _line(title: str, d: dict[str, Any], keys: Iterable[str]) -> str:
     return f'{title}: ' + ' '.join(f'{k}={_fmt(d[k])}' for k in keys if k in d)
 
 
+def _print_trajectory(t: dict, gt_label: str) -> None:
+    """The text lines of one trajectory section (trajectory, ATE, RPE, drift, displacement, note)."""
+    print(
+        _line(
+            f'trajectory {t["topic"]} vs {gt_label}',
+            t,
+            (
+                'poses_matched',
+                'poses_estimate',
+                'poses_ground_truth',
+                'tolerance_ms',
+                'alignment',
+                'scale',
+                'gt_path_m',
+            ),
+        )
+    )
+    print(_line('ATE', t, ('ate_rmse_m', 'ate_mean_m', 'ate_median_m', 'ate_max_m')))
+    print(
+        _line(
+            'RPE',
+            t,
+            (
+                'rpe_delta_m',
+                'rpe_pairs',
+                'rpe_trans_rmse_m',
+                'rpe_rot_rmse_deg',
+                'rpe_trans_pct',
+                'rpe_rot_deg_per_m',
+            ),
+        )
+    )
+    print(_line('drift', t, ('drift_lengths_m', 'drift_segments', 'drift_trans_pct', 'drift_rot_deg_per_m')))
+    if per_length_keys(t):
+        print(_line('drift per length', t, per_length_keys(t)))
+    print(_line('displacement', t, DISPLACEMENT_KEYS))
+    if 'note' in t:
+        print(f'note: {t["note"]}')
+
+
 def run(args: argparse.Namespace) -> int:
     """Evaluate the result bag; print text lines (key=value) or one JSON object."""
     options = options_from_args(args)
@@ -127,46 +170,9 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json_text(report))
         return 0
-    if 'trajectory' in report:
-        t = report['trajectory']
-        print(
-            _line(
-                f'trajectory {t["topic"]} vs {gt_label}',
-                t,
-                (
-                    'poses_matched',
-                    'poses_estimate',
-                    'poses_ground_truth',
-                    'tolerance_ms',
-                    'alignment',
-                    'scale',
-                    'gt_path_m',
-                ),
-            )
-        )
-        print(_line('ATE', t, ('ate_rmse_m', 'ate_mean_m', 'ate_median_m', 'ate_max_m')))
-        print(
-            _line(
-                'RPE',
-                t,
-                (
-                    'rpe_delta_m',
-                    'rpe_pairs',
-                    'rpe_trans_rmse_m',
-                    'rpe_rot_rmse_deg',
-                    'rpe_trans_pct',
-                    'rpe_rot_deg_per_m',
-                ),
-            )
-        )
-        print(
-            _line('drift', t, ('drift_lengths_m', 'drift_segments', 'drift_trans_pct', 'drift_rot_deg_per_m'))
-        )
-        if per_length_keys(t):
-            print(_line('drift per length', t, per_length_keys(t)))
-        print(_line('displacement', t, DISPLACEMENT_KEYS))
-        if 'note' in t:
-            print(f'note: {t["note"]}')
+    for key in ('trajectory', 'trajectory_optimized'):
+        if key in report:
+            _print_trajectory(report[key], gt_label)
     if 'essential' in report:
         e = report['essential']
         print(_line(f'essential {e["topic"]} vs {gt_label}', e, ESSENTIAL_KEYS))

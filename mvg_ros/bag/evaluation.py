@@ -66,14 +66,19 @@ __all__ = [
     'evaluate_relative_poses',
     'evaluate_disparity',
     'evaluate_timing',
+    'optimized_twin',
     'TRAJECTORY_TYPES',
+    'BODY_FRAMES',
     'T_BASE_OPTICAL',
 ]
 
 TRAJECTORY_TYPES = ('nav_msgs/msg/Odometry', 'nav_msgs/msg/Path', 'geometry_msgs/msg/PoseStamped')
+ODOMETRY_TYPE = TRAJECTORY_TYPES[0]
 RELATIVE_POSE_TYPE = 'geometry_msgs/msg/PoseWithCovarianceStamped'
 ESSENTIAL_NAME = 'essential_pose'  # auto-detected relative-pose topics contain this
 MIN_STEP_M = 1e-3  # ground-truth steps shorter than this have no direction to compare
+#: a ground-truth path shorter than this (m) gets a note that its drift % says little
+SHORT_PATH_M = 0.5
 BODY_FRAMES = ('base_link', 'base_footprint')  # REP-105 body frames (x forward, y left, z up)
 T_BASE_OPTICAL = np.eye(4)  # optical axes in the body frame, no offset (the odometry node's default)
 T_BASE_OPTICAL[:3, :3] = R_BODY_OPTICAL
@@ -132,10 +137,19 @@ def find_trajectory_topic(bag: Path, topic: str | None) -> tuple[str, str]:
             )
         return topic, topics[topic][0]
     cands = _estimate_topics(topics)
+    if len(cands) > 1:  # an odometry node's run: its odom (path, odom_optimized... are its companions)
+        odoms = [t for t in cands if topics[t][0] == ODOMETRY_TYPE and t.rsplit('/', 1)[-1] == 'odom']
+        cands = odoms if len(odoms) == 1 else cands
     if len(cands) != 1:
         what = f'several ({", ".join(sorted(cands))}): give --topic' if cands else 'none'
         raise BagError(f'{bag}: trajectory topic (Odometry/Path/PoseStamped outside /ground_truth/): {what}')
     return cands[0], topics[cands[0]][0]
+
+
+def optimized_twin(topics: dict[str, tuple[str, int]], topic: str) -> str | None:
+    """``TOPIC_optimized`` (the backend's trajectory beside the odometry's) if the bag has it, else None."""
+    twin = f'{topic}_optimized'
+    return twin if topics.get(twin, ('',))[0] in TRAJECTORY_TYPES else None
 
 
 def read_trajectory_topic(
@@ -482,9 +496,7 @@ def evaluate_timing(result: Path, input_bag: Path | None, progress: bool = False
                 for key, value in status_values(status)[0].items():  # text values are not summarised
                     diag[status.name][key].append(value)
     wanted = ('count', 'rate_hz', 'latency_mean_ms', 'latency_p95_ms', 'latency_max_ms')
-    topics = {
-        t: {k: v for k, v in st.as_dict().items() if k in wanted} for t, st in sorted(stats.items())
-    }
+    topics = {t: {k: v for k, v in st.as_dict().items() if k in wanted} for t, st in sorted(stats.items())}
     out: dict[str, Any] = {'topics': topics}
     if diag:
         out['diagnostics'] = {
@@ -503,11 +515,7 @@ def evaluate_timing(result: Path, input_bag: Path | None, progress: bool = False
     if input_bag is not None and input_bag != result:
         inp = bag_topics(input_bag)
         frames_in = next(
-            (
-                inp[t][1]
-                for t in (LEFT_CAMERA_INFO, LEFT_IMAGE_RECT, LEFT_IMAGE_RAW)
-                if t in inp
-            ),
+            (inp[t][1] for t in (LEFT_CAMERA_INFO, LEFT_IMAGE_RECT, LEFT_IMAGE_RAW) if t in inp),
             None,
         )
         out['input_frames'] = frames_in
@@ -558,7 +566,7 @@ def _trajectory_report(
             T = T @ T_BASE_OPTICAL
             note = (
                 f'estimate child {child!r} (REP-103 body axes) taken as the camera optical frame at its '
-                f'origin (T_odom_{child} @ T_{child}_optical, rotation only: the odometry node\'s default '
+                f"origin (T_odom_{child} @ T_{child}_optical, rotation only: the odometry node's default "
                 f'extrinsic) to compare with ground truth {gt.child!r}'
             )
         else:
@@ -573,6 +581,12 @@ def _trajectory_report(
         short = (
             f'no drift segment of {", ".join(f"{L:g}" for L in empty)} m: the ground-truth path is '
             f'{traj["gt_path_m"]:.3g} m long, so those drift values are NaN (give --segments shorter than it)'
+        )
+        note = f'{note}; {short}' if note else short
+    if 0 < traj.get('gt_path_m', 0.0) < SHORT_PATH_M and traj.get('drift_lengths_m'):
+        short = (
+            f'the ground-truth path is {traj["gt_path_m"] * 100:.3g} cm long: drift % over segments this '
+            f'short divides mm-level errors by cm, so it says little (judge ATE and displacement here)'
         )
         note = f'{note}; {short}' if note else short
     if note:
@@ -662,6 +676,11 @@ def _evaluate(bag: Path, options: EvalOptions, timing: bool) -> dict[str, Any]:
             skipped.append(f'trajectory {topic} skipped: {why}')
         else:
             report['trajectory'] = _trajectory_report(options, bag, topic, msgtype, gt, tol_ns)
+            twin = optimized_twin(topics, topic) if options.topic is None else None
+            if twin is not None:
+                report['trajectory_optimized'] = _trajectory_report(
+                    options, bag, twin, topics[twin][0], gt, tol_ns
+                )
     if ess_topic is not None:
         why = gt.absent()
         if why is None and gt.poses()[0] is None:

@@ -1,10 +1,14 @@
 """`mvg-ros export BAG --format tum|kitti [--topic T] --out FILE`: a trajectory topic as text.
 
-TUM: ``t[s] x y z qx qy qz qw`` of each pose as recorded (frame_id -> child_frame_id), header stamps.
-KITTI: 12 numbers (3x4 row-major) per pose, relative to the first pose (``T_0^-1 T_k``), so that
-the file starts at the identity like KITTI's ground truth; with a child frame that is the left
-camera's optical frame this is KITTI's convention (left camera in the first camera's frame).
-KITTI files carry no stamps: ``--times FILE`` also writes one stamp in seconds per line.
+Both formats hold camera poses (z forward, x right, y down: TUM's and KITTI's ground truth).
+With ``--frame camera`` (the default) a trajectory whose child frame is a REP-105 body frame
+(``base_link``: x forward, y left, z up, as the odometry node publishes) is turned into the pose of
+the camera optical frame at the body origin (``T @ T_base_optical``, rotation only, as `mvg-ros
+eval` does); ``--frame recorded`` writes the poses as recorded (frame_id -> child_frame_id).
+TUM: ``t[s] x y z qx qy qz qw`` per pose, header stamps. KITTI: 12 numbers (3x4 row-major) per
+pose, relative to the first pose (``T_0^-1 T_k``), so that the file starts at the identity like
+KITTI's ground truth (left camera in the first camera's frame). KITTI files carry no stamps:
+``--times FILE`` also writes one stamp in seconds per line.
 The output is written to a temporary file and renamed, so an error leaves nothing behind.
 """
 
@@ -17,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mvg_ros.bag.evaluation import find_trajectory_topic, read_trajectory_topic
+from mvg_ros.bag.evaluation import BODY_FRAMES, T_BASE_OPTICAL, find_trajectory_topic, read_trajectory_topic
 from mvg_ros.core.metrics import write_kitti, write_tum
 from mvg_ros.errors import MvgError
 
@@ -31,7 +35,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--topic',
         default=None,
-        help='Odometry/Path/PoseStamped topic (default: the one not in /ground_truth/)',
+        help='Odometry/Path/PoseStamped topic (default: the only one outside /ground_truth/, or the '
+        "odometry node's odom)",
+    )
+    parser.add_argument(
+        '--frame',
+        choices=('camera', 'recorded'),
+        default='camera',
+        help='camera: poses of the camera optical frame (a base_link trajectory is turned into it; '
+        "the formats' convention); recorded: the child frame as recorded",
     )
     parser.add_argument('--out', required=True, type=Path, metavar='FILE', help='output text file')
     parser.add_argument('--times', type=Path, default=None, help='kitti format: also write stamps (s) here')
@@ -62,6 +74,10 @@ def run(args: argparse.Namespace) -> int:
             raise MvgError(f'{option} {path}: exists already; give --overwrite to replace it')
     topic, msgtype = find_trajectory_topic(args.bag, args.topic)
     stamps, T, frame, child = read_trajectory_topic(args.bag, topic, msgtype)
+    written = child or '?'
+    if args.frame == 'camera' and child in BODY_FRAMES:
+        T = T @ T_BASE_OPTICAL
+        written = f'{child} turned into the camera optical frame'
     if args.format == 'tum':
         _atomic(args.out, lambda p: write_tum(p, stamps, T))
     else:
@@ -71,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
             text = ''.join(f'{s / 1e9:.9f}\n' for s in stamps)
             _atomic(args.times, lambda p: p.write_text(text))
     print(
-        f'export {topic} ({frame or "?"} -> {child or "?"}): {len(T)} poses as {args.format} -> {args.out} '
+        f'export {topic} ({frame or "?"} -> {written}): {len(T)} poses as {args.format} -> {args.out} '
         f'poses={len(T)} format={args.format}'
     )
     return 0
