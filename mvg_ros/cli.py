@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import signal
 import sys
 
@@ -30,13 +31,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'eval-stereo': ('mvg_ros.stereo_eval_cli', 'disparity accuracy on Middlebury pairs for a preset'),
     'view': ('mvg_ros.viz.view', 'replay bags by log time to Foxglove over a WebSocket (raw CDR)'),
     'batch': ('mvg_ros.batch_cli', 'run + eval many bags x parameter sets on Dask, regression gate'),
-    'bench': ('mvg_ros.bench.cli', 'benchmarks: convert | synth | stereo (print ratios)'),
+    'bench': ('mvg_ros.bench.cli', 'benchmarks that print ratios against a baseline run (listed below)'),
 }
 
 
 def _usage() -> str:
     lines = ['usage: mvg-ros COMMAND [options]   (mvg-ros COMMAND --help for its options)', '', 'commands:']
     lines += [f'  {name:<12} {help_text}' for name, (_, help_text) in COMMANDS.items()]
+    from mvg_ros.bench.cli import BENCHES  # a dict of names: cheap to import
+
+    lines += ['', f'benchmarks (mvg-ros bench NAME --help): {" | ".join(BENCHES)}']
     return '\n'.join(lines)
 
 
@@ -59,6 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     except MvgError as exc:
         print(f'mvg-ros {name}: error: {exc}', file=sys.stderr)
         return 1
+    except BrokenPipeError:  # `mvg-ros info BAG | head`: the reader has gone; say nothing more
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the interpreter's final flush would fail again
+        return 128 + signal.SIGPIPE
     except OSError as exc:  # a read-only or full file system, a missing directory, ...
         where = f'{exc.filename}: ' if exc.filename else ''
         print(f'mvg-ros {name}: error: {where}{exc.strerror or exc}', file=sys.stderr)

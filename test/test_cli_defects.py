@@ -1,5 +1,7 @@
 """CLI defects, each with the test that showed it: messages, help texts and exit paths of mvg-ros."""
 
+import os
+
 import numpy as np
 import pytest
 from sensor_msgs.msg import CameraInfo, Image
@@ -156,3 +158,32 @@ def test_node_help_names_an_absolute_config_file_from_anywhere(tmp_path, monkeyp
     monkeypatch.chdir(tmp_path)
     (where,) = re.findall(r'description: (\S+)', node_help(StereoNode, 'stereo_node'))
     assert Path(where).is_absolute() and Path(where).is_file(), where
+
+
+# ------------------------------------------------------------------- a reader that goes away, the help text
+
+
+def test_output_into_a_closed_pipe_is_quiet(bag):
+    """`mvg-ros info BAG | head -1`: the reader exits first; no 'Broken pipe' line, exit 141 (SIGPIPE)."""
+    import subprocess
+    import sys
+
+    reader, writer = os.pipe()
+    os.close(reader)  # the reader has gone before anything is written
+    proc = subprocess.run(
+        [sys.executable, '-m', 'mvg_ros.cli', 'info', str(bag)],
+        stdout=writer,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    os.close(writer)
+    assert proc.returncode == 141 and proc.stderr == '', proc.stderr
+
+
+def test_help_lists_every_benchmark(capsys):
+    from mvg_ros.bench.cli import BENCHES
+
+    assert cli_main(['--help']) == 0
+    text = capsys.readouterr().out
+    (line,) = [ln for ln in text.splitlines() if ln.startswith('benchmarks')]
+    assert line.split(': ', 1)[1].split(' | ') == list(BENCHES) and len(BENCHES) >= 12
