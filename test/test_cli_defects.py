@@ -187,3 +187,27 @@ def test_help_lists_every_benchmark(capsys):
     text = capsys.readouterr().out
     (line,) = [ln for ln in text.splitlines() if ln.startswith('benchmarks')]
     assert line.split(': ', 1)[1].split(' | ') == list(BENCHES) and len(BENCHES) >= 12
+
+
+def test_backend_child_outlives_ctrl_c_and_stops_with_the_node():
+    """Ctrl-C reaches the whole process group: the backend child must not die with a traceback of its own."""
+    import signal
+    import time
+
+    from mvg_ros.core.backend import BackendParams
+    from mvg_ros.ros.odometry_node import _Backend
+
+    backend = _Backend(BackendParams(), asynchronous=True)
+    proc = backend._proc
+    deadline = time.monotonic() + 60.0  # until the child has imported GTSAM and set up its signals
+    while time.monotonic() < deadline and proc.is_alive():
+        status = open(f'/proc/{proc.pid}/status').read()  # noqa: SIM115
+        ignored = int(status.split('SigIgn:')[1].split()[0], 16)
+        if ignored & (1 << (signal.SIGINT - 1)) or time.monotonic() > deadline - 50.0:
+            break  # ignored, or (without the fix) 10 s: the worker has long been waiting
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGINT)
+    proc.join(timeout=1.0)
+    assert proc.is_alive()  # it ignored the signal; the node ends it
+    backend.close()
+    assert not proc.is_alive() and proc.exitcode == 0

@@ -53,6 +53,7 @@ import dataclasses
 import math
 import multiprocessing
 import multiprocessing.connection
+import signal
 from collections import deque
 from typing import Any
 
@@ -215,7 +216,12 @@ def _pose_msg(T: np.ndarray) -> Pose:
 
 
 def _backend_worker(params: BackendParams, conn: multiprocessing.connection.Connection) -> None:
-    """Child process of ``backend_async``: the rig, then keyframes in, (result, pose) out, until None."""
+    """Child process of ``backend_async``: the rig, then keyframes in, (result, pose) out, until None.
+
+    It ignores SIGINT: Ctrl-C reaches the whole process group, and the node, which handles it,
+    ends the child (None, or its end of the pipe closing) once it has stopped.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         rig = conn.recv()
     except EOFError:  # the node is gone before its first keyframe
