@@ -8,6 +8,12 @@ deg/m) over segments of 10, 20, 30, 40 and 50 % of the path starting at every fr
 displacement error from the first pose (nothing fitted; the criterion for a still rig). One line
 per bag gives both and the ratios ``optimized / odom``; the last line their means over the bags
 whose path is at least ``--min-path`` m (a still rig's drift is not a drift).
+
+Covariance consistency (``cov_ratio``): the median over the poses of |position error|^2 /
+trace(position covariance), both trajectories taken from their first pose (nothing aligned), the
+covariance as published (the first 3x3 of the Odometry pose covariance). 1 is honest: the
+published sigma is the size of the error; above 1 the covariance claims more than the estimate
+knows (a fusing filter trusts it too much), below 1 less.
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ['add_arguments', 'run', 'score']
+__all__ = ['add_arguments', 'run', 'score', 'covariance_ratio', 'position_variances']
 
 FRACTIONS = (0.1, 0.2, 0.3, 0.4, 0.5)
 TOPICS = ('/stereo/odom', '/stereo/odom_optimized')
@@ -47,6 +53,34 @@ def score(T_gt: np.ndarray, T_est: np.ndarray) -> dict[str, float]:
         d = kitti_drift(T_gt, T_est, tuple(f * path for f in FRACTIONS), step_frames=1)
         out.update(drift_pct=d.translation_pct, rot_deg_per_m=d.rotation_deg_per_m)
     return out
+
+
+def position_variances(bag: Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
+    """(header stamps ns (N,), trace of the position covariance m^2 (N,)) of an Odometry topic."""
+    from mvg_ros.bag.io import deserialize, read_messages
+    from mvg_ros.ros.convert import stamp_to_ns
+
+    stamps, traces = [], []
+    for m in read_messages(bag, [topic]):
+        msg = deserialize(m.data, m.msgtype)
+        cov = np.asarray(msg.pose.covariance, np.float64).reshape(6, 6)
+        stamps.append(stamp_to_ns(msg.header.stamp))
+        traces.append(float(np.trace(cov[:3, :3])))
+    return np.array(stamps, np.int64), np.array(traces)
+
+
+def covariance_ratio(T_gt: np.ndarray, T_est: np.ndarray, trace_m2: np.ndarray) -> float:
+    """Median of |position error|^2 / trace(position covariance) over the poses after the first.
+
+    Both trajectories relative to their first pose (``T_0^-1 T_k``; |error| and the trace do not
+    depend on the frame they are written in).
+    """
+    rel_gt = np.linalg.inv(T_gt[0]) @ T_gt
+    rel_est = np.linalg.inv(T_est[0]) @ T_est
+    err2 = np.sum((rel_gt[:, :3, 3] - rel_est[:, :3, 3]) ** 2, axis=1)
+    ok = trace_m2 > 0
+    ok[0] = False
+    return float(np.median(err2[ok] / trace_m2[ok])) if ok.any() else float('nan')
 
 
 def _parse_params(items: list[str]) -> dict[str, Any]:
@@ -81,11 +115,17 @@ def run(args: argparse.Namespace) -> int:
             for topic in TOPICS:
                 st, T, _, _ = read_trajectory_topic(out, topic)
                 ie, ig = associate(st, gst, 10_000_000)
-                got[topic] = score(gT[ig], T[ie] @ T_BASE_OPTICAL)  # base_link -> the optical axes
+                T_est = T[ie] @ T_BASE_OPTICAL  # base_link -> the optical axes
+                got[topic] = score(gT[ig], T_est)
+                cst, trace = position_variances(out, topic)
+                by_stamp = dict(zip(cst.tolist(), trace.tolist(), strict=True))
+                traces = np.array([by_stamp.get(int(s), 0.0) for s in st[ie]])
+                got[topic]['cov_ratio'] = covariance_ratio(gT[ig], T_est, traces)
             a, b = got['/stereo/odom'], got['/stereo/odom_optimized']
             line = (f'accuracy: {Path(bag).name} path_m={a["path_m"]:.1f} '
                     f'ate_mm={a["ate_m"] * 1e3:.3f}/{b["ate_m"] * 1e3:.3f} '
-                    f'displacement_mm={a["displacement_m"] * 1e3:.2f}/{b["displacement_m"] * 1e3:.2f}')
+                    f'displacement_mm={a["displacement_m"] * 1e3:.2f}/{b["displacement_m"] * 1e3:.2f} '
+                    f'cov_ratio={a["cov_ratio"]:.3g}/{b["cov_ratio"]:.3g}')
             if a['path_m'] >= args.min_path:
                 r = (b['ate_m'] / a['ate_m'], b['drift_pct'] / a['drift_pct'],
                      b['rot_deg_per_m'] / a['rot_deg_per_m'])
