@@ -236,8 +236,8 @@ def test_offset_is_recovered_from_noisy_data():
         offsets.append(m.offset_px)
         t_with.append(pose_error(m.T_ref_cur, T_TRUE)[1])
         t_without.append(pose_error(refine_stereo(T_TRUE, obs_ref, obs_cur, CAM).T_ref_cur, T_TRUE)[1])
-        # one frame's information: measured 2400-2800 / px^2 (sigma 0.02 px)
-        assert 1000 < m.offset_information < 10000
+        # one frame's information: measured 460-1120 / px^2 over 200 seeds (sigma 0.037 px)
+        assert 300 < m.offset_information < 3000
     offsets = np.array(offsets)
     # measured 0.234-0.299 px, mean 0.268 (depth noise of far points biases it low by ~10 %)
     assert np.abs(offsets - OFFSET_PX).max() < 0.1
@@ -266,13 +266,6 @@ def test_offset_information_without_translation_is_zero():
     assert m.offset_information < 0.4
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason='the offset prior is scaled by the residual variance of each Gauss-Newton iteration, which the '
-    'prior itself raises: with a prior equal to the frame information (1354 /px^2, free estimate 0.238 px) '
-    'the result is 0.085 px instead of 0.119 px (it was 0.066 before the prior was put in those units)',
-)
 def test_offset_prior_combines_by_information():
     true_cam = dataclasses.replace(CAM, delta_cx=OFFSET_PX)
     obs_ref, obs_cur, _ = correspondences(0, noise_px=0.3, true_cam=true_cam)
@@ -283,6 +276,24 @@ def test_offset_prior_combines_by_information():
     )
     # a prior of 0 with information lam, and a measurement with information lam: half way
     assert with_prior.offset_px == pytest.approx(free.offset_px / 2, rel=0.1)
+
+
+def test_offset_information_matches_the_spread_of_the_estimates():
+    """Over noisy frames the offset's squared error, weighted by its information, averages 1.
+
+    Measured over 200 seeds: 1.11 (the spread 0.039 px, the reported sigma 0.037 px); the
+    information of the reweighted normal matrix gave 2.14.
+    """
+    true_cam = dataclasses.replace(CAM, delta_cx=OFFSET_PX)
+    offsets, infos = [], []
+    for seed in range(60):
+        obs_ref, obs_cur, _ = correspondences(seed, noise_px=0.3, true_cam=true_cam)
+        m = refine_stereo(T_TRUE, obs_ref, obs_cur, CAM, estimate_offset=True)
+        offsets.append(m.offset_px[0])
+        infos.append(m.offset_information[0, 0])
+    offsets, infos = np.array(offsets), np.array(infos)
+    nees = float(np.mean((offsets - offsets.mean()) ** 2 * infos))
+    assert 0.6 < nees < 1.6, nees
 
 
 # ------------------------------------------------------------------------------------------ OffsetEstimate

@@ -274,6 +274,29 @@ def _residual_variance(res: F64, valid: Mask, mask: Mask, inlier_px: float, n_pa
     return 2.0 * max(float((res[rows] ** 2).sum()) / (n - n_par), 1e-4)
 
 
+def _offset_information(res: F64, J: F64, valid: Mask, huber_px: float, prior: F64, var: float) -> F64:
+    """The offset's marginal information (k x k, 1/px^2) the frame adds beyond ``prior``.
+
+    From the curvature of the Huber cost (residuals beyond ``huber_px`` have none along their
+    direction), not from the reweighted normal matrix, whose down-weighted residuals still count:
+    the estimate is the stationary point of that cost, so an offset combined with a prior moves as
+    the cost's curvature says (with the reweighted matrix a prior equal to the reported information
+    pulled the estimate 64 % of the way to it instead of half, on 0.3 px noise).
+    """
+    n_par = J.shape[-1]
+    k = n_par - 6
+    inside = (np.linalg.norm(res, axis=1) <= huber_px) & valid
+    Jin = J[inside].reshape(-1, n_par)
+    H = Jin.T @ Jin
+    H[6:, 6:] += prior * var
+    try:
+        cov = np.linalg.inv(H + 1e-9 * np.eye(n_par)) * var
+        info = np.linalg.inv(cov[6:, 6:]) - prior
+    except np.linalg.LinAlgError:
+        return np.zeros((k, k))
+    return np.asarray(0.5 * (info + info.T))
+
+
 def refine_stereo(
     T_ref_cur: F64,
     obs_ref: F64,
@@ -363,8 +386,7 @@ def refine_stereo(
     cov = cov_all[:6, :6]
     info = np.zeros((k, k))
     if k:
-        info = np.linalg.inv(cov_all[6:, 6:]) - prior
-        info = 0.5 * (info + info.T)
+        info = _offset_information(res, J, valid, huber_px, prior, var)
     return StereoMotion(
         T, 0.5 * (cov + cov.T), inliers, math.sqrt(ss / max(n_inlier_res, 1)), it, offset, info
     )
