@@ -74,6 +74,11 @@
     edge_filter_radius: 4
     # Edge-aware filter grey-level sigma (0-255 scale); range [0.5, 255.0]
     edge_filter_sigma_color: 10.0
+    # --- RangeAutoParams
+    # Grow disparity_range automatically (multiples of 16, never shrinking) while the dense disparities saturate at the top of the search range; disparity_range is the start value; diagnostics show disparity_range_in_use
+    disparity_range_auto: false
+    # Largest disparity_range disparity_range_auto grows to (pixels, multiple of 16; also at most the image width); range [32, 4096] step 16
+    disparity_range_max: 256
     # --- StereoNodeParams
     # also synchronise left/image_rect_color for the cloud colour (false: colour from left/image_rect); read-only (set at start-up only)
     color_input: false

@@ -463,7 +463,8 @@ def test_observed_disparities_reach_past_any_search_range():
         assert d.size >= 50 and np.median(d) == shift
     assert observed_range_warning(*shifted_pair(40), 0, 64) is None
     text = observed_range_warning(*shifted_pair(210), 0, 64)
-    assert 'outside the search range 0..63 px' in text and 'disparity_range >= 224 covers them' in text
+    # a sparse estimate: 1.25 x the 99th percentile (210 px -> 262.5), next multiple of 16
+    assert 'outside the search range 0..63 px' in text and 'disparity_range >= 272 covers them' in text
 
 
 def test_eval_stereo_warns_when_ground_truth_leaves_the_range(tmp_path, capsys):
@@ -503,10 +504,12 @@ def test_disparity_node_warns_when_observed_disparities_leave_the_range(tmp_path
     assert far.node_status == {}, far.format()
     near = run_bag(bags[100], tmp_path / 'o100', 'disparity', progress=False)
     text = near.node_status['/stereo/disparity_node']
-    assert text.startswith('WARN range: observed disparities') and 'outside the search range 0..63 px' in text
-    assert 'disparity_range >= 112 covers them' in text
+    # the wide half-resolution search sees the whole image at 100 px (the sparse matches too)
+    assert text.startswith('WARN range: a wider search at half resolution puts 100.0 % of the textured')
+    assert 'past the search range 0..63 px' in text and 'the scene reaches 100.' in text
+    assert 'disparity_range >= 128 covers that' in text  # 1.25 x 100 px, next multiple of 16
     statuses = [
         deserialize(m.data, m.msgtype).status[0] for m in read_messages(tmp_path / 'o100', ['/diagnostics'])
     ]
     assert any(kv.key == 'range_state' and kv.value == 'WARN' for kv in statuses[-1].values)
-    assert 'range: observed disparities' in statuses[-1].message
+    assert 'range: a wider search at half resolution' in statuses[-1].message

@@ -21,6 +21,7 @@ from rclpy.parameter import Parameter
 from mvg_ros.bag.io import BagWriter, deserialize, read_messages
 from mvg_ros.bag.runner import run_bag
 from mvg_ros.bag.synth_bag import write_bag
+from mvg_ros.core.disparity_range import RangeAutoParams
 from mvg_ros.core.stereo import PRESETS, StereoParams, colorize_disparity, valid_window
 from mvg_ros.core.synth import SynthConfig
 from mvg_ros.errors import ParameterError
@@ -67,6 +68,7 @@ def rewrite_bag(src, dst, edit):
 # ------------------------------------------------------------------------------------ parameters
 # every parameter of every stereo node, each different from its default (and valid together)
 NON_DEFAULT = {
+    RangeAutoParams: dict(disparity_range_auto=True, disparity_range_max=512),
     StereoIOParams: dict(
         queue_size=7,
         approximate_sync=True,

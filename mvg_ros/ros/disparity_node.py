@@ -15,15 +15,34 @@ preset (so the full ``config/disparity_node.yaml`` plus ``preset: accuracy`` giv
 preset), and at run time fields set in the same call as ``preset`` win. The ROS parameters are then updated so
 ``ros2 param get`` shows the values in force.
 
-On its first pair and every ``RANGE_CHECK_EVERY``-th the node measures the pair's disparities
-with sparse feature matches (:mod:`mvg_ros.core.disparity_range`); when more than 5 % of them lie
-outside ``min_disparity .. min_disparity + disparity_range - 1`` a ``range`` WARN (diagnostics and
-a log line) says so and which ``disparity_range`` would cover them.
+Search range (:mod:`mvg_ros.core.disparity_range`). Every pair, the node measures how much of the
+dense result (textured valid pixels) sits within 1.5 px of the top of the search range
+``min_disparity + disparity_range - 1`` (diagnostics ``range_saturated_pct``): pixels whose true
+disparity lies beyond pile up there. 0.5 % or more makes the result saturated (down to half that
+keeps it so). On the first pair, every ``RANGE_CHECK_EVERY``-th, after a range change and when
+the result starts to saturate, a wide search at half resolution measures how far the scene
+reaches, and sparse feature matches are taken. A ``range`` WARN (diagnostics, and a log line
+every ``RANGE_LOG_EVERY_S`` while it lasts) follows when the result is saturated (unless the wide
+search refutes it: then it is looked at again every ``RANGE_REPROBE_EVERY``-th pair), when the
+wide search puts 1 % of the pixels past the range, or when more than 5 % of the sparse matches
+lie outside; it names a ``disparity_range`` covering 1.25 x the highest credible disparity or,
+when that is unknown, at least 1.5 x the range, said to be a lower bound. It lasts as long as
+the result is saturated, whatever the sparse matches say.
+
+With ``disparity_range_auto: true`` (declared by nodes whose module lists
+:class:`~mvg_ros.core.disparity_range.RangeAutoParams` in ``PARAM_CLASSES``), ``disparity_range``
+is the start value: on a pair that warrants the WARN the node switches to its suggestion (a
+multiple of 16, at most ``disparity_range_max`` and the image width; one log line per change)
+for the next pairs, and never shrinks it; at the cap the WARN stays. Diagnostics
+``disparity_range_in_use`` and the DisparityImage's ``max_disparity`` show the range in use; the
+ROS parameter keeps the start value. Setting ``disparity_range`` at run time restarts from it;
+turning auto off goes back to it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import sys
 from typing import Any
 
 import numpy as np
@@ -31,7 +50,18 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image
 from stereo_msgs.msg import DisparityImage
 
-from mvg_ros.core.disparity_range import observed_range_warning
+from mvg_ros.core.disparity_range import (
+    SATURATED_SHARE,
+    ProbeResult,
+    RangeAdvice,
+    RangeAutoParams,
+    SparseRange,
+    advise_range,
+    confirms_saturation,
+    observed_range,
+    probe_disparities,
+    saturated_share,
+)
 from mvg_ros.core.stereo import (
     StereoMatcher,
     StereoParams,
@@ -52,7 +82,11 @@ _FIELDS = [f.name for f in dataclasses.fields(StereoParams)]
 NODE_NAME = 'disparity_node'
 #: pairs between two checks of the observed disparities against the search range (first pair too)
 RANGE_CHECK_EVERY = 100
-PARAM_CLASSES = (StereoIOParams, StereoParams)
+#: while the range WARN lasts, its log line repeats at most this often (s)
+RANGE_LOG_EVERY_S = 10.0
+#: pairs between two wide searches while a saturated result stays refuted by the last one
+RANGE_REPROBE_EVERY = 10
+PARAM_CLASSES = (StereoIOParams, StereoParams, RangeAutoParams)
 
 STEREO_INPUTS: list[tuple[str, type]] = [
     ('left/image_rect', Image),
@@ -60,6 +94,12 @@ STEREO_INPUTS: list[tuple[str, type]] = [
     ('left/camera_info', CameraInfo),
     ('right/camera_info', CameraInfo),
 ]
+
+
+def _declares(node_cls: type, params_cls: type) -> bool:
+    """True if ``node_cls``'s module lists ``params_cls`` in its PARAM_CLASSES (its config file has them)."""
+    module = sys.modules.get(node_cls.__module__)
+    return params_cls in getattr(module, 'PARAM_CLASSES', ())
 
 
 def _fields_set(new: StereoParams, old: StereoParams) -> dict[str, Any]:
@@ -83,15 +123,31 @@ class DisparityNode(StereoNodeBase):
         self.params: StereoParams = StereoParams.for_preset(declared.preset, **explicit)
         self._param_sync: list[Parameter] = self._ros_updates(declared, self.params)
         self._sync_ros_params()
-        self.matcher = StereoMatcher(self.params)
+        # the automatic range: declared where the node's module lists it (disparity_node; a subclass
+        # whose config file does not have the parameters searches disparity_range as given)
+        self.range_auto = RangeAutoParams()
+        self._has_range_auto = _declares(type(self), RangeAutoParams)
+        if self._has_range_auto:
+            self.range_auto = declare_params(self, RangeAutoParams)
+        self._range_in_use = self.params.disparity_range  # disparity_range_auto grows it
+        self.matcher = StereoMatcher(self._matcher_params())
         on_params_change(self, StereoParams, lambda: self.params, self._apply_params)
+        if self._has_range_auto:
+            on_params_change(self, RangeAutoParams, lambda: self.range_auto, self._apply_range_auto)
         self.add_post_set_parameters_callback(lambda _params: self._sync_ros_params())
         self.pub_disparity = self.create_output(DisparityImage, 'disparity')
         self.pub_depth = self.create_output(Image, 'depth')
         self.pub_disparity_image = self.create_output(Image, 'disparity/image')
         # refilled in place for every pair (publish copies it): no per-pair image-size allocation
         self._disparity_msg = DisparityImage()
-        self._range_pairs = 0  # pairs since the last search-range check
+        self._range_pairs = 0  # pairs to the next sparse search-range check
+        self._saturated = False  # the dense result sits at the top of the range (with hysteresis)
+        self._sparse: SparseRange | None = None  # the last sparse check
+        self._probe: ProbeResult | None = None  # the last wide half-resolution search
+        self._advice: RangeAdvice | None = None  # for the range in use, until the next check ...
+        self._advised_saturated: bool | None = None  # ... or until the saturation changes
+        self._reprobe_pairs = 0  # pairs to the next wide search while saturation stays refuted
+        self.diag.set_value('disparity_range_in_use', self._range_in_use)
         if subscribe:
             self.start(STEREO_INPUTS)
 
@@ -113,9 +169,34 @@ class DisparityNode(StereoNodeBase):
             self._param_sync = self._ros_updates(requested, params)
         if params == self.params:  # e.g. the preset's values written back to the ROS parameters
             return
-        self.matcher = StereoMatcher(params)
+        if params.disparity_range != self.params.disparity_range or not self.range_auto.disparity_range_auto:
+            self._range_in_use = params.disparity_range  # a new start value
         self.params = params
+        self._set_matcher()
         self.get_logger().info(f'stereo parameters changed (preset {params.preset!r})')
+
+    def _apply_range_auto(self, requested: RangeAutoParams) -> None:
+        """Run-time change of disparity_range_auto / disparity_range_max."""
+        self.range_auto = requested
+        start = self.params.disparity_range
+        in_use = max(start, min(self._range_in_use, requested.disparity_range_max))
+        if not requested.disparity_range_auto:
+            in_use = start
+        if in_use != self._range_in_use:
+            self.get_logger().info(f'range: disparity_range in use {self._range_in_use} -> {in_use}')
+            self._range_in_use = in_use
+            self._set_matcher()
+
+    def _matcher_params(self) -> StereoParams:
+        """The parameters in force: the ROS parameters with the range in use."""
+        if self._range_in_use == self.params.disparity_range:
+            return self.params
+        return dataclasses.replace(self.params, disparity_range=self._range_in_use)
+
+    def _set_matcher(self) -> None:
+        self.matcher = StereoMatcher(self._matcher_params())
+        self._range_pairs = 0  # the next pair checks the new range: sparse matches, wide search, advice
+        self.diag.set_value('disparity_range_in_use', self._range_in_use)
 
     def process(self, msgs: tuple[Any, ...]) -> bool:
         """Match one synchronised pair and publish disparity, depth and the colour view."""
@@ -130,20 +211,85 @@ class DisparityNode(StereoNodeBase):
             self.publish_disparity(frame, self.match(frame))
         return True
 
-    def _check_range(self, frame: StereoFrame) -> None:
-        """On the first pair and every RANGE_CHECK_EVERY-th: WARN if disparities leave the search range."""
+    def _auto_cap(self, width: int) -> int:
+        """The largest range disparity_range_auto grows to: disparity_range_max and the image width."""
+        cap = min(self.range_auto.disparity_range_max, 16 * ((width - 1) // 16))
+        return max(cap, self.params.disparity_range)
+
+    def _check_range(
+        self,
+        frame: StereoFrame,
+        disparity_px: np.ndarray | None,
+        disparity_x16: np.ndarray | None,
+    ) -> None:
+        """The search range against this pair: saturation every pair, the wide checks now and then.
+
+        Every pair: the share of the result at the top of the range. On the first pair, every
+        RANGE_CHECK_EVERY-th and the first after a range change: the sparse matches and the wide
+        half-resolution search; the latter also when the result starts to saturate. While any of
+        them says the scene reaches past the range: a ``range`` WARN (log line every
+        RANGE_LOG_EVERY_S) or, with disparity_range_auto below its cap, a bigger range in use.
+        """
+        p = self.matcher.params
+        left, right = frame.left_gray, frame.right_gray
+        share = saturated_share(left, p.min_disparity, p.disparity_range, disparity_px, disparity_x16)
+        self.diag.set_value('range_saturated_pct', f'{100.0 * share:.2f}')
+        self._saturated = share >= (SATURATED_SHARE / 2 if self._saturated else SATURATED_SHARE)
+        width = left.shape[1]
+        # the wide search looks 4 x as far (at least 256 px and the auto cap), within the image
+        reach = min(max(4 * p.disparity_range, 256, self.range_auto.disparity_range_max), width - 1)
+        probed = False
         self._range_pairs -= 1
-        if self._range_pairs > 0:
-            return
-        self._range_pairs = RANGE_CHECK_EVERY
-        p = self.params
-        text = observed_range_warning(frame.left_gray, frame.right_gray, p.min_disparity, p.disparity_range)
-        if text is None:
+        if self._range_pairs <= 0:
+            self._range_pairs = RANGE_CHECK_EVERY
+            self._sparse = observed_range(left, right, p.min_disparity, p.disparity_range)
+            self._probe = None
+            if reach > p.max_disparity + 16:
+                self._probe = probe_disparities(left, right, p.min_disparity, reach, p.max_disparity)
+            probed, self._advised_saturated = True, None
+        probe_due = False
+        if self._saturated and not probed and reach > p.max_disparity + 16:
+            if self._advised_saturated is not True:  # the result started to saturate: look wide now
+                probe_due = True
+            elif not confirms_saturation(self._probe):  # refuted: look again now and then
+                self._reprobe_pairs -= 1
+                probe_due = self._reprobe_pairs <= 0
+        if probe_due:
+            self._probe = probe_disparities(left, right, p.min_disparity, reach, p.max_disparity)
+            self._reprobe_pairs, self._advised_saturated = RANGE_REPROBE_EVERY, None
+        if self._advised_saturated != self._saturated:  # a check, or saturation started or ended
+            self._advice = advise_range(
+                p.min_disparity, p.disparity_range, 100.0 * share, self._saturated, self._probe, self._sparse
+            )
+            self._advised_saturated = self._saturated
+        advice = self._advice
+        if advice is None:
             self.diag.clear_condition('range')
             return
-        if self.diag.condition('range') != (WARN, text):
-            self.get_logger().warning(f'range: {text}')
+        text = advice.text
+        if self.range_auto.disparity_range_auto:
+            cap = self._auto_cap(width)
+            if advice.disparity_range > p.disparity_range and p.disparity_range < cap:
+                new = min(cap, advice.disparity_range)
+                self.get_logger().info(
+                    f'range: disparity_range_auto: disparity_range in use {p.disparity_range} -> {new} '
+                    f'({text})'
+                )
+                self._range_in_use = new
+                self._set_matcher()
+                self.diag.clear_condition('range')
+                return
+            if advice.disparity_range > p.disparity_range:
+                if cap < self.range_auto.disparity_range_max:
+                    text += f'; disparity_range_auto stopped at {cap}, the image width ({width} px)'
+                else:
+                    text += f'; disparity_range_auto stopped at disparity_range_max {cap}: raise it'
+            elif advice.min_disparity != p.min_disparity:
+                text += '; disparity_range_auto does not change min_disparity'
+        elif self._has_range_auto:
+            text += ' (or set disparity_range_auto: true)'
         self.diag.set_condition('range', WARN, text)
+        self.get_logger().warning(f'range: {text}', throttle_duration_sec=RANGE_LOG_EVERY_S)
 
     def match(self, frame: StereoFrame) -> np.ndarray:
         """Disparity in pixels (float32 HxW, NaN invalid) of a rectified grey pair."""
@@ -161,8 +307,7 @@ class DisparityNode(StereoNodeBase):
         matcher, OpenCV's int16 fixed point (1/16 px), which is written into the message in one
         pass; the float image is then made only if depth or the colour view is subscribed.
         """
-        p = self.params
-        self._check_range(frame)
+        p = self.matcher.params  # the range in use
         min_d, max_d = float(p.min_disparity), float(p.max_disparity)
         m = frame.model
         if disparity_x16 is not None:
@@ -207,6 +352,7 @@ class DisparityNode(StereoNodeBase):
             self.pub_disparity_image.publish(
                 convert.array_to_image(bgr, 'bgr8', frame.stamp_ns, frame.frame_id)
             )
+        self._check_range(frame, disparity_px, disparity_x16)  # may change the range for the next pairs
 
 
 def main(args: list[str] | None = None) -> None:

@@ -16,6 +16,7 @@ from typing import Any
 
 from sensor_msgs.msg import Image, PointCloud2
 
+from mvg_ros.core.disparity_range import RangeAutoParams
 from mvg_ros.core.params import spec
 from mvg_ros.core.stereo import StereoParams
 from mvg_ros.ros import convert
@@ -40,7 +41,7 @@ class StereoNodeParams:
 
 
 NODE_NAME = 'stereo_node'
-PARAM_CLASSES = (StereoIOParams, StereoParams, StereoNodeParams, CloudParams)
+PARAM_CLASSES = (StereoIOParams, StereoParams, RangeAutoParams, StereoNodeParams, CloudParams)
 
 
 class StereoNode(DisparityNode):
