@@ -224,7 +224,7 @@ class LockstepGraph:
         nodes: Sequence[Any],
         delivery_timeout_s: float = 2.0,
         warn: Callable[[str], None] | None = None,
-        concurrent: bool = True,
+        concurrent: bool = False,
     ) -> None:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSCompatibility, qos_check_compatible
@@ -523,7 +523,7 @@ class GraphRunner:
         warn: Callable[[str], None] | None = None,
         exclude: Sequence[str] = (),
         tf: bool | None = False,
-        concurrent: bool = True,
+        concurrent: bool = False,
     ) -> None:
         import rclpy
 
@@ -713,7 +713,7 @@ def run_bag(
     tf: bool | None = None,
     compress: bool = False,
     camera_info: str | None = None,
-    concurrent: bool = True,
+    concurrent: bool = False,
 ) -> RunSummary:
     """Feed ``bag`` through ``nodes`` in lockstep with sim time; record their outputs in ``out_bag``.
 

@@ -50,10 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '(camera_calibration_parsers YAML, e.g. from mvg-ros calibrate); headers kept',
     )
     parser.add_argument(
-        '--sequential',
+        '--concurrent',
         action='store_true',
-        help="lockstep: run the nodes' callbacks one at a time instead of a thread per node "
-        '(the same recording, slower)',
+        help="lockstep: run the callbacks of different nodes in one step on a thread per node "
+        '(the same recording; on 2 cores the card graph replays 5-10 %% slower so)',
     )
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument(
@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
             args.out,
             DEFAULT_NODES if args.nodes is None else args.nodes,
             tail_s=args.linger,
-            concurrent=not args.sequential,
+            concurrent=args.concurrent,
             **common,
         )
     print(summary.format())
