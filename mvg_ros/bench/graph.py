@@ -9,7 +9,8 @@ from :func:`mvg_ros.bench.odometry._graph_bag`, the bag of ``bench odometry --gr
 ``mvg-ros run BAG --out OUT --nodes ...`` does (lockstep, every output recorded into an MCAP bag
 in ``--workdir``): ``stereo_node`` with the ``compatible`` preset (disparity, depth, colour view and
 the 14.5 MB ``points2`` cloud per frame), the same with the ``accuracy`` preset, and
-``stereo_node`` (compatible) + ``stereo_odometry_node`` with its GTSAM backend. ``--repeat``
+``stereo_node`` (compatible) + ``stereo_odometry_node`` with its GTSAM backend, one callback at a
+time (the default) and with a thread per node (``--concurrent``: the same recording). ``--repeat``
 rounds take the graphs in turn; every figure is the median over the rounds.
 
 **Stages** (ms per frame, timed inside the run by wrapping the runner's own entry points; nested
@@ -73,6 +74,8 @@ GRAPHS: tuple[tuple[str, str, str, str], ...] = (
     ('stereo compatible', 'stereo', 'compatible', 'stereo_node with points2, every output recorded'),
     ('stereo accuracy', 'stereo', 'accuracy', 'stereo_node, accuracy preset, with points2'),
     ('stereo+odometry', 'stereo,odometry', 'compatible', 'stereo_node compatible + odometry + GTSAM backend'),
+    ('stereo+odometry concurrent', 'stereo,odometry', 'compatible',
+     'the same with a thread per node (mvg-ros run --concurrent)'),
     ('floor', 'mvg_ros.bench.graph:PassthroughNode', 'compatible',
      "passthrough: stereo_node's inputs and output sizes, nothing computed"),
 )
@@ -306,7 +309,9 @@ def _params_file(workdir: Path, preset: str) -> Path:
     return path
 
 
-def _run_graph(bag: Path, workdir: Path, nodes: str, preset: str | None) -> dict[str, Any]:
+def _run_graph(
+    bag: Path, workdir: Path, nodes: str, preset: str | None, concurrent: bool = False
+) -> dict[str, Any]:
     """One replay of ``bag`` through ``nodes`` (run_bag) with the probe; stage ms, walls, sizes."""
     from mvg_ros.bag.runner import run_bag
     from mvg_ros.topics import LEFT_IMAGE_RECT
@@ -316,7 +321,7 @@ def _run_graph(bag: Path, workdir: Path, nodes: str, preset: str | None) -> dict
     start = time.perf_counter()
     with probe.installed():
         params = _params_file(workdir, preset) if preset else None
-        summary = run_bag(bag, out, nodes, params_file=params, progress=False)
+        summary = run_bag(bag, out, nodes, params_file=params, progress=False, concurrent=concurrent)
     frames = summary.messages_in.get(LEFT_IMAGE_RECT, 0)
     recorded = sum(f.stat().st_size for f in out.rglob('*.mcap'))
     shutil.rmtree(out)
@@ -440,7 +445,8 @@ def run(args: argparse.Namespace) -> int:
         print(f'bench graph: input {what}, recordings in {workdir}')
         for _ in range(args.repeat):
             for label, nodes, preset, _ in graphs:
-                result = _run_graph(bag, workdir, nodes, None if label == 'floor' else preset)
+                concurrent = label.endswith('concurrent')
+                result = _run_graph(bag, workdir, nodes, None if label == 'floor' else preset, concurrent)
                 results[label].append(result)
                 if label == 'floor':
                     per_frame = int(result['recorded_mb'] * 1e6 / result['frames'])
