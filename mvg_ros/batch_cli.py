@@ -95,7 +95,10 @@ def run(args: argparse.Namespace) -> int:
         gate_input = (batch.read_results(args.baseline), load_tolerances(args.tolerance))
         check_metric_names(gate_input[1], gate_input[0], args.tolerance)
     nodes = parse_node_list(args.nodes)
-    sets = batch.param_sets(batch.load_grid(args.grid) if args.grid else None)
+    grid = batch.load_grid(args.grid) if args.grid else None
+    for warning in batch.grid_warnings(grid, nodes, args.grid) if grid else ():
+        print(f'batch: warning: {warning}', file=sys.stderr)
+    sets = batch.param_sets(grid)
     bags = batch.find_bags(args.bags)
     out: Path = args.out
     tasks = batch.make_tasks(bags, out, nodes, sets, args.params, args.remap)

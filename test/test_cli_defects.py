@@ -120,10 +120,11 @@ def test_run_with_a_mixed_list_names_the_line_not_the_c_source(bag, tmp_path, ca
 )
 def test_node_script_with_a_bad_override_is_one_clean_line(override, says):
     import subprocess
+    import sys
+    from pathlib import Path
 
-    proc = subprocess.run(
-        ['disparity_node', '--ros-args', '-p', override], capture_output=True, text=True, timeout=120
-    )
+    script = str(Path(sys.executable).parent / 'disparity_node')  # this venv's console script (no PATH)
+    proc = subprocess.run([script, '--ros-args', '-p', override], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1, proc
     assert proc.stderr.count('\n') == 1, proc.stderr
     clean_line(proc.stderr, 'disparity_range')

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from mvg_ros.errors import MvgError, ParameterError
+from mvg_ros.suggest import did_you_mean
 
 __all__ = [
     'BASE_COLUMNS',
@@ -42,6 +43,7 @@ __all__ = [
     'find_bags',
     'bag_names',
     'load_grid',
+    'grid_warnings',
     'param_sets',
     'make_tasks',
     'metrics_from_reports',
@@ -204,6 +206,26 @@ def load_grid(path: str | Path) -> dict[str, list[Any]]:
             raise ParameterError(f'--grid {path}: parameter {name} lists a value twice: {values}')
         grid[name] = values
     return grid
+
+
+def grid_warnings(grid: Mapping[str, Sequence[Any]], nodes: Sequence[str], path: str | Path) -> list[str]:
+    """One line per ``--grid`` parameter that no node of ``nodes`` (run names) declares.
+
+    Such a parameter would be given to every node and used by none: each of its values would run
+    the same graph. ``use_sim_time`` (every node's) is accepted.
+    """
+    from mvg_ros.ros.params import node_param_specs
+    from mvg_ros.ros.registry import load_node_class
+
+    declared = {'use_sim_time'}
+    for name in nodes:
+        declared |= set(node_param_specs(load_node_class(name)))
+    return [
+        f'--grid {path}: parameter {param!r} is declared by no node of --nodes {",".join(nodes)}: '
+        f'its values would all run the same graph{did_you_mean(param, declared)}'
+        for param in grid
+        if param not in declared
+    ]
 
 
 def param_sets(grid: Mapping[str, Sequence[Any]] | None) -> list[ParamSet]:
