@@ -1012,9 +1012,10 @@ def test_killed_backend_process_is_reported_and_odometry_continues(content, cont
     # reports ERROR with the exit code, keeps publishing odom and odom_optimized for every frame,
     # the latter from the last optimised keyframe moved by the frontend's motion
     sets = frame_sets(content[0], 35)
-    killed, updates_at_kill = [], []
+    killed, updates_at_kill, updates = [], [], []
 
     def after_frame(i, node):
+        updates.append(node.diag.counters['backend_updates'])
         if i == 0:
             assert node.backend.ready(60.0), 'no result from the backend process in 60 s'
         if i == 20:
@@ -1034,8 +1035,11 @@ def test_killed_backend_process_is_reported_and_odometry_continues(content, cont
     T_odom = odom_poses([run.odom[s] for s in stamps])[1]
     T_opt = odom_poses([run.opt[s] for s in stamps])[1]
     assert np.abs(T_opt[20, :3, 3] - T_odom[20, :3, 3]).max() > 1e-6  # optimised poses were in use
-    # after the kill: the same motion as odom, frame to frame
-    for k in range(21, len(stamps)):
+    # a result the child sent before it was killed may still be read on the next frames; after the
+    # last one: the same motion as odom, frame to frame
+    last_update = max(i for i in range(1, len(updates)) if updates[i] != updates[i - 1])
+    assert last_update <= 22, updates
+    for k in range(max(21, last_update + 1), len(stamps)):
         rel_odom = inv_pose(T_odom[k - 1]) @ T_odom[k]
         rel_opt = inv_pose(T_opt[k - 1]) @ T_opt[k]
         np.testing.assert_allclose(rel_opt, rel_odom, atol=1e-9)
