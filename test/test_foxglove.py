@@ -155,8 +155,11 @@ def test_bad_clients_do_not_stop_the_server(tmp_path):
         await rude.ws.send('this is not json {')
         await rude.ws.send(b'\xff\x00garbage')
         await rude.ws.send(json.dumps({'op': 'subscribe', 'subscriptions': [{'id': 1, 'channelId': 9999}]}))
-        await rude.pump(0.3)
-        assert any(o.get('op') == 'status' for o in rude.other if isinstance(o, dict))
+        # the server answers the bad requests with a status (within 10 s: under load it can take > 0.3 s)
+        def got_status() -> bool:
+            return any(o.get('op') == 'status' for o in rude.other if isinstance(o, dict))
+
+        assert await rude.wait_for(got_status)
         # a client that subscribes to the cloud and vanishes mid-stream without a close handshake
         gone = await connect(view.port)
         await gone.wait_for(lambda: CLOUD in gone.channels)
