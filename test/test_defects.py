@@ -22,7 +22,7 @@ from mvg_ros.bag.io import BagWriter, deserialize, read_messages
 from mvg_ros.bag.runner import run_bag
 from mvg_ros.bag.synth_bag import write_bag
 from mvg_ros.cli import main as cli_main
-from mvg_ros.core.disparity_range import gt_range_warning, observed_disparities, observed_range_warning
+from mvg_ros.core.disparity_range import gt_range_warning, observed_disparities, observed_range
 from mvg_ros.core.synth import SynthConfig
 from mvg_ros.errors import DatasetError
 from mvg_ros.ros import convert
@@ -461,8 +461,8 @@ def test_observed_disparities_reach_past_any_search_range():
     for shift in (20, 100, 210):
         d = observed_disparities(*shifted_pair(shift))
         assert d.size >= 50 and np.median(d) == shift
-    assert observed_range_warning(*shifted_pair(40), 0, 64) is None
-    text = observed_range_warning(*shifted_pair(210), 0, 64)
+    assert observed_range(*shifted_pair(40), 0, 64).text is None
+    text = observed_range(*shifted_pair(210), 0, 64).text
     # a sparse estimate: 1.25 x the 99th percentile (210 px -> 262.5), next multiple of 16
     assert 'outside the search range 0..63 px' in text and 'disparity_range >= 272 covers them' in text
 

@@ -3,7 +3,7 @@
 A block matcher searches ``min_disparity .. min_disparity + disparity_range - 1`` px; a pixel whose
 true disparity lies outside cannot be matched, and nothing in the output says so: it is missing
 or, worse, wrong. :func:`gt_range_warning` checks a ground-truth disparity map (``mvg-ros
-eval-stereo``); :func:`observed_range_warning` measures the disparities of a pair directly with
+eval-stereo``); :func:`observed_range` measures the disparities of a pair directly with
 sparse left-right matches (corners searched along their row by normalised cross-correlation,
 checked back right to left), which reach beyond any search range.
 
@@ -50,7 +50,6 @@ __all__ = [
     'gt_range_warning',
     'observed_disparities',
     'observed_range',
-    'observed_range_warning',
     'textured',
     'saturated_share',
     'probe_disparities',
@@ -272,19 +271,6 @@ def observed_range(
         what = f'observed disparities ({d.size} feature matches, 1st-99th percentile)'
         text = _text(what, low, high, pct, min_disparity, disparity_range, margin=True)
     return SparseRange(int(d.size), low, high, pct, text)
-
-
-def observed_range_warning(
-    left_gray: npt.NDArray[np.uint8],
-    right_gray: npt.NDArray[np.uint8],
-    min_disparity: int,
-    disparity_range: int,
-    min_matches: int = 20,
-    share: float = 0.05,
-) -> str | None:
-    """One line if more than ``share`` of the sparse matches lie outside the search range; else None."""
-    found = observed_range(left_gray, right_gray, min_disparity, disparity_range, min_matches, share)
-    return None if found is None else found.text
 
 
 # ------------------------------------------------------------------ the dense result's saturation
