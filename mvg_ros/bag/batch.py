@@ -550,22 +550,26 @@ def probe_dask_scheduler(address: str, timeout_s: float) -> None:
         )
     deadline = time.monotonic() + timeout_s
     what = f'--scheduler {address}'
-    try:
-        with socket.create_connection((host, int(port)), timeout=timeout_s) as sock:
-            data = b''
-            while len(data) < 8 or len(data) < 8 + min(struct.unpack('<Q', data[:8])[0], 4096):
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                sock.settimeout(left)
-                chunk = sock.recv(4096)
-                if not chunk:
-                    break
-                data += chunk
-    except TimeoutError:
-        pass
+    try:  # a connect that times out (a host that drops the request) is an OSError too
+        sock = socket.create_connection((host, int(port)), timeout=timeout_s)
     except OSError as exc:
         raise MvgError(f'{what}: cannot connect: {_one_line(exc)}') from exc
+    data = b''  # the greeting: its 8-byte length, then up to 4 KiB of what it announces
+    with sock:
+        while len(data) < 8 or len(data) < 8 + min(struct.unpack('<Q', data[:8])[0], 4096):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            sock.settimeout(left)
+            try:
+                chunk = sock.recv(4096)
+            except TimeoutError:
+                break
+            except OSError as exc:  # reset by the peer
+                raise MvgError(f'{what}: {_one_line(exc)} while reading its greeting') from exc
+            if not chunk:
+                break
+            data += chunk
     if len(data) >= 8 and struct.unpack('<Q', data[:8])[0] < 65536 and b'compression' in data:
         return
     seen = f'it sent {data[:24]!r}' if data else f'it sent nothing within {timeout_s:g} s'
