@@ -44,6 +44,7 @@ __all__ = [
     'kitti_drift',
     'default_segment_lengths',
     'path_length_m',
+    'cumulative_distance_m',
     'ErrorStats',
     'DriftResult',
     'RelativePoseErrors',
@@ -256,8 +257,9 @@ def path_length_m(T: FloatArray) -> float:
     return float(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1).sum()) if len(T) > 1 else 0.0
 
 
-def _cum_dist(T: FloatArray) -> FloatArray:
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1))])
+def cumulative_distance_m(xyz: FloatArray) -> FloatArray:
+    """Distance in metres along the polyline through positions xyz (N,3) up to each of them (N,; 0 first)."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
 
 
 def rpe(T_ref: FloatArray, T_est: FloatArray, delta_m: float) -> tuple[ErrorStats, ErrorStats]:
@@ -310,7 +312,7 @@ def kitti_drift(
 ) -> DriftResult:
     """KITTI devkit drift over sub-segments (defaults: :func:`default_segment_lengths`, every 10th frame)."""
     _check_pair(T_ref, T_est)
-    dist = _cum_dist(T_ref)
+    dist = cumulative_distance_m(T_ref[:, :3, 3])
     lengths = tuple(lengths_m) if lengths_m is not None else default_segment_lengths(float(dist[-1]))
     per: dict[float, list[tuple[float, float]]] = {L: [] for L in lengths}
     for first in range(0, len(T_ref), step_frames):

@@ -371,7 +371,7 @@ def _fill_trajectories(report: Report, scan: _Scan, max_dt_ns: int) -> None:
     of the estimate's positions, so an estimate in its own odom frame (e.g. /stereo/odom of
     base_link, starting at the origin) is drawn in the ground truth's frame.
     """
-    from mvg_ros.core.metrics import associate, umeyama
+    from mvg_ros.core.metrics import associate, cumulative_distance_m, umeyama
 
     for topic in sorted(scan.poses, key=lambda t: (not _is_gt(t), t)):
         stamps = np.asarray(scan.poses[topic][0], dtype=np.int64)
@@ -387,7 +387,7 @@ def _fill_trajectories(report: Report, scan: _Scan, max_dt_ns: int) -> None:
         return
     report.gt_label = gts[0]
     gt_t, gt_xyz = report.trajectories[gts[0]]
-    gt_dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt_xyz, axis=0), axis=1))])
+    gt_dist = cumulative_distance_m(gt_xyz)
     notes = []
     for topic, (t, pos) in report.trajectories.items():
         if topic == report.gt_label:
