@@ -29,11 +29,10 @@ lie outside; it names a ``disparity_range`` covering 1.25 x the highest credible
 when that is unknown, at least 1.5 x the range, said to be a lower bound. It lasts as long as
 the result is saturated, whatever the sparse matches say.
 
-With ``disparity_range_auto: true`` (declared by nodes whose module lists
-:class:`~mvg_ros.core.disparity_range.RangeAutoParams` in ``PARAM_CLASSES``), ``disparity_range``
-is the start value: on a pair that warrants the WARN the node switches to its suggestion (a
-multiple of 16, at most ``disparity_range_max`` and the image width; one log line per change)
-for the next pairs, and never shrinks it; at the cap the WARN stays. Diagnostics
+With ``disparity_range_auto: true`` (:class:`~mvg_ros.core.disparity_range.RangeAutoParams`),
+``disparity_range`` is the start value: on a pair that warrants the WARN the node switches to its
+suggestion (a multiple of 16, at most ``disparity_range_max`` and the image width; one log line
+per change) for the next pairs, and never shrinks it; at the cap the WARN stays. Diagnostics
 ``disparity_range_in_use`` and the DisparityImage's ``max_disparity`` show the range in use; the
 ROS parameter keeps the start value. Setting ``disparity_range`` at run time restarts from it;
 turning auto off goes back to it.
@@ -42,7 +41,6 @@ turning auto off goes back to it.
 from __future__ import annotations
 
 import dataclasses
-import sys
 from typing import Any
 
 import numpy as np
@@ -96,12 +94,6 @@ STEREO_INPUTS: list[tuple[str, type]] = [
 ]
 
 
-def _declares(node_cls: type, params_cls: type) -> bool:
-    """True if ``node_cls``'s module lists ``params_cls`` in its PARAM_CLASSES (its config file has them)."""
-    module = sys.modules.get(node_cls.__module__)
-    return params_cls in getattr(module, 'PARAM_CLASSES', ())
-
-
 def _fields_set(new: StereoParams, old: StereoParams) -> dict[str, Any]:
     """The matcher fields (all but ``preset``) whose value in ``new`` differs from ``old``."""
     return {f: getattr(new, f) for f in _FIELDS if f != 'preset' and getattr(new, f) != getattr(old, f)}
@@ -123,17 +115,11 @@ class DisparityNode(StereoNodeBase):
         self.params: StereoParams = StereoParams.for_preset(declared.preset, **explicit)
         self._param_sync: list[Parameter] = self._ros_updates(declared, self.params)
         self._sync_ros_params()
-        # the automatic range: declared where the node's module lists it (disparity_node; a subclass
-        # whose config file does not have the parameters searches disparity_range as given)
-        self.range_auto = RangeAutoParams()
-        self._has_range_auto = _declares(type(self), RangeAutoParams)
-        if self._has_range_auto:
-            self.range_auto = declare_params(self, RangeAutoParams)
+        self.range_auto: RangeAutoParams = declare_params(self, RangeAutoParams)
         self._range_in_use = self.params.disparity_range  # disparity_range_auto grows it
         self.matcher = StereoMatcher(self._matcher_params())
         on_params_change(self, StereoParams, lambda: self.params, self._apply_params)
-        if self._has_range_auto:
-            on_params_change(self, RangeAutoParams, lambda: self.range_auto, self._apply_range_auto)
+        on_params_change(self, RangeAutoParams, lambda: self.range_auto, self._apply_range_auto)
         self.add_post_set_parameters_callback(lambda _params: self._sync_ros_params())
         self.pub_disparity = self.create_output(DisparityImage, 'disparity')
         self.pub_depth = self.create_output(Image, 'depth')
@@ -238,25 +224,24 @@ class DisparityNode(StereoNodeBase):
         width = left.shape[1]
         # the wide search looks 4 x as far (at least 256 px and the auto cap), within the image
         reach = min(max(4 * p.disparity_range, 256, self.range_auto.disparity_range_max), width - 1)
-        probed = False
+        can_probe = reach > p.max_disparity + 16  # the wide search would see past the range
         self._range_pairs -= 1
-        if self._range_pairs <= 0:
+        check = self._range_pairs <= 0
+        probe_due = check
+        if check:
             self._range_pairs = RANGE_CHECK_EVERY
             self._sparse = observed_range(left, right, p.min_disparity, p.disparity_range)
-            self._probe = None
-            if reach > p.max_disparity + 16:
-                self._probe = probe_disparities(left, right, p.min_disparity, reach, p.max_disparity)
-            probed, self._advised_saturated = True, None
-        probe_due = False
-        if self._saturated and not probed and reach > p.max_disparity + 16:
+            self._probe, self._advised_saturated = None, None
+        elif self._saturated and can_probe:
             if self._advised_saturated is not True:  # the result started to saturate: look wide now
                 probe_due = True
             elif not confirms_saturation(self._probe):  # refuted: look again now and then
                 self._reprobe_pairs -= 1
                 probe_due = self._reprobe_pairs <= 0
-        if probe_due:
+        if probe_due and can_probe:
             self._probe = probe_disparities(left, right, p.min_disparity, reach, p.max_disparity)
-            self._reprobe_pairs, self._advised_saturated = RANGE_REPROBE_EVERY, None
+            if not check:
+                self._reprobe_pairs, self._advised_saturated = RANGE_REPROBE_EVERY, None
         if self._advised_saturated != self._saturated:  # a check, or saturation started or ended
             self._advice = advise_range(
                 p.min_disparity, p.disparity_range, 100.0 * share, self._saturated, self._probe, self._sparse
@@ -286,7 +271,7 @@ class DisparityNode(StereoNodeBase):
                     text += f'; disparity_range_auto stopped at disparity_range_max {cap}: raise it'
             elif advice.min_disparity != p.min_disparity:
                 text += '; disparity_range_auto does not change min_disparity'
-        elif self._has_range_auto:
+        else:
             text += ' (or set disparity_range_auto: true)'
         self.diag.set_condition('range', WARN, text)
         self.get_logger().warning(f'range: {text}', throttle_duration_sec=RANGE_LOG_EVERY_S)
