@@ -58,7 +58,6 @@ __all__ = [
 BASE_COLUMNS = ('bag', 'param_set', 'status', 'error', 'wall_s')
 #: the odometry node's estimate (plain eval keys) and its backend's (keys prefixed OPTIMIZED_PREFIX)
 ODOM_TOPIC = '/stereo/odom'
-ODOM_OPTIMIZED_TOPIC = '/stereo/odom_optimized'
 OPTIMIZED_PREFIX = 'optimized_'
 #: report sections whose numeric values are metrics (all under eval's own key names)
 METRIC_SECTIONS = ('trajectory', 'essential', 'disparity')
@@ -422,7 +421,7 @@ def evaluate_output(out_bag: Path, gt_bag: str) -> tuple[dict[str, Any], dict[st
     Evaluated as `mvg-ros eval OUT --gt BAG --topic /stereo/odom` (without ``--topic`` when the
     odometry node did not run) and, when present, `... --topic /stereo/odom_optimized`.
     """
-    from mvg_ros.bag.evaluation import EvalOptions, evaluate, trajectory_report
+    from mvg_ros.bag.evaluation import EvalOptions, evaluate, optimized_twin, trajectory_report
     from mvg_ros.bag.io import bag_topics
 
     topics = bag_topics(out_bag)
@@ -430,8 +429,9 @@ def evaluate_output(out_bag: Path, gt_bag: str) -> tuple[dict[str, Any], dict[st
     report = evaluate(out_bag, EvalOptions(gt=Path(gt_bag), topic=main_topic), timing=False)
     reports: dict[str, Any] = {'eval': report}
     optimized = None
-    if main_topic is not None and ODOM_OPTIMIZED_TOPIC in topics:
-        optimized = trajectory_report(out_bag, ODOM_OPTIMIZED_TOPIC, EvalOptions(gt=Path(gt_bag)))
+    twin = optimized_twin(topics, main_topic) if main_topic is not None else None
+    if twin is not None:
+        optimized = trajectory_report(out_bag, twin, EvalOptions(gt=Path(gt_bag)))
         reports['optimized_trajectory'] = optimized
     return metrics_from_reports(report, optimized), reports
 
