@@ -8,15 +8,17 @@ Parameters: ``offset`` (int, default 0) is added (mod 256) to the inverted pixel
 ``delay_s`` (float, default 0) sleeps in each callback and ``announce`` (bool) prints
 ``handled N`` after each image, so a test can interrupt a run part-way; ``fail_at`` (int,
 default 0 = never) raises ValueError on that image (1-based), to test error paths.
+PidNodeA / PidNodeB publish their process id per image (where a node ran).
 """
 
+import os
 import time
 
 import numpy as np
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import Image
-from std_msgs.msg import Header
+from std_msgs.msg import Header, String
 
 from mvg_ros.ros.node_main import spin_node
 
@@ -102,6 +104,28 @@ class SleepNodeA(SleepNode):
 class SleepNodeB(SleepNode):
     def __init__(self, **kwargs):
         super().__init__('sleep_b', **kwargs)
+
+
+class PidNode(Node):
+    """Publishes the process id (std_msgs/String) on ``<name>_pid`` per ``left/image_rect``."""
+
+    def __init__(self, name, **kwargs):
+        super().__init__(name, **kwargs)
+        self.pub = self.create_publisher(String, f'{name}_pid', 10)
+        self.create_subscription(Image, 'left/image_rect', self.on_image, 10)
+
+    def on_image(self, msg):
+        self.pub.publish(String(data=str(os.getpid())))
+
+
+class PidNodeA(PidNode):
+    def __init__(self, **kwargs):
+        super().__init__('pid_a', **kwargs)
+
+
+class PidNodeB(PidNode):
+    def __init__(self, **kwargs):
+        super().__init__('pid_b', **kwargs)
 
 
 def main(args=None):

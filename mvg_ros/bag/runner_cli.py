@@ -55,6 +55,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="lockstep: run the callbacks of different nodes in one step on a thread per node "
         '(the same recording; on 2 cores the card graph replays 5-10 %% slower so)',
     )
+    parser.add_argument(
+        '--processes',
+        action='store_true',
+        help='lockstep: nodes that exchange no topic (stereo, odometry) run in processes of their own, '
+        'on both cores (per topic the same recording)',
+    )
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument(
         '--linger',
@@ -109,6 +115,8 @@ def run(args: argparse.Namespace) -> int:
         camera_info=args.camera_info,
     )
     if args.live:
+        if args.concurrent or args.processes:
+            print('mvg-ros run: --concurrent/--processes apply to a lockstep run; ignored', file=sys.stderr)
         summary = play_live(
             args.bag,
             args.out,
@@ -121,6 +129,8 @@ def run(args: argparse.Namespace) -> int:
             **common,
         )
     else:
+        if args.concurrent and args.processes:
+            raise ParameterError('--concurrent and --processes: give one of them')
         if args.record or args.rate != 1.0 or args.reliable:
             print('mvg-ros run: --rate/--record/--reliable only apply with --live; ignored', file=sys.stderr)
         summary = run_bag(
@@ -129,6 +139,7 @@ def run(args: argparse.Namespace) -> int:
             DEFAULT_NODES if args.nodes is None else args.nodes,
             tail_s=args.linger,
             concurrent=args.concurrent,
+            processes=args.processes,
             **common,
         )
     print(summary.format())

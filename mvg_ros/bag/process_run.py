@@ -1,0 +1,443 @@
+"""Replay a bag with the graph's independent node groups in separate processes (`run --processes`).
+
+Nodes that exchange no topic (the stereo node and the odometry node both read only the bag's
+images) run in processes of their own, so two cores work at once with no GIL between the nodes.
+Each *worker* process holds a :class:`mvg_ros.bag.runner.GraphRunner` of its nodes and replays
+the whole bag in lockstep, exactly as the one-process run does: every node receives the same
+messages, in the same order, at the same sim times. Instead of writing a bag, the worker's
+recorder sends what it records (topic, type, sim time, CDR) through a pipe, followed by a marker
+after each bag message (a *step*). The parent writes the one output bag step by step, the records
+of each process in node order, so:
+
+- the recording is byte-identical from run to run;
+- every topic holds the messages of the one-process run, byte for byte, at the same log times;
+  only topics of different processes recorded at one sim instant are grouped by process instead
+  of interleaved as the one-process run interleaves them.
+
+Frames are pipelined (a worker goes on to the next bag message while the parent writes and the
+other worker works) through bounded queues: nothing is dropped and memory stays flat.
+Nodes connected by a topic are found from the workers' publishers and subscriptions once they
+are built; such nodes are put into one process (all of them connected: the one-process run).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from mvg_ros.bag.io import BagWriteError, BagWriter, bag_topics, check_output_outside, read_messages
+from mvg_ros.bag.runner import (
+    _TAIL_STEP_NS,
+    CLOCK_TOPIC,
+    EXCLUDED_TOPICS,
+    LOCKSTEP_PARAMETERS,
+    GraphRunner,
+    RunSummary,
+    _camera_info_override,
+    sigterm_as_interrupt,
+)
+from mvg_ros.errors import BagError
+from mvg_ros.ros.memory import keep_big_buffers
+
+__all__ = ['run_bag_processes', 'node_groups']
+
+#: topics every process has of its own; they connect no nodes
+_LOCAL_TOPICS = EXCLUDED_TOPICS | {CLOCK_TOPIC, '/diagnostics', '/tf', '/tf_static'}
+_QUEUE_ITEMS = 16  # records held per worker while the parent writes another's (clouds: ~8 MB each)
+_STOP_WAIT_S = 30.0  # after an interrupt: how long the workers may take to finish their step
+
+
+class _PipeSink:
+    """Stands in for the BagWriter of a worker's recorder: sends each record to the parent."""
+
+    def __init__(self, conn: Any) -> None:
+        self._conn = conn
+        self._lock = threading.Lock()
+
+    def write_raw(self, topic: str, msgtype: str, data: bytes | memoryview, stamp_ns: int) -> None:
+        with self._lock:
+            self._conn.send(('rec', topic, msgtype, int(stamp_ns)))
+            self._conn.send_bytes(data)
+
+
+def _worker(conn: Any, names: list[str], bag: str, options: dict[str, Any]) -> None:
+    """One process of the run: build ``names``, report their topics, replay when told (see module doc).
+
+    The parent may send ``('stop',)`` at any time: the replay ends after the current step.
+    """
+    runner: GraphRunner | None = None
+    try:
+        keep_big_buffers()
+        types_counts = bag_topics(bag)
+        runner = GraphRunner(
+            _PipeSink(conn),  # type: ignore[arg-type]
+            names,
+            {topic: msgtype for topic, (msgtype, _) in types_counts.items()},
+            options['params_file'],
+            options['namespace'],
+            options['remaps'],
+            {**(options['extra_parameters'] or {}), **LOCKSTEP_PARAMETERS},
+            options['delivery_timeout_s'],
+            warn=lambda text: print(text, file=sys.stderr),
+            exclude=options['exclude'],
+            tf=False,
+        )
+        nodes = runner.graph_nodes
+        conn.send(
+            (
+                'ready',
+                {pub.topic_name for node in nodes for pub in node.publishers},
+                {sub.topic_name for node in nodes for sub in node.subscriptions},
+                sum(types_counts[t][1] for t in runner.fed),
+                list(runner.warnings),
+            )
+        )
+        command = conn.recv()
+        if command[0] != 'go':
+            return
+        runner.set_tf(command[1])
+        replace = _camera_info_override(options['camera_info'], types_counts)
+        messages_in: dict[str, int] = {}
+        interrupted = False
+        last_ns = None
+        for msg in read_messages(bag, topics=sorted(runner.fed)):
+            if conn.poll():  # the parent asks to stop
+                interrupted = True
+                break
+            runner.feed(msg.topic, replace(msg.topic, msg.data), msg.stamp_ns)
+            messages_in[msg.topic] = messages_in.get(msg.topic, 0) + 1
+            last_ns = msg.stamp_ns
+            conn.send(('step', True))
+        tail_s = options['tail_s']
+        if last_ns is not None and tail_s > 0 and not interrupted:
+            end_ns = last_ns + round(tail_s * 1e9)
+            for clock_ns in range(last_ns + _TAIL_STEP_NS, end_ns + _TAIL_STEP_NS, _TAIL_STEP_NS):
+                runner.advance_clock(min(clock_ns, end_ns))
+                conn.send(('step', False))
+        assert runner.graph is not None
+        silent, status = runner.node_report()
+        conn.send(
+            (
+                'done',
+                {
+                    'messages_in': messages_in,
+                    'skipped': {t: types_counts[t][1] for t in runner.unfed},
+                    'unsubscribed': runner.unsubscribed(),
+                    'missing': runner.missing(),
+                    'lost': dict(runner.graph.lost),
+                    'silent': silent,
+                    'node_status': status,
+                    'interrupted': interrupted,
+                },
+            )
+        )
+    except BaseException as exc:  # to the parent, which raises it
+        try:
+            conn.send(('error', exc))
+        except Exception:  # an exception that does not pickle: its text
+            conn.send(('error', RuntimeError(f'{type(exc).__name__}: {exc}')))
+    finally:
+        if runner is not None:
+            runner.close()
+        conn.close()
+
+
+def node_groups(topics: Sequence[tuple[set[str], set[str]]]) -> list[list[int]]:
+    """Indices of nodes connected by a topic, grouped (connected components, in first-index order).
+
+    ``topics[i]``: (topics node i publishes, topics it subscribes to). Topics every process has of
+    its own (``/clock``, ``/diagnostics``, ``/tf``, ...) connect nothing.
+    """
+    parent = list(range(len(topics)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    for i, (published, _) in enumerate(topics):
+        for j, (_, subscribed) in enumerate(topics):
+            if i != j and (published & subscribed) - _LOCAL_TOPICS:
+                parent[max(root(i), root(j))] = min(root(i), root(j))
+    groups: dict[int, list[int]] = {}
+    for i in range(len(topics)):
+        groups.setdefault(root(i), []).append(i)
+    return list(groups.values())
+
+
+class _Worker:
+    """A worker process, its socket, and a thread moving what it sends into a bounded queue.
+
+    The worker is ``python -m mvg_ros.bag.process_run FD`` (not multiprocessing's spawn, which
+    re-runs the caller's main script): it gets its nodes, the bag and the options through the socket.
+    """
+
+    def __init__(self, names: list[str], bag: str, options: dict[str, Any]) -> None:
+        ours, theirs = socket.socketpair()
+        self.names = names
+        self.process = subprocess.Popen(
+            [sys.executable, '-m', 'mvg_ros.bag.process_run', str(theirs.fileno())],
+            pass_fds=[theirs.fileno()],
+        )
+        theirs.close()
+        self.conn = Connection(ours.detach())
+        self.conn.send((list(sys.path), names, bag, options))  # sys.path: nodes given as module:Class
+        self.items: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=_QUEUE_ITEMS)
+        self.finished: dict[str, Any] | None = None
+        self._reader: threading.Thread | None = None
+
+    def receive(self) -> tuple[Any, ...]:
+        """The next message from the worker before the replay starts; EOF as an error."""
+        try:
+            return self.conn.recv()  # type: ignore[no-any-return]
+        except (EOFError, OSError):
+            return ('eof',)
+
+    def start_reading(self) -> None:
+        def read() -> None:
+            while True:
+                try:
+                    item = self.conn.recv()
+                    if item[0] == 'rec':
+                        item = (*item, self.conn.recv_bytes())
+                except (EOFError, OSError):
+                    self.items.put(('eof',))
+                    return
+                self.items.put(item)
+                if item[0] in ('done', 'error'):
+                    return
+
+        self._reader = threading.Thread(target=read, name=f'read {",".join(self.names)}', daemon=True)
+        self._reader.start()
+
+    def ended_error(self) -> BagError:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.process.wait(timeout=5.0)
+        return BagError(
+            f'mvg-ros run --processes: the process of {", ".join(self.names)} ended without a result '
+            f'(exit code {self.process.returncode})'
+        )
+
+    def stop(self) -> None:
+        """Ask the worker to end its replay after the current step."""
+        with contextlib.suppress(OSError, ValueError):
+            self.conn.send(('stop',))
+
+    def end(self) -> None:
+        """Close the socket and reap the process (terminated if it does not end by itself)."""
+        self.stop()
+        try:
+            self.process.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            self.process.terminate()
+            self.process.wait(timeout=5.0)
+        self.conn.close()
+
+
+def _start(groups: list[list[str]], bag: str, options: dict[str, Any]) -> tuple[list[_Worker], list[Any]]:
+    """Start a worker per group and wait for each to report its topics: (workers, reports)."""
+    workers = [_Worker(names, bag, options) for names in groups]
+    reports = []
+    try:
+        for worker in workers:
+            report = worker.receive()
+            if report[0] == 'error':
+                raise report[1]
+            if report[0] != 'ready':
+                raise worker.ended_error()
+            reports.append(report)
+    except BaseException:
+        for worker in workers:
+            worker.end()
+        raise
+    return workers, reports
+
+
+def run_bag_processes(
+    bag: str | Path,
+    out_bag: str | Path,
+    names: Sequence[str],
+    params_file: str | Path | None = None,
+    namespace: str = '',
+    remaps: Sequence[str] = (),
+    progress: bool = True,
+    extra_parameters: Mapping[str, Any] | None = None,
+    overwrite: bool = False,
+    storage: str = 'mcap',
+    delivery_timeout_s: float = 2.0,
+    exclude: Sequence[str] = (),
+    tail_s: float = 1.0,
+    tf: bool | None = None,
+    compress: bool = False,
+    camera_info: str | None = None,
+) -> RunSummary:
+    """:func:`mvg_ros.bag.runner.run_bag` with the independent node groups in processes of their own.
+
+    The arguments are run_bag's (``names`` parsed already). Nodes connected by a topic share a
+    process; when all are, the run is run_bag's own. The output bag is closed and readable after
+    an error, SIGINT or SIGTERM (KeyboardInterrupt re-raised after closing); a node's exception in
+    a worker is raised here.
+    """
+    from tqdm import tqdm
+
+    from mvg_ros.bag.runner import run_bag
+
+    check_output_outside(out_bag, bag, what='--out')
+    types_counts = bag_topics(bag)
+    _camera_info_override(camera_info, types_counts)  # a bad --camera-info file: its error now
+    options = dict(
+        params_file=None if params_file is None else str(params_file),
+        namespace=namespace,
+        remaps=list(remaps),
+        extra_parameters=dict(extra_parameters or {}),
+        delivery_timeout_s=delivery_timeout_s,
+        exclude=list(exclude),
+        tail_s=tail_s,
+        camera_info=camera_info,
+    )
+    one_process = dict(
+        params_file=params_file, namespace=namespace, remaps=remaps, progress=progress,
+        extra_parameters=extra_parameters, overwrite=overwrite, storage=storage,
+        delivery_timeout_s=delivery_timeout_s, exclude=exclude, tail_s=tail_s, tf=tf,
+        compress=compress, camera_info=camera_info,
+    )  # fmt: skip
+    summary = RunSummary(str(bag), str(out_bag), list(names))
+    start = time.monotonic()
+    workers, reports = _start([[name] for name in names], str(bag), options)
+    groups = node_groups([(report[1], report[2]) for report in reports])
+    if len(groups) < len(workers):
+        for worker in workers:
+            worker.end()
+        joined = [[names[i] for i in group] for group in groups]
+        text = ' / '.join(','.join(group) for group in joined if len(group) > 1)
+        print(f'mvg-ros run: --processes: {text} exchange topics: one process for them', file=sys.stderr)
+        if len(groups) == 1:
+            return run_bag(bag, out_bag, list(names), **one_process)  # type: ignore[arg-type]
+        workers, reports = _start(joined, str(bag), options)
+    published = [report[1] for report in reports]
+    tf_worker = next(
+        (i for i, topics in enumerate(published) if any(t.rsplit('/', 1)[-1] == 'odom' for t in topics)),
+        0 if tf else None,
+    )
+    # a params-file entry or remap is unused only if no process's nodes use it
+    summary.warnings = [w for w in reports[0][4] if all(w in report[4] for report in reports)]
+    for text in summary.warnings:
+        print(f'mvg-ros run: warning: {text}', file=sys.stderr)
+    bar = None
+    try:
+        with (
+            sigterm_as_interrupt(),
+            BagWriter(
+                out_bag, storage=storage, keep_partial=True, overwrite=overwrite, compress=compress
+            ) as writer,
+        ):
+            for i, worker in enumerate(workers):
+                worker.conn.send(('go', (None if tf is None else bool(tf)) if i == tf_worker else False))
+                worker.start_reading()
+            bar = tqdm(
+                total=reports[0][3],
+                unit='msg',
+                desc='run',
+                file=sys.stderr,
+                disable=not progress,
+                leave=False,
+            )
+            try:
+                _merge(workers, writer, bar)
+            except KeyboardInterrupt:
+                summary.interrupted = True
+                for worker in workers:
+                    worker.stop()
+                _merge(workers, writer, None, deadline=time.monotonic() + _STOP_WAIT_S)
+                raise
+            except BaseException as exc:
+                for worker in workers:
+                    worker.stop()
+                if isinstance(exc, BagError) and not isinstance(exc, BagWriteError):
+                    writer.abort()  # unreadable input (a corrupted message): no output bag, as run_bag
+                raise
+            finally:
+                summary.messages_out = dict(writer.counts)
+    finally:
+        if bar is not None:
+            bar.close()
+        for worker in workers:
+            worker.end()
+        _summarise(summary, [w.finished for w in workers])
+        summary.wall_s = time.monotonic() - start
+        if summary.interrupted:
+            print(summary.format(), file=sys.stderr)
+    return summary
+
+
+def _merge(workers: list[_Worker], writer: Any, bar: Any, deadline: float | None = None) -> None:
+    """Write the workers' records step by step, each step's in worker order, until all are done.
+
+    ``deadline`` (after an interrupt): stop waiting then, keeping what was written.
+    """
+    while not all(w.finished is not None for w in workers):
+        for worker in workers:
+            if worker.finished is not None:
+                continue
+            while True:
+                try:
+                    timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
+                    item = worker.items.get(timeout=timeout)
+                except queue.Empty:
+                    return
+                kind = item[0]
+                if kind == 'rec':
+                    writer.write_raw(item[1], item[2], item[4], item[3])
+                elif kind == 'step':
+                    if item[1] and bar is not None and worker is workers[0]:
+                        bar.update()
+                    break
+                elif kind == 'done':
+                    worker.finished = item[1]
+                    break
+                elif kind == 'error':
+                    raise item[1]
+                else:
+                    raise worker.ended_error()
+
+
+def _summarise(summary: RunSummary, parts: list[dict[str, Any] | None]) -> None:
+    """The run's summary from the workers' (each fed the whole bag to its nodes)."""
+    done = [part for part in parts if part is not None]
+    if not done:
+        return
+    summary.messages_in = done[0]['messages_in']
+    summary.skipped = done[0]['skipped']
+    summary.unsubscribed = sorted(set.intersection(*(set(p['unsubscribed']) for p in done)))
+    summary.missing = sorted(set().union(*(p['missing'] for p in done)))
+    for part in done:
+        for topic, n in part['lost'].items():
+            summary.lost[topic] = summary.lost.get(topic, 0) + n
+        summary.silent += part['silent']
+        summary.node_status.update(part['node_status'])
+    summary.interrupted = summary.interrupted or any(p['interrupted'] for p in done)
+
+
+def _worker_main(fd: int) -> None:
+    """Entry point of a worker process: the socket ``fd`` from the parent (see :class:`_Worker`)."""
+    signal.signal(
+        signal.SIGINT, signal.SIG_IGN
+    )  # Ctrl-C: the parent stops the workers and records until then
+    conn = Connection(fd)
+    path, names, bag, options = conn.recv()
+    sys.path[:] = path
+    _worker(conn, names, bag, options)
+
+
+if __name__ == '__main__':
+    _worker_main(int(sys.argv[1]))
