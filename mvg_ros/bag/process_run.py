@@ -23,17 +23,21 @@ are built; such nodes are put into one process (all of them connected: the one-p
 from __future__ import annotations
 
 import contextlib
+import os
 import queue
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from mvg_ros.bag.io import BagWriteError, BagWriter, bag_topics, check_output_outside, read_messages
 from mvg_ros.bag.runner import (
@@ -70,8 +74,76 @@ class _PipeSink:
             self._conn.send_bytes(data)
 
 
+def _build_runner(
+    writer: Any, names: list[str], bag_types: Mapping[str, str], options: dict[str, Any]
+) -> GraphRunner:
+    """A GraphRunner of ``names`` as run_bag builds it (TF off until :meth:`GraphRunner.set_tf`)."""
+    return GraphRunner(
+        writer,
+        names,
+        bag_types,
+        options['params_file'],
+        options['namespace'],
+        options['remaps'],
+        {**(options['extra_parameters'] or {}), **LOCKSTEP_PARAMETERS},
+        options['delivery_timeout_s'],
+        warn=lambda text: print(text, file=sys.stderr),
+        exclude=options['exclude'],
+        tf=False,
+    )
+
+
+def _topics(runner: GraphRunner) -> tuple[set[str], set[str]]:
+    """(topics the runner's nodes publish, topics they subscribe to)."""
+    nodes = runner.graph_nodes
+    return (
+        {pub.topic_name for node in nodes for pub in node.publishers},
+        {sub.topic_name for node in nodes for sub in node.subscriptions},
+    )
+
+
+def _replay(
+    runner: GraphRunner, bag: str, options: dict[str, Any], after_step: Callable[[bool], bool]
+) -> tuple[dict[str, int], bool]:
+    """Feed the whole bag, then the tail's clock steps, as run_bag does: (messages fed per topic, stopped).
+
+    ``after_step(from_bag)`` runs after each step; False stops the replay there.
+    """
+    replace = _camera_info_override(options['camera_info'], bag_topics(bag))
+    messages_in: dict[str, int] = {}
+    last_ns = None
+    for msg in read_messages(bag, topics=sorted(runner.fed)):
+        runner.feed(msg.topic, replace(msg.topic, msg.data), msg.stamp_ns)
+        messages_in[msg.topic] = messages_in.get(msg.topic, 0) + 1
+        last_ns = msg.stamp_ns
+        if not after_step(True):
+            return messages_in, True
+    tail_s = options['tail_s']
+    if last_ns is not None and tail_s > 0:
+        end_ns = last_ns + round(tail_s * 1e9)
+        for clock_ns in range(last_ns + _TAIL_STEP_NS, end_ns + _TAIL_STEP_NS, _TAIL_STEP_NS):
+            runner.advance_clock(min(clock_ns, end_ns))
+            if not after_step(False):
+                return messages_in, True
+    return messages_in, False
+
+
+def _report(runner: GraphRunner) -> dict[str, Any]:
+    """What a runner's part of the summary holds (see :func:`_summarise`)."""
+    assert runner.graph is not None
+    silent, status = runner.node_report()
+    return {
+        'skipped': list(runner.unfed),
+        'unsubscribed': runner.unsubscribed(),
+        'missing': runner.missing(),
+        'lost': dict(runner.graph.lost),
+        'silent': silent,
+        'node_status': status,
+    }
+
+
 def _worker(conn: Any, names: list[str], bag: str, options: dict[str, Any]) -> None:
-    """One process of the run: build ``names``, report their topics, replay when told (see module doc).
+    """One worker process: build ``names``, report their topics, replay when told (see module doc).
 
     The parent may send ``('stop',)`` at any time: the replay ends after the current step.
     """
@@ -79,68 +151,19 @@ def _worker(conn: Any, names: list[str], bag: str, options: dict[str, Any]) -> N
     try:
         keep_big_buffers()
         types_counts = bag_topics(bag)
-        runner = GraphRunner(
-            _PipeSink(conn),  # type: ignore[arg-type]
-            names,
-            {topic: msgtype for topic, (msgtype, _) in types_counts.items()},
-            options['params_file'],
-            options['namespace'],
-            options['remaps'],
-            {**(options['extra_parameters'] or {}), **LOCKSTEP_PARAMETERS},
-            options['delivery_timeout_s'],
-            warn=lambda text: print(text, file=sys.stderr),
-            exclude=options['exclude'],
-            tf=False,
-        )
-        nodes = runner.graph_nodes
-        conn.send(
-            (
-                'ready',
-                {pub.topic_name for node in nodes for pub in node.publishers},
-                {sub.topic_name for node in nodes for sub in node.subscriptions},
-                sum(types_counts[t][1] for t in runner.fed),
-                list(runner.warnings),
-            )
-        )
+        runner = _build_runner(_PipeSink(conn), names, {t: m for t, (m, _) in types_counts.items()}, options)
+        conn.send(('ready', *_topics(runner), list(runner.warnings)))
         command = conn.recv()
         if command[0] != 'go':
             return
         runner.set_tf(command[1])
-        replace = _camera_info_override(options['camera_info'], types_counts)
-        messages_in: dict[str, int] = {}
-        interrupted = False
-        last_ns = None
-        for msg in read_messages(bag, topics=sorted(runner.fed)):
-            if conn.poll():  # the parent asks to stop
-                interrupted = True
-                break
-            runner.feed(msg.topic, replace(msg.topic, msg.data), msg.stamp_ns)
-            messages_in[msg.topic] = messages_in.get(msg.topic, 0) + 1
-            last_ns = msg.stamp_ns
-            conn.send(('step', True))
-        tail_s = options['tail_s']
-        if last_ns is not None and tail_s > 0 and not interrupted:
-            end_ns = last_ns + round(tail_s * 1e9)
-            for clock_ns in range(last_ns + _TAIL_STEP_NS, end_ns + _TAIL_STEP_NS, _TAIL_STEP_NS):
-                runner.advance_clock(min(clock_ns, end_ns))
-                conn.send(('step', False))
-        assert runner.graph is not None
-        silent, status = runner.node_report()
-        conn.send(
-            (
-                'done',
-                {
-                    'messages_in': messages_in,
-                    'skipped': {t: types_counts[t][1] for t in runner.unfed},
-                    'unsubscribed': runner.unsubscribed(),
-                    'missing': runner.missing(),
-                    'lost': dict(runner.graph.lost),
-                    'silent': silent,
-                    'node_status': status,
-                    'interrupted': interrupted,
-                },
-            )
-        )
+
+        def step_done(from_bag: bool) -> bool:
+            conn.send(('step', from_bag))
+            return not conn.poll()  # anything from the parent now is its stop
+
+        _, stopped = _replay(runner, bag, options, step_done)
+        conn.send(('done', {**_report(runner), 'interrupted': stopped}))
     except BaseException as exc:  # to the parent, which raises it
         try:
             conn.send(('error', exc))
@@ -191,6 +214,7 @@ class _Worker:
         )
         theirs.close()
         self.conn = Connection(ours.detach())
+        self._sock = socket.socket(fileno=os.dup(self.conn.fileno()))  # the same stream, for payloads
         self.conn.send((list(sys.path), names, bag, options))  # sys.path: nodes given as module:Class
         self.items: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=_QUEUE_ITEMS)
         self.finished: dict[str, Any] | None = None
@@ -209,7 +233,7 @@ class _Worker:
                 try:
                     item = self.conn.recv()
                     if item[0] == 'rec':
-                        item = (*item, self.conn.recv_bytes())
+                        item = (*item, self._payload())
                 except (EOFError, OSError):
                     self.items.put(('eof',))
                     return
@@ -219,6 +243,25 @@ class _Worker:
 
         self._reader = threading.Thread(target=read, name=f'read {",".join(self.names)}', daemon=True)
         self._reader.start()
+
+    def _payload(self) -> memoryview:
+        """The next message's bytes (Connection's framing), read straight into one buffer.
+
+        ``Connection.recv_bytes`` copies a cloud of several MB three times on the way; this, once.
+        """
+        (size,) = struct.unpack('!i', self._read_into(memoryview(bytearray(4))))
+        if size == -1:  # Connection's framing of 2 GiB and more
+            (size,) = struct.unpack('!Q', self._read_into(memoryview(bytearray(8))))
+        return self._read_into(memoryview(np.empty(size, np.uint8)).cast('B'))
+
+    def _read_into(self, view: memoryview) -> memoryview:
+        done = 0
+        while done < len(view):
+            n = self._sock.recv_into(view[done:])
+            if n == 0:
+                raise EOFError
+            done += n
+        return view
 
     def ended_error(self) -> BagError:
         with contextlib.suppress(subprocess.TimeoutExpired):
@@ -242,25 +285,20 @@ class _Worker:
             self.process.terminate()
             self.process.wait(timeout=5.0)
         self.conn.close()
+        self._sock.close()
 
 
-def _start(groups: list[list[str]], bag: str, options: dict[str, Any]) -> tuple[list[_Worker], list[Any]]:
-    """Start a worker per group and wait for each to report its topics: (workers, reports)."""
-    workers = [_Worker(names, bag, options) for names in groups]
+def _wait_ready(workers: list[_Worker]) -> list[tuple[Any, ...]]:
+    """Each worker's report once its nodes are built; a worker's start-up error is raised here."""
     reports = []
-    try:
-        for worker in workers:
-            report = worker.receive()
-            if report[0] == 'error':
-                raise report[1]
-            if report[0] != 'ready':
-                raise worker.ended_error()
-            reports.append(report)
-    except BaseException:
-        for worker in workers:
-            worker.end()
-        raise
-    return workers, reports
+    for worker in workers:
+        report = worker.receive()
+        if report[0] == 'error':
+            raise report[1]
+        if report[0] != 'ready':
+            raise worker.ended_error()
+        reports.append(report)
+    return reports
 
 
 def run_bag_processes(
@@ -283,13 +321,13 @@ def run_bag_processes(
 ) -> RunSummary:
     """:func:`mvg_ros.bag.runner.run_bag` with the independent node groups in processes of their own.
 
-    The arguments are run_bag's (``names`` parsed already). Nodes connected by a topic share a
-    process; when all are, the run is run_bag's own. The output bag is closed and readable after
-    an error, SIGINT or SIGTERM (KeyboardInterrupt re-raised after closing); a node's exception in
-    a worker is raised here.
+    The arguments are run_bag's (``names`` parsed already). The first node's group runs in this
+    process (it records straight into the bag: put the node with the big outputs, the stereo
+    node, first), every other group in a worker process. Nodes connected by a topic share a
+    process; when all are, the run is run_bag's own. The output bag is closed and readable after an
+    error, SIGINT or SIGTERM (KeyboardInterrupt re-raised after closing); a node's exception in a
+    worker is raised here.
     """
-    from tqdm import tqdm
-
     from mvg_ros.bag.runner import run_bag
 
     check_output_outside(out_bag, bag, what='--out')
@@ -305,60 +343,99 @@ def run_bag_processes(
         tail_s=tail_s,
         camera_info=camera_info,
     )
-    one_process = dict(
-        params_file=params_file, namespace=namespace, remaps=remaps, progress=progress,
-        extra_parameters=extra_parameters, overwrite=overwrite, storage=storage,
-        delivery_timeout_s=delivery_timeout_s, exclude=exclude, tail_s=tail_s, tf=tf,
-        compress=compress, camera_info=camera_info,
-    )  # fmt: skip
+    writer_options = dict(storage=storage, keep_partial=True, overwrite=overwrite, compress=compress)
+    groups = [[name] for name in names]
     summary = RunSummary(str(bag), str(out_bag), list(names))
     start = time.monotonic()
-    workers, reports = _start([[name] for name in names], str(bag), options)
-    groups = node_groups([(report[1], report[2]) for report in reports])
-    if len(groups) < len(workers):
-        for worker in workers:
-            worker.end()
-        joined = [[names[i] for i in group] for group in groups]
-        text = ' / '.join(','.join(group) for group in joined if len(group) > 1)
-        print(f'mvg-ros run: --processes: {text} exchange topics: one process for them', file=sys.stderr)
-        if len(groups) == 1:
-            return run_bag(bag, out_bag, list(names), **one_process)  # type: ignore[arg-type]
-        workers, reports = _start(joined, str(bag), options)
-    published = [report[1] for report in reports]
-    tf_worker = next(
-        (i for i, topics in enumerate(published) if any(t.rsplit('/', 1)[-1] == 'odom' for t in topics)),
-        0 if tf else None,
-    )
-    # a params-file entry or remap is unused only if no process's nodes use it
-    summary.warnings = [w for w in reports[0][4] if all(w in report[4] for report in reports)]
-    for text in summary.warnings:
-        print(f'mvg-ros run: warning: {text}', file=sys.stderr)
+    try:
+        while True:
+            if len(groups) == 1:
+                return run_bag(
+                    bag, out_bag, list(names), params_file, namespace, remaps, progress, extra_parameters,
+                    overwrite, storage, delivery_timeout_s, exclude, tail_s, tf, compress, camera_info,
+                )  # fmt: skip
+            joined = _run_groups(
+                groups, str(bag), types_counts, options, writer_options, tf, progress, summary
+            )
+            if joined is None:
+                break
+            text = ' / '.join(','.join(group) for group in joined if len(group) > 1)
+            print(f'mvg-ros run: --processes: {text} exchange topics: one process for them', file=sys.stderr)
+            groups = joined
+    finally:
+        summary.wall_s = time.monotonic() - start
+        if summary.interrupted:  # with or without --no-progress: what was done so far
+            print(summary.format(), file=sys.stderr)
+    return summary
+
+
+def _run_groups(
+    groups: list[list[str]],
+    bag: str,
+    types_counts: Mapping[str, tuple[str, int]],
+    options: dict[str, Any],
+    writer_options: dict[str, Any],
+    tf: bool | None,
+    progress: bool,
+    summary: RunSummary,
+) -> list[list[str]] | None:
+    """The run with ``groups[0]`` here and a worker per other group, filling ``summary``.
+
+    Returns None when done, or the groups to run instead when nodes of two groups exchange a topic
+    (nothing is recorded then: the bag is not created).
+    """
+    from tqdm import tqdm
+
+    keep_big_buffers()
+    workers = [_Worker(names, bag, options) for names in groups[1:]]  # they start while we build ours
+    local: GraphRunner | None = None
     bar = None
     try:
-        with (
-            sigterm_as_interrupt(),
-            BagWriter(
-                out_bag, storage=storage, keep_partial=True, overwrite=overwrite, compress=compress
-            ) as writer,
-        ):
-            for i, worker in enumerate(workers):
-                worker.conn.send(('go', (None if tf is None else bool(tf)) if i == tf_worker else False))
-                worker.start_reading()
-            bar = tqdm(
-                total=reports[0][3],
-                unit='msg',
-                desc='run',
-                file=sys.stderr,
-                disable=not progress,
-                leave=False,
-            )
+        with sigterm_as_interrupt(), BagWriter(summary.out_bag, **writer_options) as writer:
             try:
-                _merge(workers, writer, bar)
+                local = _build_runner(
+                    writer, groups[0], {t: m for t, (m, _) in types_counts.items()}, options
+                )
+                reports = _wait_ready(workers)
+            except BaseException:
+                writer.abort()  # the graph never started (bad --params, node, remap): leave no empty bag
+                raise
+            components = node_groups([_topics(local)] + [(r[1], r[2]) for r in reports])
+            if len(components) < len(groups):
+                writer.abort()
+                return [[name for i in component for name in groups[i]] for component in components]
+            # a params-file entry or remap is unused only if no process's nodes use it
+            summary.warnings = [w for w in local.warnings if all(w in r[3] for r in reports)]
+            for text in summary.warnings:
+                print(f'mvg-ros run: warning: {text}', file=sys.stderr)
+            published = [_topics(local)[0]] + [r[1] for r in reports]
+            odometry = [
+                i for i, topics in enumerate(published) if any(t.rsplit('/', 1)[-1] == 'odom' for t in topics)
+            ]
+            tf_group = odometry[0] if odometry else (0 if tf else None)
+            local.set_tf(tf if tf_group == 0 else False)
+            for i, worker in enumerate(workers, start=1):
+                worker.conn.send(('go', tf if i == tf_group else False))
+                worker.start_reading()
+            total = sum(types_counts[t][1] for t in local.fed)
+            bar = tqdm(
+                total=total, unit='msg', desc='run', file=sys.stderr, disable=not progress, leave=False
+            )
+
+            def step_done(from_bag: bool) -> bool:
+                _merge(workers, writer, once=True)
+                if from_bag:
+                    bar.update()
+                return True
+
+            try:
+                summary.messages_in, _ = _replay(local, bag, options, step_done)
+                _merge(workers, writer)
             except KeyboardInterrupt:
                 summary.interrupted = True
                 for worker in workers:
                     worker.stop()
-                _merge(workers, writer, None, deadline=time.monotonic() + _STOP_WAIT_S)
+                _merge(workers, writer, deadline=time.monotonic() + _STOP_WAIT_S)
                 raise
             except BaseException as exc:
                 for worker in workers:
@@ -373,17 +450,19 @@ def run_bag_processes(
             bar.close()
         for worker in workers:
             worker.end()
-        _summarise(summary, [w.finished for w in workers])
-        summary.wall_s = time.monotonic() - start
-        if summary.interrupted:
-            print(summary.format(), file=sys.stderr)
-    return summary
+        if local is not None:
+            if local.graph is not None:
+                parts = [{**_report(local), 'interrupted': False}] + [w.finished for w in workers]
+                _summarise(summary, parts, types_counts)
+            local.close()
+    return None
 
 
-def _merge(workers: list[_Worker], writer: Any, bar: Any, deadline: float | None = None) -> None:
+def _merge(workers: list[_Worker], writer: Any, once: bool = False, deadline: float | None = None) -> None:
     """Write the workers' records step by step, each step's in worker order, until all are done.
 
-    ``deadline`` (after an interrupt): stop waiting then, keeping what was written.
+    ``once``: one step only. ``deadline`` (after an interrupt): stop waiting then, keeping what
+    was written.
     """
     while not all(w.finished is not None for w in workers):
         for worker in workers:
@@ -399,8 +478,6 @@ def _merge(workers: list[_Worker], writer: Any, bar: Any, deadline: float | None
                 if kind == 'rec':
                     writer.write_raw(item[1], item[2], item[4], item[3])
                 elif kind == 'step':
-                    if item[1] and bar is not None and worker is workers[0]:
-                        bar.update()
                     break
                 elif kind == 'done':
                     worker.finished = item[1]
@@ -409,15 +486,16 @@ def _merge(workers: list[_Worker], writer: Any, bar: Any, deadline: float | None
                     raise item[1]
                 else:
                     raise worker.ended_error()
+        if once:
+            return
 
 
-def _summarise(summary: RunSummary, parts: list[dict[str, Any] | None]) -> None:
-    """The run's summary from the workers' (each fed the whole bag to its nodes)."""
+def _summarise(
+    summary: RunSummary, parts: list[dict[str, Any] | None], types_counts: Mapping[str, tuple[str, int]]
+) -> None:
+    """The run's summary from its parts, this process's first (each fed the whole bag to its nodes)."""
     done = [part for part in parts if part is not None]
-    if not done:
-        return
-    summary.messages_in = done[0]['messages_in']
-    summary.skipped = done[0]['skipped']
+    summary.skipped = {t: types_counts[t][1] for t in done[0]['skipped']}
     summary.unsubscribed = sorted(set.intersection(*(set(p['unsubscribed']) for p in done)))
     summary.missing = sorted(set().union(*(p['missing'] for p in done)))
     for part in done:

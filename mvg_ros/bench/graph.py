@@ -10,7 +10,9 @@ from :func:`mvg_ros.bench.odometry._graph_bag`, the bag of ``bench odometry --gr
 in ``--workdir``): ``stereo_node`` with the ``compatible`` preset (disparity, depth, colour view and
 the 14.5 MB ``points2`` cloud per frame), the same with the ``accuracy`` preset, and
 ``stereo_node`` (compatible) + ``stereo_odometry_node`` with its GTSAM backend, one callback at a
-time (the default) and with a thread per node (``--concurrent``: the same recording). ``--repeat``
+time (the default), with a thread per node (``--concurrent``: the same recording) and with the
+odometry node in a process of its own (``--processes``: per topic the same recording; its stages
+are not seen here, only this process's, and its start-up counts in ``startup_s``). ``--repeat``
 rounds take the graphs in turn; every figure is the median over the rounds.
 
 **Stages** (ms per frame, timed inside the run by wrapping the runner's own entry points; nested
@@ -76,6 +78,8 @@ GRAPHS: tuple[tuple[str, str, str, str], ...] = (
     ('stereo+odometry', 'stereo,odometry', 'compatible', 'stereo_node compatible + odometry + GTSAM backend'),
     ('stereo+odometry concurrent', 'stereo,odometry', 'compatible',
      'the same with a thread per node (mvg-ros run --concurrent)'),
+    ('stereo+odometry processes', 'stereo,odometry', 'compatible',
+     'the same, the odometry node in a process of its own (mvg-ros run --processes)'),
     ('floor', 'mvg_ros.bench.graph:PassthroughNode', 'compatible',
      "passthrough: stereo_node's inputs and output sizes, nothing computed"),
 )
@@ -310,7 +314,12 @@ def _params_file(workdir: Path, preset: str) -> Path:
 
 
 def _run_graph(
-    bag: Path, workdir: Path, nodes: str, preset: str | None, concurrent: bool = False
+    bag: Path,
+    workdir: Path,
+    nodes: str,
+    preset: str | None,
+    concurrent: bool = False,
+    processes: bool = False,
 ) -> dict[str, Any]:
     """One replay of ``bag`` through ``nodes`` (run_bag) with the probe; stage ms, walls, sizes."""
     from mvg_ros.bag.runner import run_bag
@@ -321,7 +330,9 @@ def _run_graph(
     start = time.perf_counter()
     with probe.installed():
         params = _params_file(workdir, preset) if preset else None
-        summary = run_bag(bag, out, nodes, params_file=params, progress=False, concurrent=concurrent)
+        summary = run_bag(
+            bag, out, nodes, params_file=params, progress=False, concurrent=concurrent, processes=processes
+        )
     frames = summary.messages_in.get(LEFT_IMAGE_RECT, 0)
     recorded = sum(f.stat().st_size for f in out.rglob('*.mcap'))
     shutil.rmtree(out)
@@ -445,8 +456,10 @@ def run(args: argparse.Namespace) -> int:
         print(f'bench graph: input {what}, recordings in {workdir}')
         for _ in range(args.repeat):
             for label, nodes, preset, _ in graphs:
-                concurrent = label.endswith('concurrent')
-                result = _run_graph(bag, workdir, nodes, None if label == 'floor' else preset, concurrent)
+                concurrent, processes = label.endswith('concurrent'), label.endswith('processes')
+                result = _run_graph(
+                    bag, workdir, nodes, None if label == 'floor' else preset, concurrent, processes
+                )
                 results[label].append(result)
                 if label == 'floor':
                     per_frame = int(result['recorded_mb'] * 1e6 / result['frames'])
