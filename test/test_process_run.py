@@ -159,3 +159,14 @@ def test_stereo_and_odometry_in_processes_record_what_one_process_records(tmp_pa
     for topic in a:
         assert a[topic] == b[topic], topic
     assert len(b['/stereo/odom']) == len(b['/stereo/points2']) == 16
+
+
+def test_prestarted_workers_are_used_or_end():
+    """`mvg-ros run --processes` starts its workers before it imports the runner; unused ones end."""
+    from mvg_ros.bag import worker_spawn
+
+    worker_spawn.prestart(['odometry', 'nosuch'])  # a name that is no node: left for the run to refuse
+    assert len(worker_spawn._spares) == 1
+    process, _ = worker_spawn._spares[0]
+    worker_spawn.discard_spares()
+    assert process.returncode == 0 and worker_spawn._spares == []  # it saw its socket close and ended

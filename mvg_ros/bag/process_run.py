@@ -50,6 +50,7 @@ from mvg_ros.bag.runner import (
     _camera_info_override,
     sigterm_as_interrupt,
 )
+from mvg_ros.bag.worker_spawn import discard_spares, spawn
 from mvg_ros.errors import BagError
 from mvg_ros.ros.memory import keep_big_buffers
 
@@ -206,13 +207,10 @@ class _Worker:
     """
 
     def __init__(self, names: list[str], bag: str, options: dict[str, Any]) -> None:
-        ours, theirs = socket.socketpair()
+        from mvg_ros.ros.registry import resolve
+
         self.names = names
-        self.process = subprocess.Popen(
-            [sys.executable, '-m', 'mvg_ros.bag.process_run', str(theirs.fileno())],
-            pass_fds=[theirs.fileno()],
-        )
-        theirs.close()
+        self.process, ours = spawn(resolve(name).split(':', 1)[0] for name in names)
         self.conn = Connection(ours.detach())
         self._sock = socket.socket(fileno=os.dup(self.conn.fileno()))  # the same stream, for payloads
         self.conn.send((list(sys.path), names, bag, options))  # sys.path: nodes given as module:Class
@@ -363,6 +361,7 @@ def run_bag_processes(
             print(f'mvg-ros run: --processes: {text} exchange topics: one process for them', file=sys.stderr)
             groups = joined
     finally:
+        discard_spares()  # prestarted workers of nodes that share a process
         summary.wall_s = time.monotonic() - start
         if summary.interrupted:  # with or without --no-progress: what was done so far
             print(summary.format(), file=sys.stderr)
@@ -506,16 +505,29 @@ def _summarise(
     summary.interrupted = summary.interrupted or any(p['interrupted'] for p in done)
 
 
-def _worker_main(fd: int) -> None:
-    """Entry point of a worker process: the socket ``fd`` from the parent (see :class:`_Worker`)."""
-    signal.signal(
-        signal.SIGINT, signal.SIG_IGN
-    )  # Ctrl-C: the parent stops the workers and records until then
+def _worker_main(fd: int, modules: Sequence[str]) -> None:
+    """Entry point of a worker process: the socket ``fd`` from the parent (see :class:`_Worker`).
+
+    ``modules`` (the node modules it will likely run) are imported first, while the parent may
+    still be starting; one that fails to import is left for the run to report.
+    """
+    # Ctrl-C reaches the whole process group: the parent stops the workers and records until then
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    import importlib
+
+    import rclpy  # noqa: F401  (imported now, while the parent starts)
+
+    for module in modules:
+        with contextlib.suppress(Exception):
+            importlib.import_module(module)
     conn = Connection(fd)
-    path, names, bag, options = conn.recv()
+    try:
+        path, names, bag, options = conn.recv()
+    except EOFError:  # a prestarted worker no run took
+        return
     sys.path[:] = path
     _worker(conn, names, bag, options)
 
 
 if __name__ == '__main__':
-    _worker_main(int(sys.argv[1]))
+    _worker_main(int(sys.argv[1]), sys.argv[2:])

@@ -52,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--concurrent',
         action='store_true',
-        help="lockstep: run the callbacks of different nodes in one step on a thread per node "
+        help='lockstep: run the callbacks of different nodes in one step on a thread per node '
         '(the same recording; on 2 cores the card graph replays 5-10 %% slower so)',
     )
     parser.add_argument(
@@ -95,6 +95,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the replay, print the summary; 0 on success."""
+    if args.processes and not args.live and not args.concurrent:
+        from mvg_ros.bag.worker_spawn import prestart
+
+        nodes = DEFAULT_NODES if args.nodes is None else args.nodes
+        prestart([n.strip() for n in nodes.split(',') if n.strip()][1:])  # importing while this process does
     from mvg_ros.bag.runner import play_live, run_bag
 
     for option in ('linger', 'wait'):
