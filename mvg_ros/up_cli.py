@@ -11,7 +11,8 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from mvg_ros.ros.up import add_node_arguments, serve
+from mvg_ros.errors import ParameterError
+from mvg_ros.ros.up import add_node_arguments, serve, serve_processes
 
 __all__ = ['add_arguments', 'run']
 
@@ -23,6 +24,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '--foxglove',
         metavar='[HOST:]PORT',
         help='also serve the graph to Foxglove over a WebSocket (e.g. 8765 = 127.0.0.1:8765; mvg_ros/viz)',
+    )
+    parser.add_argument(
+        '--processes',
+        action='store_true',
+        help='each node in a process of its own, as a launch file starts them (no GIL between nodes)',
     )
     parser.add_argument(
         '--allow-remote',
@@ -57,6 +63,15 @@ def _foxglove_attach(address: tuple[str, int], use_sim_time: bool) -> Callable[.
 
 def run(args: argparse.Namespace) -> int:
     """Start the nodes (and the Foxglove server) and spin until SIGINT / SIGTERM."""
+    if args.processes:
+        if args.foxglove is not None or args.threads is not None:
+            raise ParameterError(
+                '--processes: --foxglove and --threads apply to one process; '
+                'serve Foxglove from another `mvg-ros up --foxglove` or `mvg-ros view`'
+            )
+        return serve_processes(
+            args.nodes, args.namespace, args.params, args.remap, args.use_sim_time, args.reliable
+        )
     attach = None
     if args.foxglove is not None:  # a bad address fails before any DDS participant exists
         from mvg_ros.viz.foxglove import parse_address

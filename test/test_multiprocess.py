@@ -24,17 +24,19 @@ DRIVER = textwrap.dedent(
     """
     import json, signal, subprocess, sys, threading
     py, bag, out, node = sys.argv[1:5]
+    up_args, marker = json.loads(sys.argv[5]) if len(sys.argv) > 5 else ([], 'running /stereo/invert')
+    records = ['/stereo/inverted', '/stereo/seen'] + sys.argv[6:]
     cli = [py, '-m', 'mvg_ros.cli']
     result = {'ready': False}
-    up = subprocess.Popen(cli + ['up', '--nodes', node, '--use-sim-time'], stdout=subprocess.DEVNULL,
-                          stderr=subprocess.PIPE, text=True)
+    up = subprocess.Popen(cli + ['up', '--nodes', node, '--use-sim-time'] + up_args,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     up_err = []
     ready = threading.Event()
 
     def read_up():
         for line in up.stderr:
             up_err.append(line)
-            if 'running /stereo/invert' in line:
+            if marker in line:
                 ready.set()
 
     reader = threading.Thread(target=read_up, daemon=True)
@@ -43,8 +45,8 @@ DRIVER = textwrap.dedent(
         result['ready'] = ready.wait(timeout=30)  # the node exists
         if result['ready']:
             live = subprocess.run(
-                cli + ['run', bag, '--live', '--out', out, '--record', '/stereo/inverted', '--record',
-                       '/stereo/seen', '--wait', '20', '--linger', '1', '--rate', '1', '--no-progress'],
+                cli + ['run', bag, '--live', '--out', out, *(f'--record={r}' for r in records),
+                       '--wait', '20', '--linger', '1', '--rate', '1', '--no-progress'],
                 capture_output=True, text=True, timeout=60)
             result.update(live_rc=live.returncode, live_out=live.stdout, live_err=live.stderr)
     except subprocess.TimeoutExpired as exc:
@@ -92,6 +94,47 @@ def test_node_in_other_process_receives_and_republishes(tmp_path):
     # The other process's clock followed /clock: its stamps are bag log times, not wall time.
     seen = [_stamp_ns(h.stamp) for _, h in records['/stereo/seen']]
     assert len(seen) == N and set(seen) <= bag_log_ns, seen
+
+
+def test_up_processes_runs_each_node_in_its_own_process(tmp_path):
+    """`mvg-ros up --processes`: one process per node, as a launch file; the graph works across them."""
+    bag = make_bag(tmp_path / 'in', n=N)
+    driver = tmp_path / 'driver.py'
+    driver.write_text(DRIVER)
+    out = tmp_path / 'out'
+    nodes = f'{NODE},relay_nodes:PidNodeA'
+    up_args = json.dumps([['--processes'], 'processes running'])
+    cmd = python_cmd(str(driver), python_cmd()[0], str(bag), str(out), nodes, up_args, '/stereo/pid_a_pid')
+    proc = run_in_netns(cmd, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result['ready'], result
+    assert result['live_rc'] == 0, result['live_err']
+    err = result['up_err']
+    assert result['up_rc'] == 0 and err.count('mvg-ros up: stopped') == 2, err
+    records = outputs(out)
+    inverted = records['/stereo/inverted']
+    assert len(inverted) == N, result['live_out']
+    for _, img in inverted:
+        i = (_stamp_ns(img.header.stamp) + HEADER_OFFSET_NS - T0_NS) // PERIOD_NS
+        np.testing.assert_array_equal(np.frombuffer(img.data, np.uint8).reshape(img.height, img.width),
+                                      255 - _pixels(i))  # fmt: skip
+    # the two nodes ran in two processes, the ones `up` named
+    pids = {m.data for _, m in records['/stereo/pid_a_pid']}
+    assert len(pids) == 1 and len(records['/stereo/pid_a_pid']) == N
+    listing = err.split('processes running (')[1].split(')')[0]  # 'NAME PID, NAME PID'
+    named = dict(part.rsplit(' ', 1) for part in listing.split(', '))
+    assert pids == {named['relay_nodes:PidNodeA']} and named[NODE] != named['relay_nodes:PidNodeA']
+
+
+def test_up_processes_refuses_what_applies_to_one_process(capsys):
+    from mvg_ros.cli import main
+
+    assert main(['up', '--nodes', NODE, '--processes', '--threads', '1']) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count('\n') == 0 and '--processes: --foxglove and --threads apply to one process' in err
+    assert main(['up', '--nodes', 'nosuch', '--processes']) == 1
+    assert "unknown node 'nosuch'" in capsys.readouterr().err
 
 
 def test_live_with_in_process_nodes(tmp_path):

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import signal
 import sys
 import threading
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -307,3 +308,95 @@ def serve(
             context.try_shutdown()
     print('mvg-ros up: stopped', file=sys.stderr, flush=True)
     return 0
+
+
+def serve_processes(
+    nodes: str | Iterable[str],
+    namespace: str = NAMESPACE,
+    params_file: str | Path | None = None,
+    remaps: Sequence[str] = (),
+    use_sim_time: bool = False,
+    reliable: bool = False,
+) -> int:
+    """Each node in a process of its own (``mvg-ros up --nodes NAME``, as a launch file starts them).
+
+    The processes share DDS; their output is relayed line by line. A params-file entry or remap
+    is warned about only if no process uses it. When all are running, one line says so. SIGINT /
+    SIGTERM stop every process (Ctrl-C reaches them directly; SIGTERM is passed on); a process
+    that ends with an error stops the others. Returns 0 when all stopped cleanly, else 1.
+    """
+    import subprocess
+
+    from mvg_ros.ros.registry import load_node_class
+
+    names = parse_node_list(nodes)
+    for name in names:  # bad names / files fail here, once, before any process starts
+        load_node_class(name)
+    node_cli_args(params_file, remaps)
+    check_namespace(namespace)
+    common = ['--namespace', namespace, *(f'--remap={r}' for r in remaps)]
+    common += ['--params', str(params_file)] if params_file is not None else []
+    common += ['--use-sim-time'] if use_sim_time else []
+    common += ['--reliable'] if reliable else []
+    warned: list[set[str]] = [set() for _ in names]
+    running: list[threading.Event] = [threading.Event() for _ in names]
+    lock = threading.Lock()
+    children: list[subprocess.Popen[str]] = []
+
+    def relay(i: int, child: subprocess.Popen[str]) -> None:
+        assert child.stderr is not None
+        for line in child.stderr:
+            if line.startswith('mvg-ros up: warning: '):
+                warned[i].add(line)
+                continue
+            with lock:
+                sys.stderr.write(line)
+                sys.stderr.flush()
+            if line.startswith('mvg-ros up: running '):
+                running[i].set()
+        running[i].set()  # ended before running: it says why above
+
+    stopping = False
+    with stop_on_signals() as stop:
+        try:
+            for i, name in enumerate(names):
+                child = subprocess.Popen(
+                    [sys.executable, '-m', 'mvg_ros.cli', 'up', '--nodes', name, *common],
+                    stderr=subprocess.PIPE,
+                    text=True,
+                )
+                children.append(child)
+                threading.Thread(target=relay, args=(i, child), name=f'relay {name}', daemon=True).start()
+            announced = False
+            while not stop.is_set():
+                codes = [(n, c.poll()) for n, c in zip(names, children, strict=True)]
+                ended = [(n, code) for n, code in codes if code is not None]
+                if ended:  # a node process stopped by itself: stop the graph
+                    failed = [f'{name} (exit code {code})' for name, code in ended if code != 0]
+                    if failed:
+                        print(f'mvg-ros up: the process of {", ".join(failed)} ended; stopping the others',
+                              file=sys.stderr, flush=True)  # fmt: skip
+                    break
+                if not announced and all(event.is_set() for event in running):
+                    announced = True
+                    for line in sorted(set.intersection(*warned)):
+                        sys.stderr.write(line)
+                    pids = ', '.join(f'{name} {c.pid}' for name, c in zip(names, children, strict=True))
+                    print(
+                        f'mvg-ros up: {len(children)} processes running ({pids})', file=sys.stderr, flush=True
+                    )
+                stop.wait(0.1)
+        finally:
+            stopping = stop.is_set()
+            for child in children:  # Ctrl-C reached them too; SIGTERM or a failed process did not
+                if child.poll() is None:
+                    child.send_signal(signal.SIGINT)
+            for child in children:
+                try:
+                    child.wait(timeout=20.0)
+                except subprocess.TimeoutExpired:
+                    child.kill()
+                    child.wait()
+    # a child interrupted once more while it stopped exits 130: still a clean stop
+    clean = {0, 128 + signal.SIGINT} if stopping else {0}
+    return 0 if len(children) == len(names) and all(c.returncode in clean for c in children) else 1
