@@ -18,8 +18,8 @@ from mvg_ros.jsonout import json_text  # noqa: F401  (its old home; mvg_ros.json
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    'run': ('mvg_ros.bag.runner_cli', 'replay a bag through nodes in one process (sim time), record outputs'),
-    'up': ('mvg_ros.up_cli', 'start nodes live in one process, each on an executor and thread of its own'),
+    'run': ('mvg_ros.bag.runner_cli', 'replay a bag through nodes (lockstep, sim time), record outputs'),
+    'up': ('mvg_ros.up_cli', 'start nodes live, a thread each in one process (--processes: a process each)'),
     'info': ('mvg_ros.bag.info', 'print topics, types, counts, rates and time span of a bag'),
     'repair': ('mvg_ros.bag.repair', 'recover the intact messages of an MCAP cut short (kill -9) or damaged'),
     'synth': ('mvg_ros.bag.synth_bag', 'render a synthetic stereo sequence with ground truth into a bag'),

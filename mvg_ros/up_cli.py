@@ -1,4 +1,6 @@
-"""`mvg-ros up`: start chosen nodes live in one process (:func:`mvg_ros.ros.up.serve`).
+"""`mvg-ros up`: start chosen nodes live in one process (:func:`mvg_ros.ros.up.serve`) or one each.
+
+``--processes``: a process per node (:func:`mvg_ros.ros.up.serve_processes`).
 
 The command layer: ``--foxglove [HOST:]PORT`` also serves the graph to Foxglove over a
 WebSocket (:mod:`mvg_ros.viz`), wired into the running graph through ``serve``'s ``attach`` hook.
