@@ -713,18 +713,32 @@ class StereoOdometryNode(StereoNodeBase):
 _GREEN, _RED, _YELLOW, _WHITE = (0, 200, 0), (0, 0, 230), (0, 220, 255), (255, 255, 255)
 
 
+#: the pixels cv2.circle(radius=2, thickness=-1) fills around its centre, (dv, du): a diamond
+_DOT = np.array([(dv, du) for dv in range(-2, 3) for du in range(-2, 3) if abs(dv) + abs(du) <= 2])
+
+
+def _dots(img: np.ndarray, uv: np.ndarray, colour: tuple[int, int, int]) -> None:
+    """Filled radius-2 dots at ``uv`` (N, 2) px (truncated, as cv2.circle's centres), in one assignment."""
+    px = (uv.astype(np.int64)[:, None, :] + _DOT[None, :, ::-1]).reshape(-1, 2)
+    inside = (px[:, 0] >= 0) & (px[:, 0] < img.shape[1]) & (px[:, 1] >= 0) & (px[:, 1] < img.shape[0])
+    img[px[inside, 1], px[inside, 0]] = colour
+
+
 def draw_features(gray: np.ndarray, result: FrameResult) -> np.ndarray:
-    """The left image (bgr8) with tracks, new features, the state and the counts."""
+    """The left image (bgr8) with tracks (green inlier, red not), new features (yellow), state, counts.
+
+    Lines in one cv2.polylines call per colour and dots in one numpy assignment per colour (a
+    cv2 call per feature took ~4 ms per KITTI frame).
+    """
     img = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
     tracked = np.isfinite(result.uv_prev).all(axis=1)
-    for (u0, v0), (u1, v1), inl in zip(
-        result.uv_prev[tracked], result.uv[tracked], result.inlier[tracked], strict=True
-    ):
-        colour = _GREEN if inl else _RED
-        cv2.line(img, (int(u0), int(v0)), (int(u1), int(v1)), colour, 1, cv2.LINE_AA)
-        cv2.circle(img, (int(u1), int(v1)), 2, colour, -1)
-    for u, v in result.uv[~tracked]:
-        cv2.circle(img, (int(u), int(v)), 2, _YELLOW, -1)
+    inlier = np.asarray(result.inlier, bool)
+    for rows, colour in ((tracked & inlier, _GREEN), (tracked & ~inlier, _RED)):
+        if rows.any():
+            segments = np.stack([result.uv_prev[rows], result.uv[rows]], axis=1).astype(np.int32)
+            cv2.polylines(img, list(segments), False, colour, 1, cv2.LINE_AA)
+    for rows, colour in ((tracked & inlier, _GREEN), (tracked & ~inlier, _RED), (~tracked, _YELLOW)):
+        _dots(img, result.uv[rows], colour)
     s = result.stats
     text = (
         f'{result.state.value}  features {len(result.uv)}  tracked {int(s.get("tracked", 0))}  '
