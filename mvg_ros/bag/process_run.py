@@ -2,22 +2,24 @@
 
 Nodes that exchange no topic (the stereo node and the odometry node both read only the bag's
 images) run in processes of their own, so two cores work at once with no GIL between the nodes.
-Each *worker* process holds a :class:`mvg_ros.bag.runner.GraphRunner` of its nodes and replays
-the whole bag in lockstep, exactly as the one-process run does: every node receives the same
-messages, in the same order, at the same sim times. Instead of writing a bag, the worker's
-recorder sends what it records (topic, type, sim time, CDR) through a pipe, followed by a marker
-after each bag message (a *step*). The parent writes the one output bag step by step, the records
-of each process in node order, so:
+The first node's group runs here and records straight into the output bag; every other group
+runs in a *worker* process (:mod:`mvg_ros.bag.worker_spawn`). Every process holds a
+:class:`mvg_ros.bag.runner.GraphRunner` of its nodes and replays the whole bag in lockstep,
+exactly as the one-process run does: every node receives the same messages, in the same order, at
+the same sim times. A worker's recorder, instead of writing a bag, sends what it records (topic,
+type, sim time, CDR) through a socket, with a marker after each bag message (a *step*). After
+each step of its own group this process writes the workers' records of that step, in node order,
+so:
 
 - the recording is byte-identical from run to run;
 - every topic holds the messages of the one-process run, byte for byte, at the same log times;
   only topics of different processes recorded at one sim instant are grouped by process instead
   of interleaved as the one-process run interleaves them.
 
-Frames are pipelined (a worker goes on to the next bag message while the parent writes and the
-other worker works) through bounded queues: nothing is dropped and memory stays flat.
-Nodes connected by a topic are found from the workers' publishers and subscriptions once they
-are built; such nodes are put into one process (all of them connected: the one-process run).
+Frames are pipelined (a worker goes on to its next steps while this process works on its own)
+through bounded queues: nothing is dropped and memory stays flat. Nodes connected by a topic are
+found from the processes' publishers and subscriptions once the nodes are built, and such nodes
+are put into one process (all of them connected: the one-process run).
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ __all__ = ['run_bag_processes', 'node_groups']
 
 #: topics every process has of its own; they connect no nodes
 _LOCAL_TOPICS = EXCLUDED_TOPICS | {CLOCK_TOPIC, '/diagnostics', '/tf', '/tf_static'}
-_QUEUE_ITEMS = 16  # records held per worker while the parent writes another's (clouds: ~8 MB each)
+_QUEUE_ITEMS = 16  # items (records, step markers) a worker may send ahead of what is written
 _STOP_WAIT_S = 30.0  # after an interrupt: how long the workers may take to finish their step
 
 
