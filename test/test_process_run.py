@@ -11,7 +11,7 @@ from test_odometry_node import CONTENT
 from test_runner import NODE, check_inverted, make_bag, outputs
 
 from mvg_ros.bag.io import TYPESTORE, read_messages
-from mvg_ros.bag.process_run import node_groups
+from mvg_ros.bag.process_run import node_groups, run_bag_processes
 from mvg_ros.bag.runner import run_bag
 from mvg_ros.bag.synth_bag import write_bag
 from mvg_ros.errors import BagError, ParameterError
@@ -47,7 +47,7 @@ def test_processes_record_per_topic_what_one_process_records(tmp_path, capsys):
     bag = make_bag(tmp_path / 'in', n=12)
     one = run_bag(bag, tmp_path / 'one' / 'out', RELAYS, progress=False)
     capsys.readouterr()
-    split = run_bag(bag, tmp_path / 'split' / 'out', RELAYS, progress=False, processes=True)
+    split = run_bag_processes(bag, tmp_path / 'split' / 'out', RELAYS, progress=False)
     err = capsys.readouterr().err
     assert 'relay_nodes:BurstNode,relay_nodes:ShallowEchoNode exchange topics: one process for them' in err
     # every topic but the process ids: the one-process run's messages, bytes and log times
@@ -73,7 +73,7 @@ def test_two_runs_in_processes_give_byte_identical_bags(tmp_path):
     bag = make_bag(tmp_path / 'in', n=20)
     nodes = 'relay_nodes:InvertNode,relay_nodes:BurstNode,relay_nodes:ShallowEchoNode'
     for name in ('a', 'b'):
-        run_bag(bag, tmp_path / name / 'out', nodes, progress=False, processes=True)
+        run_bag_processes(bag, tmp_path / name / 'out', nodes, progress=False)
     assert (tmp_path / 'a' / 'out' / 'out.mcap').read_bytes() == (
         tmp_path / 'b' / 'out' / 'out.mcap'
     ).read_bytes()
@@ -82,7 +82,7 @@ def test_two_runs_in_processes_give_byte_identical_bags(tmp_path):
 def test_connected_graph_runs_in_one_process(tmp_path, capsys):
     bag = make_bag(tmp_path / 'in', n=4)
     nodes = 'relay_nodes:BurstNode,relay_nodes:ShallowEchoNode'
-    run_bag(bag, tmp_path / 'split' / 'out', nodes, progress=False, processes=True)
+    run_bag_processes(bag, tmp_path / 'split' / 'out', nodes, progress=False)
     assert 'exchange topics: one process for them' in capsys.readouterr().err
     run_bag(bag, tmp_path / 'one' / 'out', nodes, progress=False)
     assert (tmp_path / 'split' / 'out' / 'out.mcap').read_bytes() == (
@@ -95,22 +95,20 @@ def test_errors_in_a_process(tmp_path):
     nodes = f'{NODE},relay_nodes:PidNodeA'
     # a node's exception: raised here, the bag keeps what was recorded before it
     with pytest.raises(ValueError, match='fail_at=3 reached'):
-        run_bag(
-            bag, tmp_path / 'fail', nodes, extra_parameters={'fail_at': 3}, progress=False, processes=True
-        )
+        run_bag_processes(bag, tmp_path / 'fail', nodes, extra_parameters={'fail_at': 3}, progress=False)
     check_inverted(outputs(tmp_path / 'fail')['/stereo/inverted'], n=2)
     # a graph that cannot start: its one-line error, no output
     bad = tmp_path / 'bad.yaml'
     bad.write_text('/**:\n  ros__parameters:\n    offset: not-a-number\n')
     with pytest.raises(ParameterError, match='offset'):
-        run_bag(bag, tmp_path / 'new', nodes, params_file=bad, progress=False, processes=True)
+        run_bag_processes(bag, tmp_path / 'new', nodes, params_file=bad, progress=False)
     assert not (tmp_path / 'new').exists()
     # unreadable input: its error naming topic and stamp, no output
     with Rosbag2Writer(tmp_path / 'corrupt', version=Rosbag2Writer.VERSION_LATEST) as writer:
         conn = writer.add_connection('/stereo/left/image_rect', 'sensor_msgs/msg/Image', typestore=TYPESTORE)
         writer.write(conn, 42, b'\x00\x01\x00\x00\x05\x00garbage')
     with pytest.raises(BagError, match=r'/stereo/left/image_rect: message at 42 ns: cannot deserialise'):
-        run_bag(tmp_path / 'corrupt', tmp_path / 'out', nodes, progress=False, processes=True)
+        run_bag_processes(tmp_path / 'corrupt', tmp_path / 'out', nodes, progress=False)
     assert not (tmp_path / 'out').exists()
 
 
@@ -150,9 +148,7 @@ def test_stereo_and_odometry_in_processes_record_what_one_process_records(tmp_pa
     bag = tmp_path / 'turn'
     write_bag(bag, dataclasses.replace(CONTENT, frames=16), progress=False)
     run_bag(bag, tmp_path / 'one', 'stereo,odometry', progress=False, exclude=['/diagnostics'])
-    run_bag(
-        bag, tmp_path / 'split', 'stereo,odometry', progress=False, exclude=['/diagnostics'], processes=True
-    )
+    run_bag_processes(bag, tmp_path / 'split', 'stereo,odometry', progress=False, exclude=['/diagnostics'])
     a, b = records(tmp_path / 'one'), records(tmp_path / 'split')
     assert set(a) == set(b)
     assert {'/stereo/points2', '/stereo/odom', '/stereo/odom_optimized', '/tf', '/tf_static'} <= set(a)

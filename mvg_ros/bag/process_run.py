@@ -55,6 +55,7 @@ from mvg_ros.bag.runner import (
 from mvg_ros.bag.worker_spawn import discard_spares, spawn
 from mvg_ros.errors import BagError
 from mvg_ros.ros.memory import keep_big_buffers
+from mvg_ros.topics import NAMESPACE
 
 __all__ = ['run_bag_processes', 'node_groups']
 
@@ -304,9 +305,9 @@ def _wait_ready(workers: list[_Worker]) -> list[tuple[Any, ...]]:
 def run_bag_processes(
     bag: str | Path,
     out_bag: str | Path,
-    names: Sequence[str],
+    nodes: str | Sequence[str],
     params_file: str | Path | None = None,
-    namespace: str = '',
+    namespace: str = NAMESPACE,
     remaps: Sequence[str] = (),
     progress: bool = True,
     extra_parameters: Mapping[str, Any] | None = None,
@@ -321,7 +322,7 @@ def run_bag_processes(
 ) -> RunSummary:
     """:func:`mvg_ros.bag.runner.run_bag` with the independent node groups in processes of their own.
 
-    The arguments are run_bag's (``names`` parsed already). The first node's group runs in this
+    The arguments are run_bag's. The first node's group runs in this
     process (it records straight into the bag: put the node with the big outputs, the stereo
     node, first), every other group in a worker process. Nodes connected by a topic share a
     process; when all are, the run is run_bag's own. The output bag is closed and readable after an
@@ -329,7 +330,9 @@ def run_bag_processes(
     worker is raised here.
     """
     from mvg_ros.bag.runner import run_bag
+    from mvg_ros.ros.up import parse_node_list
 
+    names = parse_node_list(nodes)
     check_output_outside(out_bag, bag, what='--out')
     types_counts = bag_topics(bag)
     _camera_info_override(camera_info, types_counts)  # a bad --camera-info file: its error now

@@ -723,7 +723,6 @@ def run_bag(
     compress: bool = False,
     camera_info: str | None = None,
     concurrent: bool = False,
-    processes: bool = False,
 ) -> RunSummary:
     """Feed ``bag`` through ``nodes`` in lockstep with sim time; record their outputs in ``out_bag``.
 
@@ -739,8 +738,8 @@ def run_bag(
     nav_msgs/Odometry. ``compress``: zstd-chunked MCAP. ``camera_info``: ``LEFT.yaml,RIGHT.yaml``
     replace the bag's camera_info (:mod:`mvg_ros.bag.camera_info_override`). ``concurrent``: the
     nodes' callbacks of one step run on a thread per node (:class:`LockstepGraph`); False runs
-    them one at a time (the same recording). ``processes``: the nodes that exchange no topic run
-    in processes of their own (:mod:`mvg_ros.bag.process_run`; per topic the same recording).
+    them one at a time (the same recording). The nodes that exchange no topic in processes of their
+    own: :func:`mvg_ros.bag.process_run.run_bag_processes` (per topic the same recording).
     The output bag is closed and readable after an error, SIGINT or SIGTERM (KeyboardInterrupt
     is re-raised after closing). Raises BagError / ParameterError on bad input.
     """
@@ -749,13 +748,6 @@ def run_bag(
     from mvg_ros.ros.up import parse_node_list
 
     names = parse_node_list(nodes)
-    if processes and len(names) > 1:
-        from mvg_ros.bag.process_run import run_bag_processes
-
-        return run_bag_processes(
-            bag, out_bag, names, params_file, namespace, remaps, progress, extra_parameters, overwrite,
-            storage, delivery_timeout_s, exclude, tail_s, tf, compress, camera_info,
-        )  # fmt: skip
     check_output_outside(out_bag, bag, what='--out')
     keep_big_buffers()  # clouds of 10-20 MB per frame: reuse freed buffers (mvg_ros/ros/memory.py)
     types_counts = bag_topics(bag)

@@ -138,15 +138,14 @@ def run(args: argparse.Namespace) -> int:
             raise ParameterError('--concurrent and --processes: give one of them')
         if args.record or args.rate != 1.0 or args.reliable:
             print('mvg-ros run: --rate/--record/--reliable only apply with --live; ignored', file=sys.stderr)
-        summary = run_bag(
-            args.bag,
-            args.out,
-            DEFAULT_NODES if args.nodes is None else args.nodes,
-            tail_s=args.linger,
-            concurrent=args.concurrent,
-            processes=args.processes,
-            **common,
-        )
+        nodes = DEFAULT_NODES if args.nodes is None else args.nodes
+        if args.processes:
+            from mvg_ros.bag.process_run import run_bag_processes
+
+            summary = run_bag_processes(args.bag, args.out, nodes, tail_s=args.linger, **common)
+        else:
+            concurrent = args.concurrent
+            summary = run_bag(args.bag, args.out, nodes, tail_s=args.linger, concurrent=concurrent, **common)
     print(summary.format())
     if summary.silent and not summary.live:  # the diagnostics above say why
         print(

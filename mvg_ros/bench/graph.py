@@ -330,9 +330,12 @@ def _run_graph(
     start = time.perf_counter()
     with probe.installed():
         params = _params_file(workdir, preset) if preset else None
-        summary = run_bag(
-            bag, out, nodes, params_file=params, progress=False, concurrent=concurrent, processes=processes
-        )
+        if processes:
+            from mvg_ros.bag.process_run import run_bag_processes
+
+            summary = run_bag_processes(bag, out, nodes, params_file=params, progress=False)
+        else:
+            summary = run_bag(bag, out, nodes, params_file=params, progress=False, concurrent=concurrent)
     frames = summary.messages_in.get(LEFT_IMAGE_RECT, 0)
     recorded = sum(f.stat().st_size for f in out.rglob('*.mcap'))
     shutil.rmtree(out)
