@@ -32,6 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action='store_true',
         help='each node in a process of its own, as a launch file starts them (no GIL between nodes)',
     )
+    parser.add_argument('--report-facts', action='store_true', help=argparse.SUPPRESS)  # up --processes
     parser.add_argument(
         '--allow-remote',
         action='store_true',
@@ -89,4 +90,5 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         reliable=args.reliable,
         attach=attach,
+        report_facts=args.report_facts,
     )

@@ -8,7 +8,7 @@ Parameters: ``offset`` (int, default 0) is added (mod 256) to the inverted pixel
 ``delay_s`` (float, default 0) sleeps in each callback and ``announce`` (bool) prints
 ``handled N`` after each image, so a test can interrupt a run part-way; ``fail_at`` (int,
 default 0 = never) raises ValueError on that image (1-based), to test error paths.
-PidNodeA / PidNodeB publish their process id per image (where a node ran).
+PidNodeA / PidNodeB publish their process id per image (where a node ran); ``exit_at`` ends it.
 """
 
 import os
@@ -107,14 +107,22 @@ class SleepNodeB(SleepNode):
 
 
 class PidNode(Node):
-    """Publishes the process id (std_msgs/String) on ``<name>_pid`` per ``left/image_rect``."""
+    """Publishes the process id (std_msgs/String) on ``<name>_pid`` per ``left/image_rect``.
+
+    ``exit_at`` (int, default 0 = never): the process ends at once (``os._exit(3)``) on that image.
+    """
 
     def __init__(self, name, **kwargs):
         super().__init__(name, **kwargs)
+        self.exit_at = self.declare_parameter('exit_at', 0).value
+        self.handled = 0
         self.pub = self.create_publisher(String, f'{name}_pid', 10)
         self.create_subscription(Image, 'left/image_rect', self.on_image, 10)
 
     def on_image(self, msg):
+        self.handled += 1
+        if self.handled == self.exit_at:
+            os._exit(3)
         self.pub.publish(String(data=str(os.getpid())))
 
 

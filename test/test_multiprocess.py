@@ -103,7 +103,11 @@ def test_up_processes_runs_each_node_in_its_own_process(tmp_path):
     driver.write_text(DRIVER)
     out = tmp_path / 'out'
     nodes = f'{NODE},relay_nodes:PidNodeA'
-    up_args = json.dumps([['--processes'], 'processes running'])
+    params = tmp_path / 'p.yaml'  # a misspelt parameter, and a key only the other process's node matches
+    params.write_text(
+        '/**/invert:\n  ros__parameters:\n    offest: 3\n/**/pid_a:\n  ros__parameters:\n    exit_at: 0\n'
+    )
+    up_args = json.dumps([['--processes', '--params', str(params)], 'processes running'])
     cmd = python_cmd(str(driver), python_cmd()[0], str(bag), str(out), nodes, up_args, '/stereo/pid_a_pid')
     proc = run_in_netns(cmd, timeout=120)
     assert proc.returncode == 0, proc.stderr
@@ -112,6 +116,8 @@ def test_up_processes_runs_each_node_in_its_own_process(tmp_path):
     assert result['live_rc'] == 0, result['live_err']
     err = result['up_err']
     assert result['up_rc'] == 0 and err.count('mvg-ros up: stopped') == 2, err
+    assert err.count('mvg-ros up: warning:') == 1 and "parameter 'offest' under '/**/invert'" in err, err
+    assert 'facts' not in err  # the processes' reports to `up` are not shown
     records = outputs(out)
     inverted = records['/stereo/inverted']
     assert len(inverted) == N, result['live_out']
@@ -189,8 +195,9 @@ def test_live_run_signal_leaves_readable_bag(tmp_path, signum):
     out = tmp_path / 'out'
     cmd = python_cmd('-m', 'mvg_ros.cli', 'run', str(bag), '--live', '--out', str(out), '--nodes', NODE)
     # until the node has relayed a few images
-    status, err = signal_after_line([*cmd, '--params', str(params), '--rate', '1', '--no-progress'],
-                                    'handled 5', signum)
+    status, err = signal_after_line(
+        [*cmd, '--params', str(params), '--rate', '1', '--no-progress'], 'handled 5', signum
+    )
     assert status == 128 + signum and 'interrupted' in err, err
     inverted = outputs(out)['/stereo/inverted']
     assert 4 <= len(inverted) < n

@@ -11,7 +11,7 @@ from test_odometry_node import CONTENT
 from test_runner import NODE, check_inverted, make_bag, outputs
 
 from mvg_ros.bag.io import TYPESTORE, read_messages
-from mvg_ros.bag.process_run import node_groups, run_bag_processes
+from mvg_ros.bag.process_run import WorkerEnded, node_groups, run_bag_processes
 from mvg_ros.bag.runner import run_bag
 from mvg_ros.bag.synth_bag import write_bag
 from mvg_ros.errors import BagError, ParameterError
@@ -66,6 +66,7 @@ def test_processes_record_per_topic_what_one_process_records(tmp_path, capsys):
     assert len({pid_a, pid_b, str(os.getpid())}) == 3
     assert len({cdr for _, cdr in a['/stereo/pid_a_pid']}) == 1  # one process: the same pid
     assert split.messages_in == one.messages_in and split.messages_out == one.messages_out
+    assert split.silent == [] and split.node_status == {}  # the regrouped attempt's summary only
     assert split.lost == {} and split.unsubscribed == one.unsubscribed and '/other' in one.unsubscribed
 
 
@@ -88,6 +89,49 @@ def test_connected_graph_runs_in_one_process(tmp_path, capsys):
     assert (tmp_path / 'split' / 'out' / 'out.mcap').read_bytes() == (
         tmp_path / 'one' / 'out' / 'out.mcap'
     ).read_bytes()
+
+
+def test_errors_in_a_worker_process(tmp_path):
+    bag = make_bag(tmp_path / 'in', n=12)
+    # a node's exception in the worker: raised here, the bag keeps what the worker recorded before it
+    with pytest.raises(ValueError, match='fail_at=3 reached'):
+        run_bag_processes(
+            bag,
+            tmp_path / 'fail',
+            f'relay_nodes:PidNodeA,{NODE}',
+            extra_parameters={'fail_at': 3},
+            progress=False,
+        )
+    check_inverted(outputs(tmp_path / 'fail')['/stereo/inverted'], n=2)
+    # a worker that dies: its error names it and its exit code; the bag keeps everything (not removed)
+    with pytest.raises(WorkerEnded, match=r'the process of relay_nodes:PidNodeA .*exit code 3'):
+        run_bag_processes(
+            bag,
+            tmp_path / 'died',
+            f'{NODE},relay_nodes:PidNodeA',
+            extra_parameters={'exit_at': 5},
+            progress=False,
+        )
+    got = outputs(tmp_path / 'died')
+    assert len(got['/stereo/pid_a_pid']) == 4  # the dead worker's records before it died
+    inverted = got['/stereo/inverted']
+    assert 4 <= len(inverted) < 12
+    check_inverted(inverted, n=len(inverted))
+
+
+def test_params_warned_once_for_the_whole_graph(tmp_path):
+    """A misspelt parameter is warned about once; a key for the node of the other process is not."""
+    bag = make_bag(tmp_path / 'in', n=3)
+    params = tmp_path / 'p.yaml'
+    params.write_text(
+        '/**/invert:\n  ros__parameters:\n    offest: 3\n/**/pid_a:\n  ros__parameters:\n    exit_at: 0\n'
+    )
+    summary = run_bag_processes(
+        bag, tmp_path / 'out', f'{NODE},relay_nodes:PidNodeA', params_file=params, progress=False
+    )
+    assert len(summary.warnings) == 1, summary.warnings
+    assert "parameter 'offest' under '/**/invert'" in summary.warnings[0]
+    assert "did you mean 'offset'" in summary.warnings[0]
 
 
 def test_errors_in_a_process(tmp_path):
@@ -135,7 +179,9 @@ def test_signal_leaves_readable_bag(tmp_path, signum):
     )
     status, err = signal_after_line(cmd, 'handled 5', signum)
     assert status == 128 + signum, err
-    assert 'run INTERRUPTED' in err and 'messages_in=' in err
+    assert 'run INTERRUPTED' in err
+    fed = int(err.split('messages_in=')[1].split()[0])
+    assert fed >= 12, err  # how far it got: 4 images fed whole (3 messages each) when the 5th was handled
     got = outputs(out)
     inverted = got['/stereo/inverted']
     assert 4 <= len(inverted) < n

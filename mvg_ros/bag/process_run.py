@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import pickle
 import queue
 import signal
 import socket
@@ -53,7 +54,8 @@ from mvg_ros.bag.runner import (
     sigterm_as_interrupt,
 )
 from mvg_ros.bag.worker_spawn import discard_spares, spawn
-from mvg_ros.errors import BagError
+from mvg_ros.errors import BagError, MvgError
+from mvg_ros.ros.graph_check import NodeFacts, graph_warnings
 from mvg_ros.ros.memory import keep_big_buffers
 from mvg_ros.topics import NAMESPACE
 
@@ -107,29 +109,33 @@ def _topics(runner: GraphRunner) -> tuple[set[str], set[str]]:
 
 
 def _replay(
-    runner: GraphRunner, bag: str, options: dict[str, Any], after_step: Callable[[bool], bool]
-) -> tuple[dict[str, int], bool]:
-    """Feed the whole bag, then the tail's clock steps, as run_bag does: (messages fed per topic, stopped).
+    runner: GraphRunner,
+    bag: str,
+    options: dict[str, Any],
+    after_step: Callable[[bool], bool],
+    messages_in: dict[str, int],
+) -> bool:
+    """Feed the whole bag, then the tail's clock steps, as run_bag does; True if stopped early.
 
-    ``after_step(from_bag)`` runs after each step; False stops the replay there.
+    ``after_step(from_bag)`` runs after each step; False stops the replay there. ``messages_in``
+    counts the messages fed per topic as they are (an interrupted run shows how far it got).
     """
     replace = _camera_info_override(options['camera_info'], bag_topics(bag))
-    messages_in: dict[str, int] = {}
     last_ns = None
     for msg in read_messages(bag, topics=sorted(runner.fed)):
         runner.feed(msg.topic, replace(msg.topic, msg.data), msg.stamp_ns)
         messages_in[msg.topic] = messages_in.get(msg.topic, 0) + 1
         last_ns = msg.stamp_ns
         if not after_step(True):
-            return messages_in, True
+            return True
     tail_s = options['tail_s']
     if last_ns is not None and tail_s > 0:
         end_ns = last_ns + round(tail_s * 1e9)
         for clock_ns in range(last_ns + _TAIL_STEP_NS, end_ns + _TAIL_STEP_NS, _TAIL_STEP_NS):
             runner.advance_clock(min(clock_ns, end_ns))
             if not after_step(False):
-                return messages_in, True
-    return messages_in, False
+                return True
+    return False
 
 
 def _report(runner: GraphRunner) -> dict[str, Any]:
@@ -143,6 +149,7 @@ def _report(runner: GraphRunner) -> dict[str, Any]:
         'lost': dict(runner.graph.lost),
         'silent': silent,
         'node_status': status,
+        'topics': _topics(runner),  # again at the end: a node may have subscribed late
     }
 
 
@@ -156,7 +163,7 @@ def _worker(conn: Any, names: list[str], bag: str, options: dict[str, Any]) -> N
         keep_big_buffers()
         types_counts = bag_topics(bag)
         runner = _build_runner(_PipeSink(conn), names, {t: m for t, (m, _) in types_counts.items()}, options)
-        conn.send(('ready', *_topics(runner), list(runner.warnings)))
+        conn.send(('ready', *_topics(runner), [NodeFacts.of(n) for n in runner.graph_nodes]))
         command = conn.recv()
         if command[0] != 'go':
             return
@@ -166,17 +173,28 @@ def _worker(conn: Any, names: list[str], bag: str, options: dict[str, Any]) -> N
             conn.send(('step', from_bag))
             return not conn.poll()  # anything from the parent now is its stop
 
-        _, stopped = _replay(runner, bag, options, step_done)
+        stopped = _replay(runner, bag, options, step_done, {})
         conn.send(('done', {**_report(runner), 'interrupted': stopped}))
     except BaseException as exc:  # to the parent, which raises it
-        try:
-            conn.send(('error', exc))
-        except Exception:  # an exception that does not pickle: its text
-            conn.send(('error', RuntimeError(f'{type(exc).__name__}: {exc}')))
+        with contextlib.suppress(OSError):  # the parent gone: nothing to tell
+            conn.send(('error', _portable(exc)))
     finally:
         if runner is not None:
             runner.close()
         conn.close()
+
+
+def _portable(exc: BaseException) -> BaseException:
+    """``exc`` if it survives pickling both ways (the parent raises it as it is), else its text."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+    except Exception:
+        return RuntimeError(f'{type(exc).__name__}: {exc}')
+    return exc
+
+
+class WorkerEnded(MvgError):
+    """A worker process of `run --processes` ended without a result (killed, crashed)."""
 
 
 def node_groups(topics: Sequence[tuple[set[str], set[str]]]) -> list[list[int]]:
@@ -219,6 +237,8 @@ class _Worker:
         self.conn.send((list(sys.path), names, bag, options))  # sys.path: nodes given as module:Class
         self.items: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=_QUEUE_ITEMS)
         self.finished: dict[str, Any] | None = None
+        self.abandoned = False  # it did not finish in the time given after an interrupt
+        self._discard = threading.Event()  # ending: what still arrives is dropped
         self._reader: threading.Thread | None = None
 
     def receive(self) -> tuple[Any, ...]:
@@ -236,10 +256,12 @@ class _Worker:
                     if item[0] == 'rec':
                         item = (*item, self._payload())
                 except (EOFError, OSError):
-                    self.items.put(('eof',))
-                    return
-                self.items.put(item)
-                if item[0] in ('done', 'error'):
+                    item = ('eof',)
+                except Exception as exc:  # e.g. an exception that pickled but does not unpickle
+                    item = ('error', WorkerEnded(f'{self._what()} sent what cannot be read: {exc}'))
+                if not self._discard.is_set():
+                    self.items.put(item)
+                if item[0] in ('done', 'error', 'eof'):
                     return
 
         self._reader = threading.Thread(target=read, name=f'read {",".join(self.names)}', daemon=True)
@@ -264,13 +286,14 @@ class _Worker:
             done += n
         return view
 
-    def ended_error(self) -> BagError:
+    def _what(self) -> str:
+        return f'mvg-ros run --processes: the process of {", ".join(self.names)} (pid {self.process.pid})'
+
+    def ended_error(self) -> WorkerEnded:
+        """The error of a worker gone without a result (its socket closed); not a bag error: the bag stays."""
         with contextlib.suppress(subprocess.TimeoutExpired):
             self.process.wait(timeout=5.0)
-        return BagError(
-            f'mvg-ros run --processes: the process of {", ".join(self.names)} ended without a result '
-            f'(exit code {self.process.returncode})'
-        )
+        return WorkerEnded(f'{self._what()} ended without a result (exit code {self.process.returncode})')
 
     def stop(self) -> None:
         """Ask the worker to end its replay after the current step."""
@@ -278,13 +301,22 @@ class _Worker:
             self.conn.send(('stop',))
 
     def end(self) -> None:
-        """Close the socket and reap the process (terminated if it does not end by itself)."""
+        """Stop the worker, drop what it still sends, reap it (killed if it does not end by itself).
+
+        Workers ignore SIGINT and SIGTERM (their parent ends them), hence the kill.
+        """
+        self._discard.set()
         self.stop()
+        with contextlib.suppress(queue.Empty):  # a reader blocked on a full queue goes on (and drops)
+            while True:
+                self.items.get_nowait()
         try:
             self.process.wait(timeout=10.0)
         except subprocess.TimeoutExpired:
-            self.process.terminate()
-            self.process.wait(timeout=5.0)
+            self.process.kill()
+            self.process.wait()
+        if self._reader is not None:
+            self._reader.join(timeout=5.0)
         self.conn.close()
         self._sock.close()
 
@@ -394,6 +426,7 @@ def _run_groups(
     workers = [_Worker(names, bag, options) for names in groups[1:]]  # they start while we build ours
     local: GraphRunner | None = None
     bar = None
+    replayed = False  # the summary is this attempt's only if it replayed
     try:
         with sigterm_as_interrupt(), BagWriter(summary.out_bag, **writer_options) as writer:
             try:
@@ -409,7 +442,8 @@ def _run_groups(
                 writer.abort()
                 return [[name for i in component for name in groups[i]] for component in components]
             # a params-file entry or remap is unused only if no process's nodes use it
-            summary.warnings = [w for w in local.warnings if all(w in r[3] for r in reports)]
+            facts = [NodeFacts.of(n) for n in local.graph_nodes] + [f for r in reports for f in r[3]]
+            summary.warnings = graph_warnings(facts, options['params_file'], options['remaps'])
             for text in summary.warnings:
                 print(f'mvg-ros run: warning: {text}', file=sys.stderr)
             published = [_topics(local)[0]] + [r[1] for r in reports]
@@ -432,8 +466,9 @@ def _run_groups(
                     bar.update()
                 return True
 
+            replayed = True
             try:
-                summary.messages_in, _ = _replay(local, bag, options, step_done)
+                _replay(local, bag, options, step_done, summary.messages_in)
                 _merge(workers, writer)
             except KeyboardInterrupt:
                 summary.interrupted = True
@@ -455,7 +490,7 @@ def _run_groups(
         for worker in workers:
             worker.end()
         if local is not None:
-            if local.graph is not None:
+            if replayed and local.graph is not None:
                 parts = [{**_report(local), 'interrupted': False}] + [w.finished for w in workers]
                 _summarise(summary, parts, types_counts)
             local.close()
@@ -468,16 +503,17 @@ def _merge(workers: list[_Worker], writer: Any, once: bool = False, deadline: fl
     ``once``: one step only. ``deadline`` (after an interrupt): stop waiting then, keeping what
     was written.
     """
-    while not all(w.finished is not None for w in workers):
+    while not all(w.finished is not None or w.abandoned for w in workers):
         for worker in workers:
-            if worker.finished is not None:
+            if worker.finished is not None or worker.abandoned:
                 continue
             while True:
                 try:
                     timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
                     item = worker.items.get(timeout=timeout)
-                except queue.Empty:
-                    return
+                except queue.Empty:  # only with a deadline: give up on this one, write the others'
+                    worker.abandoned = True
+                    break
                 kind = item[0]
                 if kind == 'rec':
                     writer.write_raw(item[1], item[2], item[4], item[3])
@@ -508,6 +544,11 @@ def _summarise(
         summary.silent += part['silent']
         summary.node_status.update(part['node_status'])
     summary.interrupted = summary.interrupted or any(p['interrupted'] for p in done)
+    if len(done) == len(parts) and len(node_groups([p['topics'] for p in done])) < len(done):
+        summary.warnings.append(
+            "--processes: nodes of different processes subscribed to each other's topics after the "
+            'start (a lazy subscription): those inputs were not delivered; run without --processes'
+        )
 
 
 def _worker_main(fd: int, modules: Sequence[str]) -> None:
@@ -516,8 +557,10 @@ def _worker_main(fd: int, modules: Sequence[str]) -> None:
     ``modules`` (the node modules it will likely run) are imported first, while the parent may
     still be starting; one that fails to import is left for the run to report.
     """
-    # Ctrl-C reaches the whole process group: the parent stops the workers and records until then
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # the parent ends a worker (worker_spawn starts it with these ignored already; here for a start
+    # outside the main thread): Ctrl-C or SIGTERM to the process group reach the parent, which records
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
     import importlib
 
     import rclpy  # noqa: F401  (imported now, while the parent starts)

@@ -11,22 +11,45 @@ module imports nothing heavy, so that start comes first.
 from __future__ import annotations
 
 import atexit
+import contextlib
+import signal
 import socket
 import subprocess
 import sys
-from collections.abc import Iterable
+import threading
+from collections.abc import Iterable, Iterator
 
 __all__ = ['prestart', 'spawn', 'discard_spares']
 
 _spares: list[tuple[subprocess.Popen[bytes], socket.socket]] = []
 
 
+@contextlib.contextmanager
+def _signals_ignored() -> Iterator[None]:
+    """SIGINT and SIGTERM ignored while a worker starts: it inherits that, from its first instruction on.
+
+    A worker is ended by its parent (a stop, or its socket closing), so Ctrl-C to the process group
+    or a SIGTERM to all of it reaches the parent only, which closes the bag with everything the
+    workers recorded. (Outside the main thread the worker ignores them itself, once started.)
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def _start(modules: Iterable[str]) -> tuple[subprocess.Popen[bytes], socket.socket]:
     ours, theirs = socket.socketpair()
-    process = subprocess.Popen(
-        [sys.executable, '-m', 'mvg_ros.bag.process_run', str(theirs.fileno()), *modules],
-        pass_fds=[theirs.fileno()],
-    )
+    with _signals_ignored():
+        process = subprocess.Popen(
+            [sys.executable, '-m', 'mvg_ros.bag.process_run', str(theirs.fileno()), *modules],
+            pass_fds=[theirs.fileno()],
+        )
     theirs.close()
     return process, ours
 

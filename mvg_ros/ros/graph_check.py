@@ -10,6 +10,7 @@ in one line naming it, so `mvg-ros run` / `up` can show it (a misspelt ``dispari
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
@@ -17,7 +18,7 @@ from typing import Any
 
 from mvg_ros.suggest import did_you_mean
 
-__all__ = ['params_entries', 'key_matches', 'graph_warnings']
+__all__ = ['params_entries', 'key_matches', 'graph_warnings', 'NodeFacts']
 
 _SKIP_REMAP = ('__ns', '__node', '__name', '__log_level', '__log_config_file')
 
@@ -56,15 +57,46 @@ def key_matches(key: str, fqn: str) -> bool:
     return re.fullmatch(pattern, fqn) is not None
 
 
-def _declared(node: Any) -> set[str]:
-    return set(node.get_parameters_by_prefix('').keys())
+@dataclasses.dataclass(frozen=True)
+class NodeFacts:
+    """What :func:`graph_warnings` reads of a node; plain data, so a node in another process can send it."""
+
+    name: str
+    namespace: str
+    fqn: str
+    declared: frozenset[str]  # parameter names
+    topics: frozenset[str]  # published and subscribed, resolved
+    services: frozenset[str]  # served and called, resolved
+
+    @classmethod
+    def of(cls, node: Any) -> NodeFacts:
+        """The facts of an rclpy node (or facts already)."""
+        if isinstance(node, NodeFacts):
+            return node
+        return cls(
+            node.get_name(),
+            node.get_namespace(),
+            node.get_fully_qualified_name(),
+            frozenset(node.get_parameters_by_prefix('').keys()),
+            frozenset({p.topic_name for p in node.publishers} | {s.topic_name for s in node.subscriptions}),
+            frozenset({s.srv_name for s in node.services} | {c.srv_name for c in node.clients}),
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-able dict (:meth:`from_json` reads it back)."""
+        return {k: sorted(v) if isinstance(v, frozenset) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> NodeFacts:
+        """The facts :meth:`to_json` wrote."""
+        return cls(**{k: frozenset(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
-def _params_warnings(path: str | Path, nodes: Sequence[Any]) -> list[str]:
+def _params_warnings(path: str | Path, nodes: Sequence[NodeFacts]) -> list[str]:
     warnings = []
-    names = [n.get_fully_qualified_name() for n in nodes]
+    names = [n.fqn for n in nodes]
     for key, params in params_entries(path).items():
-        matched = [n for n in nodes if key_matches(key, n.get_fully_qualified_name())]
+        matched = [n for n in nodes if key_matches(key, n.fqn)]
         if not matched:
             shown = ', '.join(params[:4]) + (', ...' if len(params) > 4 else '')
             warnings.append(
@@ -72,12 +104,12 @@ def _params_warnings(path: str | Path, nodes: Sequence[Any]) -> list[str]:
                 f'its {len(params)} parameter(s) ({shown}) are not applied'
             )
             continue
-        declared: set[str] = set().union(*(_declared(n) for n in matched))
+        declared: set[str] = set().union(*(n.declared for n in matched))
         for param in params:
             if param in declared:
                 continue
             hint = did_you_mean(param, declared)
-            who = ', '.join(n.get_fully_qualified_name() for n in matched)
+            who = ', '.join(n.fqn for n in matched)
             warnings.append(
                 f'--params {path}: parameter {param!r} under {key!r} is declared by no matched node '
                 f'({who}): not applied{hint}'
@@ -91,27 +123,21 @@ def _resolve(name: str, namespace: str) -> str:
     return f'{namespace.rstrip("/")}/{name}' if namespace.strip('/') else f'/{name}'
 
 
-def _remap_warnings(remaps: Iterable[str], nodes: Sequence[Any]) -> list[str]:
+def _remap_warnings(remaps: Iterable[str], nodes: Sequence[NodeFacts]) -> list[str]:
     warnings = []
     for remap in remaps:
         rule, _, to = remap.partition(':=')
         node_name, _, source = rule.rpartition(':')
         if source.startswith(_SKIP_REMAP) or '~' in remap or '{' in remap:
             continue
-        targets = [n for n in nodes if not node_name or n.get_name() == node_name]
+        targets = [n for n in nodes if not node_name or n.name == node_name]
         if not targets:
             warnings.append(
                 f'--remap {remap}: names node {node_name!r}, which is not in this graph '
-                f'({", ".join(n.get_name() for n in nodes)}): not applied'
+                f'({", ".join(n.name for n in nodes)}): not applied'
             )
             continue
-        used = False
-        for node in targets:
-            topics = {p.topic_name for p in node.publishers} | {s.topic_name for s in node.subscriptions}
-            services = {s.srv_name for s in node.services} | {c.srv_name for c in node.clients}
-            if _resolve(to, node.get_namespace()) in topics | services:
-                used = True
-        if not used:
+        if not any(_resolve(to, node.namespace) in node.topics | node.services for node in targets):
             warnings.append(
                 f'--remap {remap}: no topic of {"node " + node_name if node_name else "the nodes"} is '
                 f'named {to!r} after remapping: {source!r} is a name no node uses'
@@ -122,6 +148,10 @@ def _remap_warnings(remaps: Iterable[str], nodes: Sequence[Any]) -> list[str]:
 def graph_warnings(
     nodes: Sequence[Any], params_file: str | Path | None = None, remaps: Iterable[str] = ()
 ) -> list[str]:
-    """One line per params-file key, parameter or remap that no node of ``nodes`` uses."""
-    warnings = _params_warnings(params_file, nodes) if params_file is not None else []
-    return warnings + _remap_warnings(remaps, nodes)
+    """One line per params-file key, parameter or remap that no node of ``nodes`` uses.
+
+    ``nodes``: rclpy nodes or their :class:`NodeFacts` (those of nodes in several processes).
+    """
+    facts = [NodeFacts.of(n) for n in nodes]
+    warnings = _params_warnings(params_file, facts) if params_file is not None else []
+    return warnings + _remap_warnings(remaps, facts)

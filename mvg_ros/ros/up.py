@@ -209,6 +209,8 @@ def add_node_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+_FACTS_PREFIX = 'mvg-ros up: facts '  # serve(report_facts=True) -> serve_processes
+
 #: ``attach(context, nodes) -> (node or None, close)``: something more to serve the running graph
 #: (the command layer's Foxglove bridge); its node spins on the main executor, close() runs at the stop
 Attach = Callable[[Any, Sequence[Any]], tuple[Any, Callable[[], None]]]
@@ -223,11 +225,15 @@ def serve(
     threads: int | None = None,
     reliable: bool = False,
     attach: Attach | None = None,
+    report_facts: bool = False,
 ) -> int:
     """Start the nodes and spin until SIGINT / SIGTERM; return 0 on a clean shutdown.
 
     ``threads=1``: every node on one executor in the main thread (default: an executor and thread
-    per node); ``reliable``: :data:`RELIABLE_PARAMETERS`; ``attach``: see :data:`Attach`.
+    per node); ``reliable``: :data:`RELIABLE_PARAMETERS`; ``attach``: see :data:`Attach`;
+    ``report_facts``: instead of the params-file and remap warnings, one line ``mvg-ros up: facts
+    JSON`` of the nodes' :class:`~mvg_ros.ros.graph_check.NodeFacts` (for :func:`serve_processes`,
+    which warns for the whole graph).
     """
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -263,10 +269,14 @@ def serve(
             monitor = rclpy.create_node('mvg_ros_up_monitor', context=context)
             started.append(monitor)
             statuses = StatusListener(monitor)
-            from mvg_ros.ros.graph_check import graph_warnings
+            from mvg_ros.ros.graph_check import NodeFacts, graph_warnings
 
-            for text in graph_warnings(started[:-1], params_file, remaps):  # entries no node uses
-                print(f'mvg-ros up: warning: {text}', file=sys.stderr, flush=True)
+            if report_facts:
+                facts = [NodeFacts.of(node).to_json() for node in started[:-1]]
+                print(f'{_FACTS_PREFIX}{json.dumps(facts)}', file=sys.stderr, flush=True)
+            else:
+                for text in graph_warnings(started[:-1], params_file, remaps):  # entries no node uses
+                    print(f'mvg-ros up: warning: {text}', file=sys.stderr, flush=True)
             # the monitor and what is attached; with --threads 1 every node
             executor = SingleThreadedExecutor(context=context)
             executor.add_node(monitor)
@@ -320,13 +330,15 @@ def serve_processes(
 ) -> int:
     """Each node in a process of its own (``mvg-ros up --nodes NAME``, as a launch file starts them).
 
-    The processes share DDS; their output is relayed line by line. A params-file entry or remap
-    is warned about only if no process uses it. When all are running, one line says so. SIGINT /
-    SIGTERM stop every process (Ctrl-C reaches them directly; SIGTERM is passed on); a process
-    that ends with an error stops the others. Returns 0 when all stopped cleanly, else 1.
+    The processes share DDS; their output is relayed line by line. The params-file entries and
+    remaps no node of any process uses are warned about once, from the facts each process reports
+    (``up --report-facts``). When all are running, one line says so. SIGINT / SIGTERM stop every
+    process (Ctrl-C reaches them directly; on SIGTERM each gets a SIGINT); a process that ends with
+    an error stops the others. Returns 0 when all stopped cleanly, else 1.
     """
     import subprocess
 
+    from mvg_ros.ros.graph_check import NodeFacts, graph_warnings
     from mvg_ros.ros.registry import load_node_class
 
     names = parse_node_list(nodes)
@@ -338,16 +350,18 @@ def serve_processes(
     common += ['--params', str(params_file)] if params_file is not None else []
     common += ['--use-sim-time'] if use_sim_time else []
     common += ['--reliable'] if reliable else []
-    warned: list[set[str]] = [set() for _ in names]
+    common += ['--report-facts']
+    facts: list[list[NodeFacts]] = [[] for _ in names]
     running: list[threading.Event] = [threading.Event() for _ in names]
     lock = threading.Lock()
     children: list[subprocess.Popen[str]] = []
+    relays: list[threading.Thread] = []
 
     def relay(i: int, child: subprocess.Popen[str]) -> None:
         assert child.stderr is not None
         for line in child.stderr:
-            if line.startswith('mvg-ros up: warning: '):
-                warned[i].add(line)
+            if line.startswith(_FACTS_PREFIX):
+                facts[i] = [NodeFacts.from_json(f) for f in json.loads(line[len(_FACTS_PREFIX) :])]
                 continue
             with lock:
                 sys.stderr.write(line)
@@ -366,7 +380,9 @@ def serve_processes(
                     text=True,
                 )
                 children.append(child)
-                threading.Thread(target=relay, args=(i, child), name=f'relay {name}', daemon=True).start()
+                relays.append(threading.Thread(target=relay, args=(i, child), name=f'relay {name}'))
+                relays[-1].daemon = True
+                relays[-1].start()
             announced = False
             while not stop.is_set():
                 codes = [(n, c.poll()) for n, c in zip(names, children, strict=True)]
@@ -379,8 +395,8 @@ def serve_processes(
                     break
                 if not announced and all(event.is_set() for event in running):
                     announced = True
-                    for line in sorted(set.intersection(*warned)):
-                        sys.stderr.write(line)
+                    for text in graph_warnings([f for part in facts for f in part], params_file, remaps):
+                        print(f'mvg-ros up: warning: {text}', file=sys.stderr, flush=True)
                     pids = ', '.join(f'{name} {c.pid}' for name, c in zip(names, children, strict=True))
                     print(
                         f'mvg-ros up: {len(children)} processes running ({pids})', file=sys.stderr, flush=True
@@ -397,6 +413,8 @@ def serve_processes(
                 except subprocess.TimeoutExpired:
                     child.kill()
                     child.wait()
+            for thread in relays:  # their last lines (flow report, 'stopped') before this returns
+                thread.join(timeout=5.0)
     # a child interrupted once more while it stopped exits 130: still a clean stop
     clean = {0, 128 + signal.SIGINT} if stopping else {0}
     return 0 if len(children) == len(names) and all(c.returncode in clean for c in children) else 1
