@@ -35,16 +35,15 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mvg_ros.bag.io import BagWriteError, BagWriter, bag_topics, check_output_outside, read_messages
+from mvg_ros.bag.io import BagWriteError, BagWriter, bag_topics, check_output_outside
 from mvg_ros.bag.runner import (
-    _TAIL_STEP_NS,
     CLOCK_TOPIC,
     EXCLUDED_TOPICS,
     LOCKSTEP_PARAMETERS,
@@ -108,36 +107,6 @@ def _topics(runner: GraphRunner) -> tuple[set[str], set[str]]:
     )
 
 
-def _replay(
-    runner: GraphRunner,
-    bag: str,
-    options: dict[str, Any],
-    after_step: Callable[[bool], bool],
-    messages_in: dict[str, int],
-) -> bool:
-    """Feed the whole bag, then the tail's clock steps, as run_bag does; True if stopped early.
-
-    ``after_step(from_bag)`` runs after each step; False stops the replay there. ``messages_in``
-    counts the messages fed per topic as they are (an interrupted run shows how far it got).
-    """
-    replace = _camera_info_override(options['camera_info'], bag_topics(bag))
-    last_ns = None
-    for msg in read_messages(bag, topics=sorted(runner.fed)):
-        runner.feed(msg.topic, replace(msg.topic, msg.data), msg.stamp_ns)
-        messages_in[msg.topic] = messages_in.get(msg.topic, 0) + 1
-        last_ns = msg.stamp_ns
-        if not after_step(True):
-            return True
-    tail_s = options['tail_s']
-    if last_ns is not None and tail_s > 0:
-        end_ns = last_ns + round(tail_s * 1e9)
-        for clock_ns in range(last_ns + _TAIL_STEP_NS, end_ns + _TAIL_STEP_NS, _TAIL_STEP_NS):
-            runner.advance_clock(min(clock_ns, end_ns))
-            if not after_step(False):
-                return True
-    return False
-
-
 def _report(runner: GraphRunner) -> dict[str, Any]:
     """What a runner's part of the summary holds (see :func:`_summarise`)."""
     assert runner.graph is not None
@@ -173,7 +142,8 @@ def _worker(conn: Any, names: list[str], bag: str, options: dict[str, Any]) -> N
             conn.send(('step', from_bag))
             return not conn.poll()  # anything from the parent now is its stop
 
-        stopped = _replay(runner, bag, options, step_done, {})
+        replace = _camera_info_override(options['camera_info'], types_counts)
+        stopped = runner.replay(bag, replace, options['tail_s'], {}, step_done)
         conn.send(('done', {**_report(runner), 'interrupted': stopped}))
     except BaseException as exc:  # to the parent, which raises it
         with contextlib.suppress(OSError):  # the parent gone: nothing to tell
@@ -468,7 +438,8 @@ def _run_groups(
 
             replayed = True
             try:
-                _replay(local, bag, options, step_done, summary.messages_in)
+                replace = _camera_info_override(options['camera_info'], types_counts)
+                local.replay(bag, replace, options['tail_s'], summary.messages_in, step_done)
                 _merge(workers, writer)
             except KeyboardInterrupt:
                 summary.interrupted = True

@@ -643,6 +643,38 @@ class GraphRunner:
         except RuntimeError as exc:  # rclpy could not take (deserialise) the message
             raise BagError(f'{topic} at {stamp_ns} ns: message could not be delivered: {exc}') from exc
 
+    def replay(
+        self,
+        bag: str | Path,
+        replace: Callable[[str, bytes], bytes],
+        tail_s: float,
+        messages_in: dict[str, int],
+        after_step: Callable[[bool], bool],
+    ) -> bool:
+        """Feed every fed topic's messages of ``bag``, then ``tail_s`` of clock steps; True if stopped early.
+
+        ``replace(topic, cdr)``: what is fed instead (``--camera-info``). ``messages_in`` counts the
+        messages fed per topic as they are (an interrupted run shows how far it got).
+        ``after_step(from_bag)`` runs after each step (a bag message, or a clock step of the tail);
+        False stops the replay there. The tail advances in 0.1 s steps, as a player's /clock would:
+        each timer fires at its due time (one jump to the end fired a 1 Hz timer once, late, with a
+        stretched rate window).
+        """
+        last_ns = None
+        for msg in read_messages(bag, topics=sorted(self.fed)):
+            self.feed(msg.topic, replace(msg.topic, msg.data), msg.stamp_ns)
+            messages_in[msg.topic] = messages_in.get(msg.topic, 0) + 1
+            last_ns = msg.stamp_ns
+            if not after_step(True):
+                return True
+        if last_ns is not None and tail_s > 0:
+            end_ns = last_ns + round(tail_s * 1e9)
+            for clock_ns in range(last_ns + _TAIL_STEP_NS, end_ns + _TAIL_STEP_NS, _TAIL_STEP_NS):
+                self.advance_clock(min(clock_ns, end_ns))
+                if not after_step(False):
+                    return True
+        return False
+
     def advance_clock(self, stamp_ns: int) -> None:
         """Publish /clock = stamp_ns with no message and run the graph until idle.
 
@@ -789,25 +821,21 @@ def run_bag(
                 total=total, unit='msg', desc='run', file=sys.stderr, disable=not progress, leave=False
             )
             if runner.fed:
-                last_ns = None
+                progress_bar = bar
+
+                def step_done(from_bag: bool) -> bool:
+                    if from_bag:
+                        progress_bar.update()
+                    return True
+
                 try:
-                    for msg in read_messages(bag, topics=sorted(runner.fed)):
-                        runner.feed(msg.topic, replace(msg.topic, msg.data), msg.stamp_ns)
-                        summary.messages_in[msg.topic] = summary.messages_in.get(msg.topic, 0) + 1
-                        bar.update()
-                        last_ns = msg.stamp_ns
+                    runner.replay(bag, replace, tail_s, summary.messages_in, step_done)
                 except BagError as exc:
                     # unreadable input (a damaged chunk, a corrupted message): no output bag; a
                     # failed output (full disk) keeps what it holds
                     if not isinstance(exc, BagWriteError):
                         writer.abort()
                     raise
-                if last_ns is not None and tail_s > 0:
-                    # in 0.1 s steps, as a player's /clock would: each timer fires at its due time
-                    # (one jump to the end fired a 1 Hz timer once, late, with a stretched rate window)
-                    end_ns = last_ns + round(tail_s * 1e9)
-                    for clock_ns in range(last_ns + _TAIL_STEP_NS, end_ns + _TAIL_STEP_NS, _TAIL_STEP_NS):
-                        runner.advance_clock(min(clock_ns, end_ns))
         except KeyboardInterrupt:
             summary.interrupted = True
             raise
