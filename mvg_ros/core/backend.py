@@ -64,6 +64,7 @@ import dataclasses
 import math
 import re
 import time
+from collections.abc import Iterator
 from typing import Any, NamedTuple
 
 import gtsam
@@ -595,10 +596,7 @@ class SmartStereoBackend:
         invalid = 0
         seen: set[int] = set()
         extended: set[int] = set()
-        order = np.argsort(obs['landmark_id'], kind='stable')
-        for row in obs[order]:
-            lid = int(row['landmark_id'])
-            uL, uR, v = float(row['u_left_px']), float(row['u_right_px']), float(row['v_px'])
+        for lid, uL, uR, v in _sorted_observations(obs):
             if lid in seen or not (math.isfinite(uL) and math.isfinite(v)) or math.isinf(uR):
                 invalid += 1  # duplicate row, or non-finite pixels (u_right NaN = missing is allowed)
                 continue
@@ -898,10 +896,7 @@ class LandmarkStereoBackend(SmartStereoBackend):
         invalid = 0
         seen: set[int] = set()
         camera = gtsam.StereoCamera(pose.compose(self._body_P_cam), self._K)
-        order = np.argsort(obs['landmark_id'], kind='stable')
-        for row in obs[order]:
-            lid = int(row['landmark_id'])
-            uL, uR, v = float(row['u_left_px']), float(row['u_right_px']), float(row['v_px'])
+        for lid, uL, uR, v in _sorted_observations(obs):
             if lid in seen or not (math.isfinite(uL) and math.isfinite(v)) or math.isinf(uR):
                 invalid += 1  # duplicate row or non-finite pixels (u_right NaN = no stereo match: unused)
                 continue
@@ -944,6 +939,17 @@ class LandmarkStereoBackend(SmartStereoBackend):
     def _stereo_factor(self, measured: Any, pose_index: int, key: int) -> Any:
         return gtsam.GenericStereoFactor3D(measured, self._observation_noise, X(pose_index), L(key), self._K,
                                            self._body_P_cam)
+
+
+def _sorted_observations(obs: np.ndarray) -> Iterator[tuple[int, float, float, float]]:
+    """(landmark id, u_left, u_right, v px) of each observation row, by landmark id (stable order).
+
+    As Python numbers, column by column: reading a structured array's rows field by field cost
+    more than making the factors.
+    """
+    rows = obs[np.argsort(obs['landmark_id'], kind='stable')]
+    columns = (rows[f].tolist() for f in ('landmark_id', 'u_left_px', 'u_right_px', 'v_px'))
+    return zip(*columns, strict=True)
 
 
 def make_backend(rig: StereoRig, params: BackendParams | None = None) -> SmartStereoBackend:
