@@ -35,7 +35,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -79,14 +79,12 @@ class _PipeSink:
             self._conn.send_bytes(data)
 
 
-def _build_runner(
-    writer: Any, names: list[str], bag_types: Mapping[str, str], options: dict[str, Any]
-) -> GraphRunner:
+def _build_runner(writer: Any, names: list[str], options: dict[str, Any]) -> GraphRunner:
     """A GraphRunner of ``names`` as run_bag builds it (TF off until :meth:`GraphRunner.set_tf`)."""
     return GraphRunner(
         writer,
         names,
-        bag_types,
+        {topic: msgtype for topic, (msgtype, _) in options['types_counts'].items()},
         options['params_file'],
         options['namespace'],
         options['remaps'],
@@ -98,13 +96,14 @@ def _build_runner(
     )
 
 
-def _topics(runner: GraphRunner) -> tuple[set[str], set[str]]:
-    """(topics the runner's nodes publish, topics they subscribe to)."""
-    nodes = runner.graph_nodes
-    return (
-        {pub.topic_name for node in nodes for pub in node.publishers},
-        {sub.topic_name for node in nodes for sub in node.subscriptions},
-    )
+def _facts(runner: GraphRunner) -> list[NodeFacts]:
+    """The runner's nodes as plain data (topics, parameters): what a worker reports."""
+    return [NodeFacts.of(node) for node in runner.graph_nodes]
+
+
+def _topics(facts: Sequence[NodeFacts]) -> tuple[set[str], set[str]]:
+    """(topics the nodes of one process publish, topics they subscribe to)."""
+    return set().union(*(f.published for f in facts)), set().union(*(f.subscribed for f in facts))
 
 
 def _report(runner: GraphRunner) -> dict[str, Any]:
@@ -118,7 +117,7 @@ def _report(runner: GraphRunner) -> dict[str, Any]:
         'lost': dict(runner.graph.lost),
         'silent': silent,
         'node_status': status,
-        'topics': _topics(runner),  # again at the end: a node may have subscribed late
+        'topics': _topics(_facts(runner)),  # again at the end: a node may have subscribed late
     }
 
 
@@ -130,9 +129,8 @@ def _worker(conn: Any, names: list[str], bag: str, options: dict[str, Any]) -> N
     runner: GraphRunner | None = None
     try:
         keep_big_buffers()
-        types_counts = bag_topics(bag)
-        runner = _build_runner(_PipeSink(conn), names, {t: m for t, (m, _) in types_counts.items()}, options)
-        conn.send(('ready', *_topics(runner), [NodeFacts.of(n) for n in runner.graph_nodes]))
+        runner = _build_runner(_PipeSink(conn), names, options)
+        conn.send(('ready', _facts(runner)))
         command = conn.recv()
         if command[0] != 'go':
             return
@@ -142,7 +140,7 @@ def _worker(conn: Any, names: list[str], bag: str, options: dict[str, Any]) -> N
             conn.send(('step', from_bag))
             return not conn.poll()  # anything from the parent now is its stop
 
-        replace = _camera_info_override(options['camera_info'], types_counts)
+        replace = _camera_info_override(options['camera_info'], options['types_counts'])
         stopped = runner.replay(bag, replace, options['tail_s'], {}, step_done)
         conn.send(('done', {**_report(runner), 'interrupted': stopped}))
     except BaseException as exc:  # to the parent, which raises it
@@ -198,10 +196,8 @@ class _Worker:
     """
 
     def __init__(self, names: list[str], bag: str, options: dict[str, Any]) -> None:
-        from mvg_ros.ros.registry import resolve
-
         self.names = names
-        self.process, ours = spawn(resolve(name).split(':', 1)[0] for name in names)
+        self.process, ours = spawn(names)
         self.conn = Connection(ours.detach())
         self._sock = socket.socket(fileno=os.dup(self.conn.fileno()))  # the same stream, for payloads
         self.conn.send((list(sys.path), names, bag, options))  # sys.path: nodes given as module:Class
@@ -291,8 +287,8 @@ class _Worker:
         self._sock.close()
 
 
-def _wait_ready(workers: list[_Worker]) -> list[tuple[Any, ...]]:
-    """Each worker's report once its nodes are built; a worker's start-up error is raised here."""
+def _wait_ready(workers: list[_Worker]) -> list[list[NodeFacts]]:
+    """Each worker's nodes once built (their facts); a worker's start-up error is raised here."""
     reports = []
     for worker in workers:
         report = worker.receive()
@@ -300,7 +296,7 @@ def _wait_ready(workers: list[_Worker]) -> list[tuple[Any, ...]]:
             raise report[1]
         if report[0] != 'ready':
             raise worker.ended_error()
-        reports.append(report)
+        reports.append(report[1])
     return reports
 
 
@@ -337,8 +333,9 @@ def run_bag_processes(
     names = parse_node_list(nodes)
     check_output_outside(out_bag, bag, what='--out')
     types_counts = bag_topics(bag)
-    _camera_info_override(camera_info, types_counts)  # a bad --camera-info file: its error now
+    replace = _camera_info_override(camera_info, types_counts)  # a bad --camera-info file: its error now
     options = dict(
+        types_counts=types_counts,
         params_file=None if params_file is None else str(params_file),
         namespace=namespace,
         remaps=list(remaps),
@@ -359,9 +356,7 @@ def run_bag_processes(
                     bag, out_bag, list(names), params_file, namespace, remaps, progress, extra_parameters,
                     overwrite, storage, delivery_timeout_s, exclude, tail_s, tf, compress, camera_info,
                 )  # fmt: skip
-            joined = _run_groups(
-                groups, str(bag), types_counts, options, writer_options, tf, progress, summary
-            )
+            joined = _run_groups(groups, str(bag), replace, options, writer_options, tf, progress, summary)
             if joined is None:
                 break
             text = ' / '.join(','.join(group) for group in joined if len(group) > 1)
@@ -378,7 +373,7 @@ def run_bag_processes(
 def _run_groups(
     groups: list[list[str]],
     bag: str,
-    types_counts: Mapping[str, tuple[str, int]],
+    replace: Callable[[str, bytes], bytes],
     options: dict[str, Any],
     writer_options: dict[str, Any],
     tf: bool | None,
@@ -388,7 +383,8 @@ def _run_groups(
     """The run with ``groups[0]`` here and a worker per other group, filling ``summary``.
 
     Returns None when done, or the groups to run instead when nodes of two groups exchange a topic
-    (nothing is recorded then: the bag is not created).
+    (nothing is recorded then: the bag is not created). ``replace``: what the bag's messages are
+    fed as (``--camera-info``).
     """
     from tqdm import tqdm
 
@@ -400,23 +396,23 @@ def _run_groups(
     try:
         with sigterm_as_interrupt(), BagWriter(summary.out_bag, **writer_options) as writer:
             try:
-                local = _build_runner(
-                    writer, groups[0], {t: m for t, (m, _) in types_counts.items()}, options
-                )
+                local = _build_runner(writer, groups[0], options)
                 reports = _wait_ready(workers)
             except BaseException:
                 writer.abort()  # the graph never started (bad --params, node, remap): leave no empty bag
                 raise
-            components = node_groups([_topics(local)] + [(r[1], r[2]) for r in reports])
+            facts = [_facts(local), *reports]  # per process
+            topics = [_topics(process) for process in facts]
+            components = node_groups(topics)
             if len(components) < len(groups):
                 writer.abort()
                 return [[name for i in component for name in groups[i]] for component in components]
             # a params-file entry or remap is unused only if no process's nodes use it
-            facts = [NodeFacts.of(n) for n in local.graph_nodes] + [f for r in reports for f in r[3]]
-            summary.warnings = graph_warnings(facts, options['params_file'], options['remaps'])
+            every_node = [node for process in facts for node in process]
+            summary.warnings = graph_warnings(every_node, options['params_file'], options['remaps'])
             for text in summary.warnings:
                 print(f'mvg-ros run: warning: {text}', file=sys.stderr)
-            published = [_topics(local)[0]] + [r[1] for r in reports]
+            published = [pub for pub, _ in topics]
             odometry = [
                 i for i, topics in enumerate(published) if any(t.rsplit('/', 1)[-1] == 'odom' for t in topics)
             ]
@@ -425,7 +421,7 @@ def _run_groups(
             for i, worker in enumerate(workers, start=1):
                 worker.conn.send(('go', tf if i == tf_group else False))
                 worker.start_reading()
-            total = sum(types_counts[t][1] for t in local.fed)
+            total = sum(options['types_counts'][t][1] for t in local.fed)
             bar = tqdm(
                 total=total, unit='msg', desc='run', file=sys.stderr, disable=not progress, leave=False
             )
@@ -438,7 +434,6 @@ def _run_groups(
 
             replayed = True
             try:
-                replace = _camera_info_override(options['camera_info'], types_counts)
                 local.replay(bag, replace, options['tail_s'], summary.messages_in, step_done)
                 _merge(workers, writer)
             except KeyboardInterrupt:
@@ -463,7 +458,7 @@ def _run_groups(
         if local is not None:
             if replayed and local.graph is not None:
                 parts = [{**_report(local), 'interrupted': False}] + [w.finished for w in workers]
-                _summarise(summary, parts, types_counts)
+                _summarise(summary, parts, options['types_counts'])
             local.close()
     return None
 

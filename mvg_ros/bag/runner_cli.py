@@ -95,19 +95,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the replay, print the summary; 0 on success."""
-    if args.processes and not args.live and not args.concurrent:
-        from mvg_ros.bag.worker_spawn import prestart
-
-        nodes = DEFAULT_NODES if args.nodes is None else args.nodes
-        prestart([n.strip() for n in nodes.split(',') if n.strip()][1:])  # importing while this process does
-    from mvg_ros.bag.runner import play_live, run_bag
-
     for option in ('linger', 'wait'):
         if getattr(args, option) < 0:
             raise ParameterError(f'--{option} {getattr(args, option)}: must be >= 0 s')
-    if args.nodes is not None:  # an empty --nodes '' names nothing: refused, not the defaults
-        parse_node_list(args.nodes)
+    # an empty --nodes '' names nothing: refused, not the defaults
+    names = parse_node_list(DEFAULT_NODES if args.nodes is None else args.nodes)
     check_namespace(args.namespace)
+    if args.processes and not args.live and not args.concurrent:
+        from mvg_ros.bag.worker_spawn import prestart
+
+        prestart(names[1:])  # the workers import while this process does (the first node runs here)
+    from mvg_ros.bag.runner import play_live, run_bag
     common = dict(
         params_file=args.params,
         namespace=args.namespace,

@@ -54,25 +54,30 @@ def _start(modules: Iterable[str]) -> tuple[subprocess.Popen[bytes], socket.sock
     return process, ours
 
 
+def _modules(names: Iterable[str]) -> list[str]:
+    """The modules of the nodes ``names`` (those that name no node are left for the run to refuse)."""
+    from mvg_ros.errors import ParameterError
+    from mvg_ros.ros.registry import resolve
+
+    modules = []
+    for name in names:
+        with contextlib.suppress(ParameterError):
+            modules.append(resolve(name).split(':', 1)[0])
+    return modules
+
+
 def prestart(names: Iterable[str]) -> None:
     """Start one worker per node name (each preloading that node's module); :func:`spawn` hands them out.
 
-    Names that are not nodes are left for the run to refuse; workers not handed out end with
-    :func:`discard_spares` (at the latest when this process exits).
+    Workers not handed out end with :func:`discard_spares` (at the latest when this process exits).
     """
-    from mvg_ros.ros.registry import resolve
-
-    for name in names:
-        try:
-            module = resolve(name).split(':', 1)[0]
-        except Exception:  # the run names the error
-            continue
+    for module in _modules(names):
         _spares.append(_start([module]))
 
 
-def spawn(modules: Iterable[str] = ()) -> tuple[subprocess.Popen[bytes], socket.socket]:
-    """A worker (a prestarted one if any): (process, this side of its socket)."""
-    return _spares.pop(0) if _spares else _start(modules)
+def spawn(names: Iterable[str]) -> tuple[subprocess.Popen[bytes], socket.socket]:
+    """A worker for the nodes ``names`` (a prestarted one if any): (process, this side of its socket)."""
+    return _spares.pop(0) if _spares else _start(_modules(names))
 
 
 def discard_spares() -> None:

@@ -65,8 +65,14 @@ class NodeFacts:
     namespace: str
     fqn: str
     declared: frozenset[str]  # parameter names
-    topics: frozenset[str]  # published and subscribed, resolved
+    published: frozenset[str]  # topics, resolved
+    subscribed: frozenset[str]  # topics, resolved
     services: frozenset[str]  # served and called, resolved
+
+    @property
+    def topics(self) -> frozenset[str]:
+        """Every topic the node publishes or subscribes to."""
+        return self.published | self.subscribed
 
     @classmethod
     def of(cls, node: Any) -> NodeFacts:
@@ -78,7 +84,8 @@ class NodeFacts:
             node.get_namespace(),
             node.get_fully_qualified_name(),
             frozenset(node.get_parameters_by_prefix('').keys()),
-            frozenset({p.topic_name for p in node.publishers} | {s.topic_name for s in node.subscriptions}),
+            frozenset(p.topic_name for p in node.publishers),
+            frozenset(s.topic_name for s in node.subscriptions),
             frozenset({s.srv_name for s in node.services} | {c.srv_name for c in node.clients}),
         )
 

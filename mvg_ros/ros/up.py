@@ -370,7 +370,6 @@ def serve_processes(
                 running[i].set()
         running[i].set()  # ended before running: it says why above
 
-    stopping = False
     with stop_on_signals() as stop:
         try:
             for i, name in enumerate(names):
