@@ -305,15 +305,17 @@ def saturated_share(
     top = min_disparity + disparity_range - 1 - band_px
     if disparity_x16 is not None:
         at_top = disparity_x16 >= math.ceil(16 * top)
-        valid = disparity_x16 >= 16 * min_disparity
     elif disparity_px is not None:
         with np.errstate(invalid='ignore'):
             at_top = disparity_px >= top
-        valid = np.isfinite(disparity_px)
     else:
         raise TypeError('saturated_share needs disparity_px or disparity_x16')
-    if not at_top.any():
+    if not at_top.any():  # most pairs: the valid and texture masks are not needed
         return 0.0
+    if disparity_x16 is not None:
+        valid = disparity_x16 >= 16 * min_disparity
+    else:
+        valid = np.isfinite(np.asarray(disparity_px))
     tex = textured(left_gray)
     n = int(np.count_nonzero(valid & tex))
     return float(np.count_nonzero(at_top & tex)) / n if n else 0.0
